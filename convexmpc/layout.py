@@ -1,0 +1,230 @@
+"""Sparse QP layout of the MPC problem (states and inputs as decision variables).
+
+The QP is OSQP's standard form
+
+.. math::  \\min_z \\tfrac12 z^T P z + q^T z \\quad \\text{s.t.}\\quad l \\le A z \\le u
+
+with ``z = (x_0, ..., x_N, u_0, ..., u_{N-1})``.  Rows of ``A``:
+
+=========================  ====================================  =====================
+rows                       constraint                            bounds
+=========================  ====================================  =====================
+``nx``                     ``x_0``                                ``l = u = x_m``
+``N nx``                   ``A_k x_k + B_k u_k - x_{k+1}``        ``l = u = -c_k``
+``(N+1) nx``               ``x_k``                                state bounds (none for k=0)
+``N nu``                   ``u_k``                                input bounds
+=========================  ====================================  =====================
+
+The matrices are built once, with every entry of every ``A_k``, ``B_k`` block and every
+upper-triangular entry of the weight blocks stored (explicit zeros included), so later
+steps change values only: the index maps below say where each block lives in the CSC
+``data`` arrays, and OSQP refactorises without a new setup.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from convexmpc.problem import MPCProblem
+
+__all__ = ["SparseLayout"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+def _csc_with_map(rows: list[IntArray], cols: list[IntArray], shape: tuple[int, int]) -> tuple[sp.csc_matrix, IntArray]:
+    """Build a CSC pattern from entry lists; return it and the data position of each entry."""
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    tags = np.arange(1, r.size + 1, dtype=np.float64)
+    mat = sp.csc_matrix((tags, (r, c)), shape=shape)
+    mat.sort_indices()
+    if mat.nnz != r.size:
+        raise AssertionError("duplicate entries in the QP pattern")  # a layout bug, not user input
+    pos = np.empty(r.size, dtype=np.intp)
+    pos[mat.data.astype(np.intp) - 1] = np.arange(r.size)
+    return mat, pos
+
+
+@dataclass(frozen=True, eq=False)
+class SparseLayout:
+    """Pattern, index maps and warm-start shifts of the sparse MPC QP.
+
+    Build it with :meth:`build`; it holds no solver and no per-step numbers.
+    """
+
+    problem: MPCProblem
+    n: int
+    m: int
+    P_pattern: sp.csc_matrix
+    A_pattern: sp.csc_matrix
+    #: data positions in ``A``: ``A_idx[k, i, j]`` of ``(A_k)_{ij}``; ``B_idx[k, i, j]`` of ``(B_k)_{ij}``
+    A_idx: IntArray
+    B_idx: IntArray
+    #: data positions in ``P`` (upper triangle): stage ``Q`` blocks ``(N, nt)``, terminal ``(nt,)``, ``R`` blocks ``(N, ntu)``
+    Q_idx: IntArray
+    P_idx: IntArray
+    R_idx: IntArray
+    #: row/column index pairs of the upper triangles of an ``nx x nx`` and an ``nu x nu`` block
+    triu_x: tuple[IntArray, IntArray]
+    triu_u: tuple[IntArray, IntArray]
+    #: permutations giving the shifted warm start ``z[shift_z]``, ``y[shift_y]``
+    shift_z: IntArray
+    shift_y: IntArray
+
+    @property
+    def nx(self) -> int:
+        return self.problem.nx
+
+    @property
+    def nu(self) -> int:
+        return self.problem.nu
+
+    @property
+    def horizon(self) -> int:
+        return self.problem.horizon
+
+    @property
+    def n_states(self) -> int:
+        """Number of state variables ``(N+1) nx`` at the front of ``z``."""
+        return (self.horizon + 1) * self.nx
+
+    @classmethod
+    def build(cls, problem: MPCProblem) -> SparseLayout:
+        """Build the sparsity patterns and index maps for ``problem``."""
+        nx, nu, N = problem.nx, problem.nu, problem.horizon
+        nxs = (N + 1) * nx
+        n = nxs + N * nu
+        m = nx + N * nx + n
+        ar = np.arange
+
+        # ---- constraint matrix ----
+        rows: list[IntArray] = []
+        cols: list[IntArray] = []
+        rows.append(ar(nx))  # x_0 = x_m
+        cols.append(ar(nx))
+        ii, jj = np.meshgrid(ar(nx), ar(nx), indexing="ij")
+        iu, ju = np.meshgrid(ar(nx), ar(nu), indexing="ij")
+        a_start = sum(r.size for r in rows)
+        for k in range(N):  # A_k blocks
+            rows.append((nx + k * nx + ii).ravel())
+            cols.append((k * nx + jj).ravel())
+        b_start = sum(r.size for r in rows)
+        for k in range(N):  # B_k blocks
+            rows.append((nx + k * nx + iu).ravel())
+            cols.append((nxs + k * nu + ju).ravel())
+        neg_start = sum(r.size for r in rows)
+        rows.append(nx + ar(N * nx))  # -x_{k+1}
+        cols.append(nx + ar(N * nx))
+        box_start = sum(r.size for r in rows)
+        rows.append(nx + N * nx + ar(n))  # box rows on all of z
+        cols.append(ar(n))
+        a_pat, a_pos = _csc_with_map(rows, cols, (m, n))
+        data = np.zeros(a_pat.nnz)
+        data[a_pos[: a_start]] = 1.0
+        data[a_pos[neg_start:box_start]] = -1.0
+        data[a_pos[box_start:]] = 1.0
+        a_pat.data = data
+        A_idx = a_pos[a_start:b_start].reshape(N, nx, nx)
+        B_idx = a_pos[b_start:neg_start].reshape(N, nx, nu)
+
+        # ---- cost matrix (upper triangle) ----
+        tx = np.triu_indices(nx)
+        tu = np.triu_indices(nu)
+        prow: list[IntArray] = []
+        pcol: list[IntArray] = []
+        for k in range(N + 1):
+            prow.append(k * nx + tx[0])
+            pcol.append(k * nx + tx[1])
+        for k in range(N):
+            prow.append(nxs + k * nu + tu[0])
+            pcol.append(nxs + k * nu + tu[1])
+        p_pat, p_pos = _csc_with_map(prow, pcol, (n, n))
+        ntx, ntu = tx[0].size, tu[0].size
+        q_idx = p_pos[: N * ntx].reshape(N, ntx)
+        pt_idx = p_pos[N * ntx : (N + 1) * ntx]
+        r_idx = p_pos[(N + 1) * ntx :].reshape(N, ntu)
+        p_pat.data = np.zeros(p_pat.nnz)
+
+        # ---- warm-start shifts: drop stage 0, repeat the last stage ----
+        xs = np.minimum(ar(N + 1) + 1, N)
+        us = np.minimum(ar(N) + 1, N - 1)
+        shift_z = np.concatenate([(xs[:, None] * nx + ar(nx)).ravel(), nxs + (us[:, None] * nu + ar(nu)).ravel()])
+        ds = np.minimum(ar(N) + 1, N - 1)
+        shift_y = np.concatenate(
+            [
+                ar(nx),  # multiplier of x_0 = x_m: keep (it is re-estimated at once)
+                nx + (ds[:, None] * nx + ar(nx)).ravel(),
+                nx + N * nx + shift_z,
+            ]
+        )
+        layout = cls(
+            problem=problem,
+            n=n,
+            m=m,
+            P_pattern=p_pat,
+            A_pattern=a_pat,
+            A_idx=A_idx,
+            B_idx=B_idx,
+            Q_idx=q_idx,
+            P_idx=pt_idx,
+            R_idx=r_idx,
+            triu_x=(tx[0].astype(np.intp), tx[1].astype(np.intp)),
+            triu_u=(tu[0].astype(np.intp), tu[1].astype(np.intp)),
+            shift_z=shift_z.astype(np.intp),
+            shift_y=shift_y.astype(np.intp),
+        )
+        return layout
+
+    # ---- numbers ----------------------------------------------------------------------
+    def cost_data(self, P_terminal: FloatArray) -> FloatArray:
+        """Values of the upper-triangular ``P`` data array for the problem's Q, R and ``P_terminal``."""
+        pr = self.problem
+        data = np.zeros(self.P_pattern.nnz)
+        data[self.Q_idx] = pr.Q[self.triu_x]
+        data[self.R_idx] = pr.R[self.triu_u]
+        data[self.P_idx] = P_terminal[self.triu_x]
+        return data
+
+    def write_dynamics(self, Ax: FloatArray, A: FloatArray, B: FloatArray) -> None:
+        """Write ``A_k`` (shape ``(nx, nx)`` or ``(N, nx, nx)``) and ``B_k`` into the ``A`` data array."""
+        Ax[self.A_idx] = A
+        Ax[self.B_idx] = B
+
+    def bounds(self, x0: FloatArray, c: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper bound vectors for measured state ``x0`` and offsets ``c`` ((nx,) or (N, nx))."""
+        pr = self.problem
+        nx, N = self.nx, self.horizon
+        lo = np.empty(self.m)
+        hi = np.empty(self.m)
+        lo[:nx] = x0
+        hi[:nx] = x0
+        dyn = np.broadcast_to(-np.asarray(c), (N, nx)).ravel()
+        lo[nx : nx + N * nx] = dyn
+        hi[nx : nx + N * nx] = dyn
+        off = nx + N * nx
+        lo[off : off + nx] = -np.inf
+        hi[off : off + nx] = np.inf
+        lo[off + nx : off + self.n_states] = np.tile(pr.x_min, N)
+        hi[off + nx : off + self.n_states] = np.tile(pr.x_max, N)
+        lo[off + self.n_states :] = np.tile(pr.u_min, N)
+        hi[off + self.n_states :] = np.tile(pr.u_max, N)
+        return lo, hi
+
+    def linear_cost(self, q: FloatArray, x_ref: FloatArray, u_ref: FloatArray, P_terminal: FloatArray) -> None:
+        """Write ``q`` for references ``x_ref`` (N+1, nx) and ``u_ref`` (N, nu) in place."""
+        pr = self.problem
+        nx, N = self.nx, self.horizon
+        q[: N * nx] = -(x_ref[:N] @ pr.Q).ravel()
+        q[N * nx : (N + 1) * nx] = -(P_terminal @ x_ref[N])
+        q[(N + 1) * nx :] = -(u_ref @ pr.R).ravel()
+
+    def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Return views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
+        nxs = self.n_states
+        return z[:nxs].reshape(self.horizon + 1, self.nx), z[nxs:].reshape(self.horizon, self.nu)

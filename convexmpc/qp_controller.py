@@ -1,0 +1,238 @@
+"""Shared machinery of the controllers that solve the sparse MPC QP with OSQP.
+
+:class:`SparseQPController` owns the layout, the data arrays and the OSQP object, and
+implements the step protocol: validate, let the subclass write the numbers that changed
+(:meth:`SparseQPController._prepare`), warm start from the shifted previous solution,
+solve, and turn the QP solution into a :class:`~convexmpc.solution.Solution` whose input
+is always within the bounds.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from convexmpc.errors import ConfigurationError
+from convexmpc.layout import SparseLayout
+from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
+from convexmpc.problem import MPCProblem
+from convexmpc.solution import Solution, SolveStatus
+from convexmpc.validation import as_trajectory, as_vector, check_in_box, check_model
+
+__all__ = ["SparseQPController", "WarmStart", "default_weights"]
+
+FloatArray = NDArray[np.float64]
+WarmStart = Literal["shift", "previous", "none"]
+
+
+def default_weights(nx: int, nu: int, Q: ArrayLike | None, R: ArrayLike | None) -> tuple[ArrayLike, ArrayLike]:
+    """The paper's weights when none are given: ``Q = I``, ``R = 0.01 I``."""
+    return (np.eye(nx) if Q is None else Q), (0.01 * np.eye(nu) if R is None else R)
+
+
+class SparseQPController:
+    """Base class: one sparse QP, set up once, updated in place every step.
+
+    Subclasses implement :meth:`_initial_dynamics` (the ``A_k, B_k, c_k`` and terminal
+    weight used at setup) and may override :meth:`_prepare` to write new numbers before
+    each solve.
+    """
+
+    def __init__(
+        self,
+        model: object,
+        horizon: int,
+        Q: ArrayLike | None,
+        R: ArrayLike | None,
+        settings: OSQPSettings | None,
+        warm_start: WarmStart,
+    ) -> None:
+        check_model(model)
+        if warm_start not in ("shift", "previous", "none"):
+            raise ConfigurationError(f"warm_start: expected 'shift', 'previous' or 'none', got {warm_start!r}")
+        self.model = model
+        nx, nu = int(model.nx), int(model.nu)  # type: ignore[attr-defined]
+        Qd, Rd = default_weights(nx, nu, Q, R)
+        self.problem = MPCProblem(
+            nx=nx,
+            nu=nu,
+            horizon=horizon,
+            Q=Qd,  # type: ignore[arg-type]
+            R=Rd,  # type: ignore[arg-type]
+            x_min=model.x_min,  # type: ignore[attr-defined]
+            x_max=model.x_max,  # type: ignore[attr-defined]
+            u_min=model.u_min,  # type: ignore[attr-defined]
+            u_max=model.u_max,  # type: ignore[attr-defined]
+        )
+        self.layout = SparseLayout.build(self.problem)
+        self.settings = settings or OSQPSettings()
+        self.warm_start_mode: WarmStart = warm_start
+        self.horizon = self.problem.horizon
+        A, B, c, P = self._initial_dynamics()
+        self._Ax = self.layout.A_pattern.data.copy()
+        self.layout.write_dynamics(self._Ax, A, B)
+        self._c = np.array(np.broadcast_to(c, (self.horizon, nx)))
+        self._P_terminal = self.problem.check_terminal(P)
+        self._Px = self.layout.cost_data(self._P_terminal)
+        self._q = np.zeros(self.layout.n)
+        x_guess = np.clip(np.zeros(nx), self.problem.x_min, self.problem.x_max)
+        self._l, self._u = self.layout.bounds(x_guess, self._c)
+        A_mat = self.layout.A_pattern.copy()
+        A_mat.data = self._Ax.copy()
+        P_mat = self.layout.P_pattern.copy()
+        P_mat.data = self._Px.copy()
+        self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, self.settings)
+        self._last: QPResult | None = None
+        self._last_U: FloatArray | None = None
+        self._last_X: FloatArray | None = None
+        self._ref_key: tuple[object, ...] | None = None
+        self._xr = np.zeros((self.horizon + 1, nx))
+        self._ur = np.zeros((self.horizon, nu))
+        self._cost_const = 0.0
+        self._box_l = self._l[self.layout.m - self.layout.n :].copy()
+        self._box_u = self._u[self.layout.m - self.layout.n :].copy()
+
+    # ---- hooks -----------------------------------------------------------------------
+    def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Return ``(A, B, c, P)`` to set the QP up with (shapes (nx,nx) or (N,nx,nx), ...)."""
+        raise NotImplementedError
+
+    def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> bool:
+        """Write step-dependent numbers before the solve; return True if ``P`` or ``A`` changed."""
+        return False
+
+    # ---- public API --------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the previous solution: the next step starts cold."""
+        self._last = None
+        self._last_U = None
+        self._last_X = None
+        self._backend.cold_start()
+
+    @property
+    def terminal_weight(self) -> FloatArray:
+        """The terminal weight ``P`` currently in the QP (a copy)."""
+        return self._P_terminal.copy()
+
+    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+        """Solve the MPC problem from the measured state ``x``.
+
+        Parameters
+        ----------
+        x
+            Measured state, shape ``(nx,)``; may lie outside the state bounds.
+        x_ref
+            State reference, shape ``(nx,)`` (constant) or ``(N+1, nx)`` (preview); within
+            the state bounds.
+        u_ref
+            Input reference, shape ``(nu,)`` or ``(N, nu)``; within the input bounds.
+
+        Returns
+        -------
+        Solution
+            The plan; ``u`` is within the input bounds whatever the solver did.
+        """
+        pr = self.problem
+        N = self.horizon
+        xv = as_vector("x", x, pr.nx)
+        xr_in = np.asarray(x_ref, dtype=np.float64)
+        ur_in = np.asarray(u_ref, dtype=np.float64)
+        key = (xr_in.shape, xr_in.tobytes(), ur_in.shape, ur_in.tobytes())
+        refs_changed = key != self._ref_key
+        if refs_changed:
+            xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
+            ur = as_trajectory("u_ref", ur_in, N, pr.nu)
+            check_in_box("x_ref", xr, pr.x_min, pr.x_max)
+            check_in_box("u_ref", ur, pr.u_min, pr.u_max)
+            self._xr, self._ur = xr, ur
+        xr, ur = self._xr, self._ur
+
+        mats_changed = self._prepare(xv, xr, ur)
+        backend = self._backend
+        if mats_changed or refs_changed:
+            # references into q; the constant of the cost recovers the paper's objective
+            self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
+            self._cost_const = float(
+                np.einsum("ki,ij,kj->", xr[:N], pr.Q, xr[:N])
+                + xr[N] @ self._P_terminal @ xr[N]
+                + np.einsum("ki,ij,kj->", ur, pr.R, ur)
+            )
+            self._ref_key = key
+            backend.update(q=self._q)
+        # measured state into l, u
+        nx = pr.nx
+        self._l[:nx] = xv
+        self._u[:nx] = xv
+        backend.update(l=self._l, u=self._u)
+
+        if self.warm_start_mode == "shift" and self._last is not None:
+            backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
+        elif self.warm_start_mode == "none":
+            backend.cold_start()
+        res = backend.solve()
+        return self._finish(res, xv, xr, ur)
+
+    # ---- helpers ---------------------------------------------------------------------
+    def _write_offsets(self, c: FloatArray) -> None:
+        nx, N = self.problem.nx, self.horizon
+        self._c[:] = c
+        self._l[nx : nx + N * nx] = -self._c.ravel()
+        self._u[nx : nx + N * nx] = -self._c.ravel()
+
+    def _finish(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray) -> Solution:
+        pr = self.problem
+        if res.acceptable:
+            X, U = self.layout.split(res.x)
+            X = X.copy()
+            X[0] = x
+            U = np.clip(U, pr.u_min, pr.u_max)
+            status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+            self._last = res
+            self._last_U, self._last_X = U, X
+        else:
+            X, U = self._fallback_plan(x, ur)
+            status = SolveStatus.FALLBACK
+            self._last = None
+            self._backend.cold_start()
+        if status is SolveStatus.FALLBACK:
+            dx = X - xr
+            du = U - ur
+            obj = float(
+                np.einsum("ki,ij,kj->", dx[:-1], pr.Q, dx[:-1])
+                + dx[-1] @ self._P_terminal @ dx[-1]
+                + np.einsum("ki,ij,kj->", du, pr.R, du)
+            )
+        else:
+            # OSQP minimises half the cost without its constant term
+            obj = 2.0 * res.objective + self._cost_const
+        return Solution(
+            u=U[0].copy(),
+            X=X,
+            U=U,
+            status=status,
+            iterations=res.iterations,
+            solve_time=res.solve_time,
+            qp_status=res.status,
+            objective=obj,
+        )
+
+    def _fallback_plan(self, x: FloatArray, ur: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Plan used when the QP fails: the previous plan shifted by one step, else the reference input.
+
+        Inputs are clipped to the bounds; the predicted states are those of the previous
+        plan (shifted) or the measured state held constant.
+        """
+        pr = self.problem
+        N = self.horizon
+        if self._last_U is not None and self._last_X is not None:
+            U = np.concatenate([self._last_U[1:], self._last_U[-1:]], axis=0)
+            X = np.concatenate([self._last_X[1:], self._last_X[-1:]], axis=0)
+            X[0] = x
+        else:
+            U = np.array(ur, dtype=np.float64)
+            X = np.tile(x, (N + 1, 1))
+        U = np.clip(U, pr.u_min, pr.u_max)
+        self._last_U, self._last_X = U, X
+        return X, U

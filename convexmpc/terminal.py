@@ -1,0 +1,44 @@
+"""Terminal weights: the discrete Lyapunov equation ``P - A^T P A = Q`` (paper section 5.2)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from convexmpc.errors import BoundsError
+
+__all__ = ["dlyap_terminal", "spectral_radius"]
+
+FloatArray = NDArray[np.float64]
+
+
+def spectral_radius(A: FloatArray) -> float:
+    """Largest eigenvalue modulus of ``A``."""
+    return float(np.abs(np.linalg.eigvals(A)).max())
+
+
+def dlyap_terminal(A: FloatArray, Q: FloatArray) -> FloatArray:
+    """Solve ``P - A^T P A = Q`` for ``P`` (the paper's terminal weight).
+
+    Solved through its Kronecker form ``(I - A^T (x) A^T) vec(P) = vec(Q)``, which for the
+    small state dimensions of an MPC costs a few microseconds (it is checked against
+    ``control.dlyap`` in the tests).  The solution is PSD only if ``A`` is Schur stable.
+
+    Raises
+    ------
+    BoundsError
+        If ``A`` has an eigenvalue on or outside the unit circle: then the equation has no
+        PSD solution; pass an explicit terminal weight ``P`` instead.
+    """
+    nx = A.shape[0]
+    rho = spectral_radius(A)
+    if rho >= 1.0 - 1e-12:
+        raise BoundsError(
+            f"A: the terminal weight from P - A'PA = Q needs a Schur-stable A, got spectral radius {rho:.6g}; "
+            "pass P= explicitly"
+        )
+    at = A.T
+    lhs = np.eye(nx * nx) - np.kron(at, at)
+    # vec in row-major order: vec(A^T P A) = kron(A^T, A^T) vec(P)
+    p = np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx)
+    return 0.5 * (p + p.T)

@@ -1,0 +1,158 @@
+"""Argument checks shared by every public entry point.
+
+Each function returns a clean ``float64`` array (or raises a
+:mod:`convexmpc.errors` exception naming the argument, the expected shape and what it got).
+They are cheap enough for a controller's ``step`` (a few microseconds for the small
+vectors of an MPC).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError, WeightError
+
+__all__ = [
+    "as_vector",
+    "as_matrix",
+    "as_trajectory",
+    "check_in_box",
+    "check_psd",
+    "check_positive_int",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def _as_float(name: str, value: ArrayLike) -> FloatArray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(f"{name}: expected a numeric array, got {type(value).__name__} ({exc})") from exc
+    return arr
+
+
+def _check_finite(name: str, arr: FloatArray) -> None:
+    if not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))
+        raise NotFiniteError(f"{name}: expected finite values, got NaN or inf at index {tuple(bad[0])}")
+
+
+def as_vector(name: str, value: ArrayLike, size: int, *, finite: bool = True) -> FloatArray:
+    """Return ``value`` as a float vector of shape ``(size,)``.
+
+    Raises
+    ------
+    DimensionError
+        If the shape is not ``(size,)``.
+    NotFiniteError
+        If ``finite`` and an entry is NaN or infinite.
+    """
+    arr = _as_float(name, value)
+    if arr.shape != (size,):
+        raise DimensionError(f"{name}: expected shape ({size},), got {arr.shape}")
+    if finite:
+        _check_finite(name, arr)
+    return arr
+
+
+def as_matrix(name: str, value: ArrayLike, shape: tuple[int, int], *, finite: bool = True) -> FloatArray:
+    """Return ``value`` as a float matrix of the given shape (see :func:`as_vector`)."""
+    arr = _as_float(name, value)
+    if arr.shape != shape:
+        raise DimensionError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if finite:
+        _check_finite(name, arr)
+    return arr
+
+
+def as_trajectory(name: str, value: ArrayLike, length: int, size: int) -> FloatArray:
+    """Return a reference as a ``(length, size)`` array.
+
+    A single vector of shape ``(size,)`` is held constant over the ``length`` points;
+    an array of shape ``(length, size)`` is taken as a preview trajectory.
+    """
+    arr = _as_float(name, value)
+    if arr.shape == (size,):
+        _check_finite(name, arr)
+        return np.broadcast_to(arr, (length, size))
+    if arr.shape == (length, size):
+        _check_finite(name, arr)
+        return arr
+    raise DimensionError(f"{name}: expected shape ({size},) or ({length}, {size}), got {arr.shape}")
+
+
+def check_in_box(name: str, arr: FloatArray, lower: FloatArray, upper: FloatArray, *, tol: float = 1e-9) -> None:
+    """Raise :class:`BoundsError` if ``arr`` leaves ``[lower, upper]`` (elementwise, last axis)."""
+    if not ((arr < lower - tol).any() or (arr > upper + tol).any()):
+        return
+    low = arr < lower - tol
+    high = arr > upper + tol
+    idx = np.argwhere(low | high)[0]
+    i = int(idx[-1])
+    val = float(arr[tuple(idx)])
+    raise BoundsError(
+        f"{name}: entry {tuple(int(j) for j in idx)} = {val:.6g} is outside "
+        f"[{float(lower[i]):.6g}, {float(upper[i]):.6g}]"
+    )
+
+
+def check_psd(name: str, matrix: FloatArray, *, strict: bool = False, tol: float = 1e-10) -> FloatArray:
+    """Check that ``matrix`` is symmetric positive semi-definite (definite if ``strict``).
+
+    Returns the symmetrised matrix ``(M + M.T) / 2``.
+    """
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+        raise DimensionError(f"{name}: expected a square matrix, got shape {matrix.shape}")
+    _check_finite(name, matrix)
+    scale = max(1.0, float(np.abs(matrix).max(initial=0.0)))
+    if not np.allclose(matrix, matrix.T, atol=1e-9 * scale, rtol=0.0):
+        raise WeightError(f"{name}: expected a symmetric matrix, max |M - M.T| = {np.abs(matrix - matrix.T).max():.3g}")
+    sym = 0.5 * (matrix + matrix.T)
+    eig_min = float(np.linalg.eigvalsh(sym).min()) if sym.size else 0.0
+    if strict and eig_min <= tol * scale:
+        raise WeightError(f"{name}: expected a positive definite matrix, smallest eigenvalue {eig_min:.3g}")
+    if eig_min < -tol * scale:
+        raise WeightError(f"{name}: expected a positive semi-definite matrix, smallest eigenvalue {eig_min:.3g}")
+    return sym
+
+
+def check_positive_int(name: str, value: Any) -> int:
+    """Return ``value`` as an ``int >= 1`` or raise :class:`ConfigurationError`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ConfigurationError(f"{name}: expected an integer >= 1, got {value!r}")
+    if value < 1:
+        raise ConfigurationError(f"{name}: expected an integer >= 1, got {value}")
+    return int(value)
+
+
+def check_model(model: Any, name: str = "model") -> None:
+    """Check that ``model`` satisfies the :class:`plants.protocol.Model` protocol.
+
+    Verifies ``nx``/``nu`` (integers >= 1), ``dt`` (finite, positive), the four bound
+    arrays (shapes ``(nx,)``/``(nu,)``, finite input bounds) and the ``step`` and
+    ``jacobians`` methods, and names what is missing or wrong.
+    """
+    for attr in ("nx", "nu", "dt", "x_min", "x_max", "u_min", "u_max", "step", "jacobians"):
+        if not hasattr(model, attr):
+            raise ConfigurationError(
+                f"{name}: expected an object with the Model protocol (nx, nu, dt, x_min, x_max, u_min, u_max, "
+                f"step, jacobians); {type(model).__name__} has no '{attr}'"
+            )
+    nx = check_positive_int(f"{name}.nx", model.nx)
+    nu = check_positive_int(f"{name}.nu", model.nu)
+    dt = model.dt
+    if not (isinstance(dt, (int, float, np.floating)) and np.isfinite(dt) and dt > 0):
+        raise ConfigurationError(f"{name}.dt: expected a finite positive sampling period, got {dt!r}")
+    for attr, size in (("x_min", nx), ("x_max", nx), ("u_min", nu), ("u_max", nu)):
+        arr = np.asarray(getattr(model, attr), dtype=np.float64)
+        if arr.shape != (size,):
+            raise DimensionError(f"{name}.{attr}: expected shape ({size},), got {arr.shape}")
+        if np.isnan(arr).any():
+            raise BoundsError(f"{name}.{attr}: expected numbers or +-inf, got NaN")
+    for attr in ("u_min", "u_max"):
+        if not np.isfinite(np.asarray(getattr(model, attr), dtype=np.float64)).all():
+            raise BoundsError(f"{name}.{attr}: expected finite input bounds")

@@ -1,0 +1,126 @@
+"""Affine discrete models: Jacobian linearisation and exact zero-order-hold discretisation.
+
+The linear MPCs predict with an affine model ``x_{k+1} = A x_k + B u_k + c``.  Around a
+point ``(x0, u0)`` that is not an equilibrium, the constant ``c`` carries the residual
+derivative ``f(x0, u0)`` so the prediction from ``x0`` is exact to first order; it is not
+dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from plants.protocol import ContinuousModel, Model
+
+__all__ = ["AffineModel", "zoh", "linearize_zoh", "linearize_step", "steady_input"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class AffineModel:
+    """Discrete affine model ``x_{k+1} = A x_k + B u_k + c`` obtained around ``(x_lin, u_lin)``."""
+
+    A: FloatArray
+    B: FloatArray
+    c: FloatArray
+    x_lin: FloatArray
+    u_lin: FloatArray
+    dt: float
+
+    def predict(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        """Return ``A x + B u + c``."""
+        return self.A @ x + self.B @ u + self.c
+
+
+def zoh(a: FloatArray, b: FloatArray, dt: float, f0: FloatArray | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Exact zero-order-hold discretisation of ``dx/dt = a x + b u + f0``.
+
+    Parameters
+    ----------
+    a, b
+        Continuous state and input matrices, shapes ``(nx, nx)`` and ``(nx, nu)``.
+    dt
+        Sampling period in seconds.
+    f0
+        Constant drift, shape ``(nx,)`` (zero if omitted).
+
+    Returns
+    -------
+    Ad, Bd, Ed
+        ``Ad = e^{a dt}``, ``Bd = int_0^dt e^{a s} ds b`` and ``Ed = int_0^dt e^{a s} ds f0``,
+        all from one matrix exponential of the augmented matrix ``[[a, b, f0], [0, 0, 0]]``.
+    """
+    nx, nu = b.shape
+    m = np.zeros((nx + nu + 1, nx + nu + 1))
+    m[:nx, :nx] = a
+    m[:nx, nx : nx + nu] = b
+    if f0 is not None:
+        m[:nx, -1] = f0
+    e = scipy.linalg.expm(m * dt)
+    return e[:nx, :nx], e[:nx, nx : nx + nu], e[:nx, -1]
+
+
+def linearize_zoh(model: ContinuousModel, x0: FloatArray, u0: FloatArray) -> AffineModel:
+    """Linearise the continuous dynamics at ``(x0, u0)`` and discretise exactly (ZOH).
+
+    With ``A_c, B_c`` the Jacobians and ``f0 = f(x0, u0)``, the deviation model
+    ``d/dt dx = A_c dx + B_c du + f0`` is discretised exactly, which gives
+    ``x_{k+1} = Ad x_k + Bd u_k + c`` with ``c = x0 - Ad x0 - Bd u0 + Ed``.
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    u0 = np.asarray(u0, dtype=np.float64)
+    ac, bc = model.continuous_jacobians(x0, u0)
+    f0 = model.derivatives(x0, u0)
+    ad, bd, ed = zoh(ac, bc, model.dt, f0)
+    c = x0 - ad @ x0 - bd @ u0 + ed
+    return AffineModel(A=ad, B=bd, c=c, x_lin=x0.copy(), u_lin=u0.copy(), dt=model.dt)
+
+
+def linearize_step(model: Model, x0: FloatArray, u0: FloatArray) -> AffineModel:
+    """First-order Taylor model of the discrete step at ``(x0, u0)``.
+
+    ``x_{k+1} = A x_k + B u_k + c`` with ``A, B = model.jacobians(x0, u0)`` and
+    ``c = step(x0, u0) - A x0 - B u0``.  Works for any :class:`~plants.protocol.Model`.
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    u0 = np.asarray(u0, dtype=np.float64)
+    a, b = model.jacobians(x0, u0)
+    c = model.step(x0, u0) - a @ x0 - b @ u0
+    return AffineModel(A=a, B=b, c=c, x_lin=x0.copy(), u_lin=u0.copy(), dt=model.dt)
+
+
+def steady_input(model: Model, x: FloatArray, *, iterations: int = 20) -> FloatArray:
+    """Input that makes ``x`` as close to an equilibrium as the bounds allow.
+
+    Minimises ``|f(x, u)|`` (continuous models) or ``|step(x, u) - x|`` (discrete ones)
+    over ``u`` in the input box by projected Gauss-Newton.  For dynamics affine in ``u``
+    (the quadruple tank) one iteration is exact; a model may provide its own
+    ``steady_input_lstsq(x)``, which is used when present.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    own = getattr(model, "steady_input_lstsq", None)
+    lo = np.asarray(model.u_min, dtype=np.float64)
+    hi = np.asarray(model.u_max, dtype=np.float64)
+    if own is not None:
+        return np.clip(np.asarray(own(x), dtype=np.float64), lo, hi)
+    u = 0.5 * (lo + hi)
+    continuous = hasattr(model, "derivatives") and hasattr(model, "continuous_jacobians")
+    for _ in range(iterations):
+        if continuous:
+            r = model.derivatives(x, u)  # type: ignore[attr-defined]
+            _, jb = model.continuous_jacobians(x, u)  # type: ignore[attr-defined]
+        else:
+            r = model.step(x, u) - x
+            _, jb = model.jacobians(x, u)
+        du, *_ = np.linalg.lstsq(jb, -r, rcond=None)
+        u_new = np.clip(u + du, lo, hi)
+        if np.max(np.abs(u_new - u)) < 1e-12:
+            u = u_new
+            break
+        u = u_new
+    return u
