@@ -1,0 +1,131 @@
+"""The four-MPC comparison (paper Table 5): run controllers on a plant, collect the metrics."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from convexmpc.errors import ConfigurationError
+from convexmpc.lmpc import LMPC
+from convexmpc.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
+from convexmpc.schedule import Schedule
+from convexmpc.simulation import Controller, Trajectory, simulate
+
+__all__ = ["PAPER_TABLE5", "ControllerResult", "CONTROLLERS", "PLANTS", "run_comparison", "format_table", "result_to_json"]
+
+
+@dataclass(frozen=True)
+class PaperRow:
+    """One column of the paper's Table 5."""
+
+    sse_mm: float
+    step_s: float
+
+
+#: The paper's Table 5 (Julia/JuMP/Ipopt on a Modelica plant), for comparison only.
+PAPER_TABLE5: Mapping[str, PaperRow] = MappingProxyType(
+    {
+        "LMPC": PaperRow(22.189, 1.169),
+        "LTV-MPC": PaperRow(17.911, 1.175),
+        "NLMPC": PaperRow(2.720, 3.018),
+        "NN-MPC": PaperRow(0.836, 2.482),
+    }
+)
+
+
+def _lmpc(model: object, horizon: int) -> Controller:
+    return LMPC(model, horizon=horizon)
+
+
+#: Controllers the comparison knows: command-line key -> (display name, factory(model, horizon)).
+CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = MappingProxyType(
+    {
+        "lmpc": ("LMPC", _lmpc),
+    }
+)
+
+
+def _torricelli() -> object:
+    from plants import QuadrupleTank
+
+    return QuadrupleTank()
+
+
+#: Plants the comparison knows: key -> factory().
+PLANTS: Mapping[str, Callable[[], object]] = MappingProxyType({"torricelli": _torricelli})
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerResult:
+    """Closed-loop result of one controller."""
+
+    name: str
+    trajectory: Trajectory
+    error: TrackingError
+    timing: TimingStats
+
+
+def run_comparison(
+    controllers: Sequence[str],
+    plant_key: str = "torricelli",
+    *,
+    horizon: int = 5,
+    progress: bool = False,
+) -> tuple[object, Schedule, list[ControllerResult]]:
+    """Run each controller on the paper's schedule and collect its metrics.
+
+    The controllers' prediction model is the Torricelli model; the simulated plant is
+    ``plant_key``.
+    """
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown:
+        raise ConfigurationError(f"controllers: unknown {unknown}; expected some of {sorted(CONTROLLERS)}")
+    if plant_key not in PLANTS:
+        raise ConfigurationError(f"plant: unknown {plant_key!r}; expected one of {sorted(PLANTS)}")
+    plant = PLANTS[plant_key]()
+    model = _torricelli()
+    schedule = Schedule.paper(model)
+    results = []
+    for key in controllers:
+        name, factory = CONTROLLERS[key]
+        ctrl = factory(model, horizon)
+        traj = simulate(plant, ctrl, schedule, progress=progress)
+        results.append(ControllerResult(name, traj, steady_state_error(traj, schedule), step_time_stats(traj)))
+    return plant, schedule, results
+
+
+def format_table(results: Sequence[ControllerResult]) -> str:
+    """Plain-text table: our sse_mm and step times beside the paper's Table 5."""
+    head = (
+        f"{'controller':<10} {'sse_mm':>8} {'h1':>7} {'h2':>7} {'h3':>7} {'h4':>7} "
+        f"{'mean ms':>8} {'median ms':>9} {'p95 ms':>7} {'fallbacks':>9} {'paper sse_mm':>12} {'paper s':>8}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in results:
+        paper = PAPER_TABLE5.get(r.name)
+        tanks = " ".join(f"{v:7.3f}" for v in r.error.per_tank_mm)
+        lines.append(
+            f"{r.name:<10} {r.error.sse_mm:8.3f} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
+            f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} "
+            f"{(f'{paper.sse_mm:.3f}' if paper else '-'):>12} {(f'{paper.step_s:.3f}' if paper else '-'):>8}"
+        )
+    return "\n".join(lines)
+
+
+def result_to_json(r: ControllerResult) -> dict[str, object]:
+    """The DESIGN.md keys (``sse_mm``, ``step_ms_mean``, ``step_ms_median``) and more."""
+    paper = PAPER_TABLE5.get(r.name)
+    return {
+        "sse_mm": r.error.sse_mm,
+        "sse_mm_per_tank": r.error.per_tank_mm.tolist(),
+        "sse_mm_per_segment": r.error.per_segment_mm.tolist(),
+        "step_ms_mean": r.timing.mean_ms,
+        "step_ms_median": r.timing.median_ms,
+        "step_ms_p95": r.timing.p95_ms,
+        "step_ms_max": r.timing.max_ms,
+        "steps": r.timing.count,
+        "fallbacks": r.trajectory.fallbacks,
+        "paper_sse_mm": paper.sse_mm if paper else None,
+        "paper_step_s": paper.step_s if paper else None,
+    }
