@@ -6,8 +6,9 @@ import argparse
 import platform
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from convexmpc.errors import ConvexMPCError
+from convexmpc.errors import ConfigurationError, ConvexMPCError
 
 __all__ = ["main", "build_parser"]
 
@@ -54,6 +55,10 @@ def _compare(args: argparse.Namespace) -> int:
     from convexmpc.io import write_json
 
     keys = [k.strip().lower() for k in args.controllers.split(",") if k.strip()]
+    if not keys:
+        raise ConfigurationError(f"controllers: expected at least one controller name, got {args.controllers!r}")
+    if args.json and Path(args.json).exists() and not args.force:
+        raise ConfigurationError(f"--json: {args.json} exists; pass --force to replace it")
     plant, schedule, results = run_comparison(keys, args.plant, horizon=args.horizon, progress=args.progress)
     print(f"plant: {args.plant}   schedule: paper Table 3, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
     print(format_table(results))

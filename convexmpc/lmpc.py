@@ -9,7 +9,7 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import dlyap_terminal
-from convexmpc.validation import as_vector
+from convexmpc.validation import as_vector, check_model
 from plants.linearization import AffineModel, linearize_step, linearize_zoh, steady_input
 
 __all__ = ["LMPC"]
@@ -74,13 +74,14 @@ class LMPC(SparseQPController):
         settings: OSQPSettings | None = None,
         warm_start: WarmStart = "shift",
     ) -> None:
-        nx, nu = int(getattr(model, "nx", 0) or 0), int(getattr(model, "nu", 0) or 0)
+        check_model(model)
+        nx, nu = int(model.nx), int(model.nu)  # type: ignore[attr-defined]
         if x_lin is None:
             x_lin = getattr(model, "nominal_state", None)
             if x_lin is None:
                 raise ConfigurationError("x_lin: required for a model without a 'nominal_state' attribute")
-        self._x_lin_arg = as_vector("x_lin", x_lin, nx) if nx else np.asarray(x_lin, dtype=np.float64)
-        self._u_lin_arg = None if u_lin is None else (as_vector("u_lin", u_lin, nu) if nu else np.asarray(u_lin))
+        self._x_lin_arg = as_vector("x_lin", x_lin, nx)
+        self._u_lin_arg = None if u_lin is None else as_vector("u_lin", u_lin, nu)
         if discretization not in (None, "zoh", "step"):
             raise ConfigurationError(f"discretization: expected 'zoh', 'step' or None, got {discretization!r}")
         self._discretization = discretization

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import Trajectory
 
@@ -66,6 +66,11 @@ def steady_state_error(traj: Trajectory, schedule: Schedule, window: float = 600
         raise ConfigurationError(f"window: expected a positive number of seconds, got {window}")
     if traj.t[-1] < schedule.duration - 1e-9:
         raise ConfigurationError(f"traj: covers {traj.t[-1]} s, the schedule needs {schedule.duration} s")
+    nx = traj.x.shape[1]
+    if schedule.segments[0].x_ref.shape != (nx,):
+        raise DimensionError(
+            f"schedule: references of shape {schedule.segments[0].x_ref.shape} do not match the trajectory's {nx} states"
+        )
     rows = []
     for seg in schedule.segments:
         if window > seg.t_end - seg.t_start:
@@ -85,6 +90,8 @@ def steady_state_error(traj: Trajectory, schedule: Schedule, window: float = 600
 
 def step_time_stats(traj: Trajectory) -> TimingStats:
     """Mean, median, 95th percentile and maximum of the controller step times."""
+    if traj.step_time.size == 0:
+        raise ConfigurationError("traj: has no steps to time")
     ms = traj.step_time * 1e3
     return TimingStats(
         mean_ms=float(ms.mean()),

@@ -55,7 +55,7 @@ class OSQPSettings:
                 raise ConfigurationError(f"{name}: expected a tolerance in [0, 1), got {val!r}")
         if self.eps_abs == 0 and self.eps_rel == 0:
             raise ConfigurationError("eps_abs, eps_rel: at least one tolerance must be positive")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
         if self.time_limit is not None and not self.time_limit > 0:
             raise ConfigurationError(f"time_limit: expected None or a positive number of seconds, got {self.time_limit!r}")

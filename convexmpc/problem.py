@@ -23,7 +23,10 @@ FloatArray = NDArray[np.float64]
 
 
 def _bound(name: str, value: ArrayLike, size: int) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(f"{name}: expected a numeric vector of shape ({size},), got {value!r}") from exc
     if arr.shape == ():
         arr = np.full(size, float(arr))
     if arr.shape != (size,):
@@ -36,7 +39,10 @@ def _bound(name: str, value: ArrayLike, size: int) -> FloatArray:
 
 
 def _weight(name: str, value: ArrayLike, size: int, *, strict: bool) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(f"{name}: expected a numeric ({size}, {size}) matrix or ({size},) diagonal, got {value!r}") from exc
     if arr.ndim == 1 and arr.shape == (size,):
         arr = np.diag(arr)
     if arr.shape != (size, size):

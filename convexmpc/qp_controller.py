@@ -67,6 +67,8 @@ class SparseQPController:
             u_max=model.u_max,  # type: ignore[attr-defined]
         )
         self.layout = SparseLayout.build(self.problem)
+        if settings is not None and not isinstance(settings, OSQPSettings):
+            raise ConfigurationError(f"settings: expected an OSQPSettings instance or None, got {type(settings).__name__}")
         self.settings = settings or OSQPSettings()
         self.warm_start_mode: WarmStart = warm_start
         self.horizon = self.problem.horizon
@@ -91,17 +93,16 @@ class SparseQPController:
         self._xr = np.zeros((self.horizon + 1, nx))
         self._ur = np.zeros((self.horizon, nu))
         self._cost_const = 0.0
-        self._box_l = self._l[self.layout.m - self.layout.n :].copy()
-        self._box_u = self._u[self.layout.m - self.layout.n :].copy()
+        self._q_dirty = True
+        self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     # ---- hooks -----------------------------------------------------------------------
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Return ``(A, B, c, P)`` to set the QP up with (shapes (nx,nx) or (N,nx,nx), ...)."""
         raise NotImplementedError
 
-    def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> bool:
-        """Write step-dependent numbers before the solve; return True if ``P`` or ``A`` changed."""
-        return False
+    def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> None:
+        """Write step-dependent numbers (dynamics, terminal weight) before the solve."""
 
     # ---- public API --------------------------------------------------------------------
     def reset(self) -> None:
@@ -134,53 +135,88 @@ class SparseQPController:
         Solution
             The plan; ``u`` is within the input bounds whatever the solver did.
         """
+        xv, xr, ur = self._read_inputs(x, x_ref, u_ref)
+        self._prepare(xv, xr, ur)
+        self._write_state(xv)
+        self._flush()
+        if self.warm_start_mode == "shift" and self._last is not None:
+            self._backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
+        elif self.warm_start_mode == "none":
+            self._backend.cold_start()
+        res = self._backend.solve()
+        return self._finish(res, xv, xr, ur)
+
+    # ---- writing numbers (subclasses call these; _flush sends what changed) ------------------
+    def _read_inputs(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Validate the step's arguments; references are re-checked only when they change."""
         pr = self.problem
         N = self.horizon
         xv = as_vector("x", x, pr.nx)
         xr_in = np.asarray(x_ref, dtype=np.float64)
         ur_in = np.asarray(u_ref, dtype=np.float64)
         key = (xr_in.shape, xr_in.tobytes(), ur_in.shape, ur_in.tobytes())
-        refs_changed = key != self._ref_key
-        if refs_changed:
+        if key != self._ref_key:
             xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
             ur = as_trajectory("u_ref", ur_in, N, pr.nu)
             check_in_box("x_ref", xr, pr.x_min, pr.x_max)
             check_in_box("u_ref", ur, pr.u_min, pr.u_max)
             self._xr, self._ur = xr, ur
-        xr, ur = self._xr, self._ur
+            self._ref_key = key
+            self._q_dirty = True
+        return xv, self._xr, self._ur
 
-        mats_changed = self._prepare(xv, xr, ur)
+    def _write_state(self, x: FloatArray) -> None:
+        nx = self.problem.nx
+        self._l[:nx] = x
+        self._u[:nx] = x
+        self._lu_dirty = True
+
+    def _set_dynamics(self, A: FloatArray, B: FloatArray, c: FloatArray) -> None:
+        """Write ``A_k``, ``B_k`` (one for all stages or one per stage) and offsets ``c_k``."""
+        self.layout.write_dynamics(self._Ax, A, B)
+        self._Ax_dirty = True
+        self._write_offsets(c)
+
+    def _set_terminal(self, P: FloatArray) -> None:
+        """Write a new terminal weight (values of the ``P`` matrix and the linear cost)."""
+        self._P_terminal = P
+        self._Px[self.layout.P_idx] = P[self.layout.triu_x]
+        self._Px_dirty = True
+        self._q_dirty = True
+
+    def _write_offsets(self, c: FloatArray) -> None:
+        nx, N = self.problem.nx, self.horizon
+        self._c[:] = c
+        dyn = self._c.reshape(-1)
+        self._l[nx : nx + N * nx] = -dyn
+        self._u[nx : nx + N * nx] = -dyn
+        self._lu_dirty = True
+
+    def _flush(self) -> None:
+        """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
+        pr = self.problem
+        N = self.horizon
         backend = self._backend
-        if mats_changed or refs_changed:
-            # references into q; the constant of the cost recovers the paper's objective
+        if self._q_dirty:
+            xr, ur = self._xr, self._ur
             self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
+            # constant of the cost, to report the paper's objective from OSQP's
             self._cost_const = float(
                 np.einsum("ki,ij,kj->", xr[:N], pr.Q, xr[:N])
                 + xr[N] @ self._P_terminal @ xr[N]
                 + np.einsum("ki,ij,kj->", ur, pr.R, ur)
             )
-            self._ref_key = key
-            backend.update(q=self._q)
-        # measured state into l, u
-        nx = pr.nx
-        self._l[:nx] = xv
-        self._u[:nx] = xv
-        backend.update(l=self._l, u=self._u)
+        if self._q_dirty or self._lu_dirty:
+            backend.update(
+                q=self._q if self._q_dirty else None,
+                l=self._l if self._lu_dirty else None,
+                u=self._u if self._lu_dirty else None,
+            )
+        if self._Px_dirty or self._Ax_dirty:
+            backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
+        self._q_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
-        if self.warm_start_mode == "shift" and self._last is not None:
-            backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
-        elif self.warm_start_mode == "none":
-            backend.cold_start()
-        res = backend.solve()
-        return self._finish(res, xv, xr, ur)
-
-    # ---- helpers ---------------------------------------------------------------------
-    def _write_offsets(self, c: FloatArray) -> None:
-        nx, N = self.problem.nx, self.horizon
-        self._c[:] = c
-        self._l[nx : nx + N * nx] = -self._c.ravel()
-        self._u[nx : nx + N * nx] = -self._c.ravel()
-
+    # ---- results -----------------------------------------------------------------------
     def _finish(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray) -> Solution:
         pr = self.problem
         if res.acceptable:

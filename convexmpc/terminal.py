@@ -31,14 +31,28 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray) -> FloatArray:
         PSD solution; pass an explicit terminal weight ``P`` instead.
     """
     nx = A.shape[0]
+    at = A.T
+    # row-major vec: vec(A^T P A) = kron(A^T, A^T) vec(P)
+    kron = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
+    lhs = np.eye(nx * nx) - kron
+    try:
+        p = np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx)
+    except np.linalg.LinAlgError:
+        p = None
+    if p is not None:
+        p = 0.5 * (p + p.T)
+        # Lyapunov: with Q positive definite, a positive definite solution exists iff A is
+        # Schur stable, so a successful Cholesky factorisation is the stability check.
+        try:
+            np.linalg.cholesky(Q)
+            np.linalg.cholesky(p)
+            return p
+        except np.linalg.LinAlgError:
+            pass
     rho = spectral_radius(A)
-    if rho >= 1.0 - 1e-12:
+    if rho >= 1.0 - 1e-12 or p is None:
         raise BoundsError(
             f"A: the terminal weight from P - A'PA = Q needs a Schur-stable A, got spectral radius {rho:.6g}; "
             "pass P= explicitly"
         )
-    at = A.T
-    lhs = np.eye(nx * nx) - np.kron(at, at)
-    # vec in row-major order: vec(A^T P A) = kron(A^T, A^T) vec(P)
-    p = np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx)
-    return 0.5 * (p + p.T)
+    return p  # Q only semi-definite and A stable: P is PSD

@@ -38,7 +38,7 @@ def _as_float(name: str, value: ArrayLike) -> FloatArray:
 def _check_finite(name: str, arr: FloatArray) -> None:
     if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))
-        raise NotFiniteError(f"{name}: expected finite values, got NaN or inf at index {tuple(bad[0])}")
+        raise NotFiniteError(f"{name}: expected finite values, got NaN or inf at index {tuple(int(i) for i in bad[0])}")
 
 
 def as_vector(name: str, value: ArrayLike, size: int, *, finite: bool = True) -> FloatArray:

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from plants.protocol import ContinuousModel, Model
 
-__all__ = ["AffineModel", "zoh", "linearize_zoh", "linearize_step", "steady_input"]
+__all__ = ["AffineModel", "zoh", "linearize_zoh", "linearize_zoh_batch", "linearize_step", "steady_input"]
 
 FloatArray = NDArray[np.float64]
 
@@ -124,3 +124,25 @@ def steady_input(model: Model, x: FloatArray, *, iterations: int = 20) -> FloatA
             break
         u = u_new
     return u
+
+
+def linearize_zoh_batch(model: ContinuousModel, x0: FloatArray, u0: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """ZOH linearisations at many points at once: ``x0`` (K, nx), ``u0`` (K, nu).
+
+    Returns ``A`` (K, nx, nx), ``B`` (K, nx, nu), ``c`` (K, nx) with the same meaning as
+    :func:`linearize_zoh` (one stacked matrix exponential).
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    u0 = np.asarray(u0, dtype=np.float64)
+    ac, bc = model.continuous_jacobians(x0, u0)
+    f0 = model.derivatives(x0, u0)
+    k, nx = x0.shape
+    nu = u0.shape[-1]
+    m = np.zeros((k, nx + nu + 1, nx + nu + 1))
+    m[:, :nx, :nx] = ac
+    m[:, :nx, nx : nx + nu] = bc
+    m[:, :nx, -1] = f0
+    e = scipy.linalg.expm(m * model.dt)
+    ad, bd, ed = e[:, :nx, :nx], e[:, :nx, nx : nx + nu], e[:, :nx, -1]
+    c = x0 - np.einsum("kij,kj->ki", ad, x0) - np.einsum("kij,kj->ki", bd, u0) + ed
+    return ad, bd, c

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -152,7 +153,9 @@ class QuadrupleTank:
             [[p.gamma_a, 0.0], [0.0, p.gamma_b], [0.0, 1.0 - p.gamma_b], [1.0 - p.gamma_a, 0.0]]
         ) / (3600.0 * s)
         k = np.array(p.a) * math.sqrt(2.0 * p.g)
-        for name, arr in (("_m", m), ("_bc", bc), ("_k", k)):
+        e46 = np.hstack([np.eye(4), np.zeros((4, 2))])
+        b46 = np.hstack([np.zeros((4, 4)), bc])
+        for name, arr in (("_m", m), ("_mt", m.T.copy()), ("_bc", bc), ("_bct", bc.T.copy()), ("_k", k), ("_e46", e46), ("_b46", b46)):
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "_x_min", _readonly(p.h_min))
@@ -188,25 +191,29 @@ class QuadrupleTank:
 
     # -- continuous dynamics -----------------------------------------------------------
     def _phi(self, h: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Regularised sqrt(h) and its derivative."""
+        """Regularised sqrt(h) and its derivative (plain sqrt when every level is above h_reg)."""
         eps = self.params.h_reg
-        hc = np.maximum(h, eps)
-        root = np.sqrt(hc)
+        if h.min() >= eps:
+            root = np.sqrt(h)
+            return root, 0.5 / root
+        root = np.sqrt(np.maximum(h, eps))
         quad = h * (3.0 * eps - h) / (2.0 * eps**1.5)
         lin = 1.5 * h / math.sqrt(eps)
         phi = np.where(h >= eps, root, np.where(h >= 0.0, quad, lin))
         dphi = np.where(h >= eps, 0.5 / root, np.where(h >= 0.0, (3.0 * eps - 2.0 * h) / (2.0 * eps**1.5), 1.5 / math.sqrt(eps)))
         return phi, dphi
 
-    def _f(self, x: FloatArray, u: FloatArray) -> FloatArray:
+    def _f(self, x: FloatArray, bu: FloatArray) -> FloatArray:
+        """Derivative for levels ``x`` and the input term ``bu = u @ Bc.T`` (precomputed per step)."""
         phi, _ = self._phi(x)
-        return (self._k * phi) @ self._m.T + u @ self._bc.T  # type: ignore[attr-defined, no-any-return]
+        return (phi * self._k) @ self._mt + bu  # type: ignore[attr-defined, no-any-return]
 
-    def _f_jac(self, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def _f_jac(self, x: FloatArray, bu: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Derivative and its state Jacobian ``M diag(k phi'(x))``."""
         phi, dphi = self._phi(x)
-        f = (self._k * phi) @ self._m.T + u @ self._bc.T  # type: ignore[attr-defined]
-        a = self._m * (self._k * dphi)[..., None, :]  # type: ignore[attr-defined]
-        return f, a, self._bc  # type: ignore[attr-defined]
+        f = (phi * self._k) @ self._mt + bu  # type: ignore[attr-defined]
+        a = self._m * (dphi * self._k)[..., None, :]  # type: ignore[attr-defined]
+        return f, a
 
     def _check(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
         xa = np.asarray(x, dtype=np.float64)
@@ -222,55 +229,60 @@ class QuadrupleTank:
     def derivatives(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Time derivative of the levels, m/s (paper eqs. 10-13); batched over leading axes."""
         xa, ua = self._check(x, u)
-        return self._f(xa, ua)
+        return self._f(xa, ua @ self._bct)  # type: ignore[attr-defined]
 
     def continuous_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Jacobians ``(df/dh, df/dq)`` of the continuous dynamics, in 1/s and m/s per m³/h."""
         xa, ua = self._check(x, u)
-        _, a, b = self._f_jac(xa, ua)
-        return a, np.broadcast_to(b, a.shape[:-2] + b.shape).copy()
+        _, a = self._f_jac(xa, ua @ self._bct)  # type: ignore[attr-defined]
+        batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
+        return np.broadcast_to(a, batch + (4, 4)).copy(), np.broadcast_to(self._bc, batch + (4, 2)).copy()  # type: ignore[attr-defined]
 
     # -- discrete step (RK4) -----------------------------------------------------------------
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Levels after ``dt`` seconds under constant flows ``u`` (RK4); batched."""
         xa, ua = self._check(x, u)
+        bu = ua @ self._bct  # type: ignore[attr-defined]
         h = self.dt / self.substeps
         for _ in range(self.substeps):
-            k1 = self._f(xa, ua)
-            k2 = self._f(xa + 0.5 * h * k1, ua)
-            k3 = self._f(xa + 0.5 * h * k2, ua)
-            k4 = self._f(xa + h * k3, ua)
+            k1 = self._f(xa, bu)
+            k2 = self._f(xa + 0.5 * h * k1, bu)
+            k3 = self._f(xa + 0.5 * h * k2, bu)
+            k4 = self._f(xa + h * k3, bu)
             xa = xa + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return xa
 
     def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Return ``(step(x, u), d step/dx, d step/du)``, the Jacobians exact for the RK4 map."""
+        """Return ``(step(x, u), d step/dx, d step/du)``, the Jacobians exact for the RK4 map.
+
+        The stage sensitivities ``d k_i / d(x, u)`` are carried as one ``(4, 6)`` matrix
+        per point (state and input columns together).
+        """
         xa, ua = self._check(x, u)
-        h = self.dt / self.substeps
         batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
         xa = np.broadcast_to(xa, batch + (4,))
-        eye = np.eye(4)
-        dx_total = np.broadcast_to(eye, batch + (4, 4))
-        du_total = np.zeros(batch + (4, 2))
+        bu = ua @ self._bct  # type: ignore[attr-defined]
+        h = self.dt / self.substeps
+        e = self._e46  # type: ignore[attr-defined]  # [I | 0]
+        b0 = self._b46  # type: ignore[attr-defined]  # [0 | Bc]
+        total: FloatArray | None = None
         for _ in range(self.substeps):
-            k1, a1, b = self._f_jac(xa, ua)
-            # stage sensitivities d k_i / d x and d k_i / d u (at the start of the substep)
-            dk1x, dk1u = a1, np.broadcast_to(b, batch + (4, 2))
-            k2, a2, _ = self._f_jac(xa + 0.5 * h * k1, ua)
-            dk2x = a2 @ (eye + 0.5 * h * dk1x)
-            dk2u = a2 @ (0.5 * h * dk1u) + b
-            k3, a3, _ = self._f_jac(xa + 0.5 * h * k2, ua)
-            dk3x = a3 @ (eye + 0.5 * h * dk2x)
-            dk3u = a3 @ (0.5 * h * dk2u) + b
-            k4, a4, _ = self._f_jac(xa + h * k3, ua)
-            dk4x = a4 @ (eye + h * dk3x)
-            dk4u = a4 @ (h * dk3u) + b
+            k1, a1 = self._f_jac(xa, bu)
+            d1 = a1 @ e + b0
+            k2, a2 = self._f_jac(xa + (0.5 * h) * k1, bu)
+            d2 = a2 @ (e + (0.5 * h) * d1) + b0
+            k3, a3 = self._f_jac(xa + (0.5 * h) * k2, bu)
+            d3 = a3 @ (e + (0.5 * h) * d2) + b0
+            k4, a4 = self._f_jac(xa + h * k3, bu)
+            d4 = a4 @ (e + h * d3) + b0
             xa = xa + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            sx = eye + (h / 6.0) * (dk1x + 2.0 * dk2x + 2.0 * dk3x + dk4x)
-            su = (h / 6.0) * (dk1u + 2.0 * dk2u + 2.0 * dk3u + dk4u)
-            du_total = sx @ du_total + su
-            dx_total = sx @ dx_total
-        return xa, np.array(dx_total), du_total
+            sub = e + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)  # d x_next / d (x, u)
+            if total is None:
+                total = sub
+            else:  # chain rule: d/dx = Sx Tx, d/du = Sx Tu + Su
+                total = np.concatenate([sub[..., :4] @ total[..., :4], sub[..., :4] @ total[..., 4:] + sub[..., 4:]], axis=-1)
+        jac = cast(FloatArray, total)  # substeps >= 1, so the loop ran
+        return xa, np.ascontiguousarray(jac[..., :4]), np.ascontiguousarray(jac[..., 4:])
 
     def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Jacobians ``(d step/dx, d step/du)`` of the RK4 step; batched."""
@@ -336,6 +348,6 @@ class QuadrupleTank:
         """
         xa = np.asarray(x, dtype=np.float64)
         phi, _ = self._phi(xa)
-        drift = (self._k * phi) @ self._m.T  # type: ignore[attr-defined]
+        drift = (phi * self._k) @ self._mt  # type: ignore[attr-defined]
         u, *_ = np.linalg.lstsq(self._bc, -drift, rcond=None)  # type: ignore[attr-defined]
         return np.asarray(u, dtype=np.float64)

@@ -1,0 +1,52 @@
+"""Print medians, p95 and ratios from a pytest-benchmark JSON file, and check the targets.
+
+Usage: ``python benchmarks/summarize.py bench.json``
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: (benchmark name, target median in microseconds) for our controllers.
+TARGETS = {
+    "test_lmpc_step_osqp": 100.0,
+    "test_ltvmpc_step_osqp": 200.0,
+    "test_nlmpc_step_osqp": 500.0,
+}
+#: (ours, peer, minimum speed-up) pairs measured in the same run.
+RATIOS = [
+    ("test_lmpc_step_osqp", "test_lmpc_step_cvxpy_osqp", 10.0),
+    ("test_nlmpc_step_osqp", "test_nlmpc_step_casadi_ipopt", 4.0),
+]
+
+
+def main(path: str) -> int:
+    data = json.loads(Path(path).read_text())
+    rows = {}
+    for b in data["benchmarks"]:
+        samples = np.asarray(b["stats"].get("data") or [], dtype=float)
+        p95 = float(np.percentile(samples, 95)) if samples.size else float("nan")
+        rows[b["name"]] = (b["stats"]["median"], p95, b["stats"]["mean"], b["stats"]["rounds"])
+    print(f"machine: {data.get('machine_info', {}).get('cpu', {}).get('brand_raw', '?')}, {data.get('datetime', '')}")
+    print(f"{'benchmark':<36} {'median us':>10} {'p95 us':>10} {'mean us':>10} {'rounds':>7} {'target us':>10}")
+    ok = True
+    for name, (med, p95, mean, n) in rows.items():
+        tgt = TARGETS.get(name)
+        flag = "" if tgt is None else ("  ok" if med * 1e6 <= tgt else "  MISSED")
+        ok &= tgt is None or med * 1e6 <= tgt
+        print(f"{name:<36} {med * 1e6:10.1f} {p95 * 1e6:10.1f} {mean * 1e6:10.1f} {n:7d} {tgt if tgt else '-':>10}{flag}")
+    for ours, peer, need in RATIOS:
+        if ours in rows and peer in rows:
+            ratio = rows[peer][0] / rows[ours][0]
+            good = ratio >= need
+            ok &= good
+            print(f"ratio {peer} / {ours}: {ratio:.1f}x (target >= {need:.0f}x){'' if good else '  MISSED'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))

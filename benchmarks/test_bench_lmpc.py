@@ -1,0 +1,36 @@
+"""LMPC step: the sparse OSQP fast path against the same QP solved through CVXPY each step.
+
+Run: ``pytest benchmarks/test_bench_lmpc.py --benchmark-only --benchmark-json=bench.json``
+then ``python benchmarks/summarize.py bench.json``.
+"""
+
+from __future__ import annotations
+
+import pytest
+from conftest import Recorded, run_cyclic
+
+from convexmpc import LMPC
+from convexmpc.cvxpy_formulation import CvxpyMPC
+from plants import QuadrupleTank
+
+
+@pytest.mark.benchmark(group="lmpc-step")
+def test_lmpc_step_osqp(benchmark, plant: QuadrupleTank, recorded: Recorded) -> None:
+    ctrl = LMPC(plant)
+    run_cyclic(benchmark, ctrl.step, recorded)
+
+
+@pytest.mark.benchmark(group="lmpc-step")
+def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorded) -> None:
+    """The same problem through CVXPY (DPP, compiled once) with OSQP at the same tolerances."""
+    ctrl = LMPC(plant)
+    lin = ctrl.linear_model
+    P = ctrl.terminal_weight
+    ocp = CvxpyMPC(ctrl.problem)
+    s = ctrl.settings
+    opts = {"eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "max_iter": s.max_iter, "warm_start": True}
+
+    def step(x, x_ref, u_ref):  # type: ignore[no-untyped-def]
+        return ocp.solve(x, x_ref, u_ref, lin.A, lin.B, lin.c, P, solver="OSQP", **opts)
+
+    run_cyclic(benchmark, step, recorded, rounds=600)
