@@ -16,9 +16,14 @@ from convexmpc.errors import (
     WeightError,
 )
 from convexmpc.lmpc import LMPC
+from convexmpc.ltvmpc import LTVMPC
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import MPCProblem
+from convexmpc.simulation import Trajectory, simulate
+from convexmpc.schedule import Schedule, Segment
 from convexmpc.solution import Solution, SolveStatus
+from convexmpc.sqp import Multipliers, SQPSettings
+from convexmpc.sqp_controller import NLMPC, SQPController
 
 __all__ = [
     "BoundsError",
@@ -26,6 +31,15 @@ __all__ = [
     "ConvexMPCError",
     "DimensionError",
     "LMPC",
+    "LTVMPC",
+    "Multipliers",
+    "NLMPC",
+    "SQPController",
+    "SQPSettings",
+    "Schedule",
+    "Segment",
+    "Trajectory",
+    "simulate",
     "MPCProblem",
     "NotFiniteError",
     "OSQPSettings",

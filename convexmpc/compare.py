@@ -8,9 +8,11 @@ from types import MappingProxyType
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.lmpc import LMPC
+from convexmpc.ltvmpc import LTVMPC
 from convexmpc.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import Controller, Trajectory, simulate
+from convexmpc.sqp_controller import NLMPC
 
 __all__ = ["PAPER_TABLE5", "ControllerResult", "CONTROLLERS", "PLANTS", "run_comparison", "format_table", "result_to_json"]
 
@@ -38,10 +40,20 @@ def _lmpc(model: object, horizon: int) -> Controller:
     return LMPC(model, horizon=horizon)
 
 
+def _ltvmpc(model: object, horizon: int) -> Controller:
+    return LTVMPC(model, horizon=horizon)
+
+
+def _nlmpc(model: object, horizon: int) -> Controller:
+    return NLMPC(model, horizon=horizon)
+
+
 #: Controllers the comparison knows: command-line key -> (display name, factory(model, horizon)).
 CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = MappingProxyType(
     {
         "lmpc": ("LMPC", _lmpc),
+        "ltv": ("LTV-MPC", _ltvmpc),
+        "nlmpc": ("NLMPC", _nlmpc),
     }
 )
 

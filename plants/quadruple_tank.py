@@ -235,6 +235,8 @@ class QuadrupleTank:
         """Jacobians ``(df/dh, df/dq)`` of the continuous dynamics, in 1/s and m/s per m³/h."""
         xa, ua = self._check(x, u)
         _, a = self._f_jac(xa, ua @ self._bct)  # type: ignore[attr-defined]
+        if xa.ndim == 1 and ua.ndim == 1:
+            return a, self._bc.copy()  # type: ignore[attr-defined]
         batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
         return np.broadcast_to(a, batch + (4, 4)).copy(), np.broadcast_to(self._bc, batch + (4, 2)).copy()  # type: ignore[attr-defined]
 

@@ -1,0 +1,113 @@
+"""A model-agnostic SQP core on the shared sparse QP (used by NLMPC and NNMPC).
+
+The nonlinear program solved at every control step is
+
+.. math::
+
+    \\min_{x,u}\\; \\|x_N - x^r_N\\|_P^2 + \\sum_{k=0}^{N-1} \\|x_k - x^r_k\\|_Q^2 + \\|u_k - u^r_k\\|_R^2
+
+    \\text{s.t.}\\; x_0 = x_m,\\; x_{k+1} = f(x_k, u_k),\\;
+        x_{\\min} \\le x_k \\le x_{\\max}\\ (k \\ge 1),\\; u_{\\min} \\le u_k \\le u_{\\max}
+
+with ``f = model.step``.  Each SQP iteration linearises ``f`` along the current guess
+``(x̄, ū)`` (``model.jacobians``; multiple shooting: the guess need not satisfy the
+dynamics) and solves, in the same sparse layout as the linear MPCs,
+
+.. math::
+
+    x_{k+1} = A_k x_k + B_k u_k + (f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k)
+
+with the exact (quadratic) cost: a Gauss-Newton SQP.  The step to the QP solution is
+accepted by a backtracking line search on the exact-penalty merit function
+``φ = J + μ Σ_k |x_{k+1} - f(x_k, u_k)|_1`` with ``μ`` above the largest dynamics
+multiplier; bounds are linear, so every trial point satisfies them.  Iterations stop when
+the step and the dynamics defect are below tolerance.
+
+Only ``model.step`` and ``model.jacobians`` (or ``step_and_jacobians``) are used, so any
+model of the :class:`plants.protocol.Model` protocol works, the trained network included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from convexmpc.errors import ConfigurationError
+
+__all__ = ["SQPSettings", "Multipliers"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SQPSettings:
+    """Settings of the SQP iterations.
+
+    Attributes
+    ----------
+    max_iter : int
+        Maximum QP subproblems per control step (1 with ``line_search=False`` is the
+        real-time iteration, see :meth:`rti`).
+    tol_step : float
+        Stop when the accepted step's max-norm is below this (states in m, inputs in the
+        model's units).
+    tol_defect : float
+        ... and the largest dynamics defect ``|x_{k+1} - f(x_k, u_k)|`` is below this.
+    line_search : bool
+        Backtracking on the l1 merit function; off means full steps.
+    armijo : float
+        Sufficient-decrease constant of the line search.
+    min_alpha : float
+        Smallest step fraction tried; below it the step is taken anyway and the iteration
+        is reported as not converged if the cap is reached.
+    """
+
+    max_iter: int = 20
+    tol_step: float = 1e-6
+    tol_defect: float = 1e-8
+    line_search: bool = True
+    armijo: float = 1e-4
+    min_alpha: float = 1.0 / 64.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
+        for name in ("tol_step", "tol_defect"):
+            if not getattr(self, name) > 0:
+                raise ConfigurationError(f"{name}: expected a positive tolerance, got {getattr(self, name)!r}")
+        if not 0 < self.armijo < 0.5:
+            raise ConfigurationError(f"armijo: expected a value in (0, 0.5), got {self.armijo!r}")
+        if not 0 < self.min_alpha <= 1:
+            raise ConfigurationError(f"min_alpha: expected a value in (0, 1], got {self.min_alpha!r}")
+
+    @classmethod
+    def rti(cls) -> SQPSettings:
+        """Real-time iteration: one full QP step per control step, from the shifted plan."""
+        return cls(max_iter=1, line_search=False)
+
+
+@dataclass(frozen=True, eq=False)
+class Multipliers:
+    """Lagrange multipliers of the last QP, scaled to the MPC cost (paper eq. 2).
+
+    With ``L = J + λ_0ᵀ(x_0 - x_m) + Σ λ_{k+1}ᵀ(A_k x_k + B_k u_k + c_k - x_{k+1}) + νᵀ z``
+    at a converged SQP point these are the multipliers of the nonlinear program.
+
+    Attributes
+    ----------
+    initial : ndarray, shape (nx,)
+        Of ``x_0 = x_m``.
+    dynamics : ndarray, shape (N, nx)
+        Of ``A_k x_k + B_k u_k + c_k - x_{k+1} = 0``.
+    states : ndarray, shape (N+1, nx)
+        Of the state bounds (positive: upper bound active, negative: lower).
+    inputs : ndarray, shape (N, nu)
+        Of the input bounds.
+    """
+
+    initial: FloatArray
+    dynamics: FloatArray
+    states: FloatArray
+    inputs: FloatArray

@@ -1,0 +1,231 @@
+"""The SQP controller (see :mod:`convexmpc.sqp` for the method) and NLMPC."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from convexmpc.errors import ConfigurationError
+from convexmpc.osqp_backend import OSQPSettings, QPResult
+from convexmpc.qp_controller import SparseQPController, WarmStart
+from convexmpc.solution import Solution, SolveStatus
+from convexmpc.sqp import Multipliers, SQPSettings
+from convexmpc.terminal import dlyap_terminal
+from plants.linearization import steady_input
+from plants.protocol import step_and_jacobians
+
+__all__ = ["SQPController", "NLMPC"]
+
+FloatArray = NDArray[np.float64]
+
+
+class SQPController(SparseQPController):
+    """Nonlinear MPC by Gauss-Newton SQP on the sparse QP (model-agnostic).
+
+    Parameters
+    ----------
+    model
+        Any :class:`plants.protocol.Model`; only ``step`` and ``jacobians`` are used.
+    horizon, Q, R
+        As :class:`~convexmpc.LMPC` (paper defaults N = 5, Q = I, R = 0.01 I).
+    P
+        Fixed terminal weight; default None: every control step, ``P - A^T P A = Q`` with
+        ``A = d step/dx`` at the measured state and the first input of the initial guess
+        (the previous plan shifted), as the paper does for NLMPC.
+    sqp
+        Iteration settings (:class:`~convexmpc.sqp.SQPSettings`; ``SQPSettings.rti()`` for
+        one iteration per control step).
+    settings
+        OSQP settings of the QP subproblems.
+    warm_start
+        Warm start of the first QP of a step: ``"shift"`` (default), ``"previous"``,
+        ``"none"``; later QPs of the same step start from the previous QP's solution.
+    """
+
+    def __init__(
+        self,
+        model: object,
+        horizon: int = 5,
+        Q: ArrayLike | None = None,
+        R: ArrayLike | None = None,
+        P: ArrayLike | None = None,
+        *,
+        sqp: SQPSettings | None = None,
+        settings: OSQPSettings | None = None,
+        warm_start: WarmStart = "shift",
+    ) -> None:
+        if sqp is not None and not isinstance(sqp, SQPSettings):
+            raise ConfigurationError(f"sqp: expected an SQPSettings instance or None, got {type(sqp).__name__}")
+        self.sqp_settings = sqp or SQPSettings()
+        self._P_arg = P
+        super().__init__(model, horizon, Q, R, settings, warm_start)
+        self._P_fixed = None if P is None else self.problem.check_terminal(P)
+        self._mu = 0.0
+
+    # ---- setup -----------------------------------------------------------------------
+    def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        pr = self.problem
+        mid = 0.5 * (np.where(np.isfinite(pr.x_min), pr.x_min, 0.0) + np.where(np.isfinite(pr.x_max), pr.x_max, 0.0))
+        x0 = np.asarray(getattr(self.model, "nominal_state", mid), dtype=np.float64)
+        u0 = steady_input(self.model, x0)  # type: ignore[arg-type]
+        xn, A, B = step_and_jacobians(self.model, x0, u0)  # type: ignore[arg-type]
+        c = xn - A @ x0 - B @ u0
+        P = dlyap_terminal(A, pr.Q) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
+        return A, B, c, P
+
+    # ---- the NLP cost ------------------------------------------------------------------
+    def _cost(self, X: FloatArray, U: FloatArray, xr: FloatArray, ur: FloatArray) -> tuple[float, FloatArray, FloatArray]:
+        """Cost J and the weighted deviations (for the directional derivative)."""
+        pr = self.problem
+        N = self.horizon
+        dx = X - xr
+        du = U - ur
+        gx = dx @ pr.Q
+        gx[N] = self._P_terminal @ dx[N]
+        gu = du @ pr.R
+        return float((gx * dx).sum() + (gu * du).sum()), gx, gu
+
+    def multipliers(self) -> Multipliers | None:
+        """Multipliers of the last accepted QP (None before the first step or after a fallback)."""
+        if self._last is None:
+            return None
+        nx, nu, N = self.problem.nx, self.problem.nu, self.horizon
+        y = 2.0 * self._last.y  # OSQP minimises J / 2
+        off = nx + N * nx
+        return Multipliers(
+            initial=y[:nx].copy(),
+            dynamics=y[nx:off].reshape(N, nx).copy(),
+            states=y[off : off + (N + 1) * nx].reshape(N + 1, nx).copy(),
+            inputs=y[off + (N + 1) * nx :].reshape(N, nu).copy(),
+        )
+
+    # ---- the step ----------------------------------------------------------------------
+    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+        """Solve the nonlinear MPC problem from the measured state ``x`` (see :mod:`convexmpc.sqp`).
+
+        Parameters and result as :meth:`convexmpc.LMPC.step`; ``Solution.sqp_iterations``
+        counts the QPs solved, ``Solution.iterations`` their OSQP iterations.
+        """
+        xv, xr, ur = self._read_inputs(x, x_ref, u_ref)
+        pr = self.problem
+        N = self.horizon
+        s = self.sqp_settings
+        model = self.model
+        # initial guess: the previous plan shifted one step (multiple shooting), else hold x
+        if self._last_X is not None and self._last_U is not None:
+            Xg = np.concatenate([self._last_X[1:], self._last_X[-1:]], axis=0)
+            Ug = np.concatenate([self._last_U[1:], self._last_U[-1:]], axis=0)
+        else:
+            Xg = np.tile(xv, (N + 1, 1))
+            Ug = np.clip(ur, pr.u_min, pr.u_max).copy()
+        Xg[0] = xv
+        self._write_state(xv)
+
+        total_iter = 0
+        total_time = 0.0
+        status = SolveStatus.MAX_ITER
+        res: QPResult | None = None
+        mu = 0.0
+        converged_step = np.inf
+        n_qp = 0
+        for it in range(s.max_iter):
+            fk, A, B = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
+            if it > 0 and not s.line_search:
+                if converged_step < s.tol_step and np.abs(Xg[1:] - fk).max() < s.tol_defect:
+                    status = SolveStatus.SOLVED
+                    break
+            c = fk - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
+            self._set_dynamics(A, B, c)
+            if it == 0:
+                self._set_terminal(self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q))
+            self._flush()
+            if it == 0:
+                if self.warm_start_mode == "shift" and self._last is not None:
+                    self._backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
+                elif self.warm_start_mode == "none":
+                    self._backend.cold_start()
+            res = self._backend.solve()
+            n_qp += 1
+            total_iter += res.iterations
+            total_time += res.solve_time
+            if not res.acceptable:
+                if it == 0:
+                    return self._fail(res, xv, xr, ur, total_iter, total_time)
+                status = SolveStatus.SOLVED_INACCURATE
+                break
+            self._last = res
+            Xq, Uq = self.layout.split(res.x)
+            dX = Xq - Xg
+            dX[0] = 0.0
+            dU = Uq - Ug
+            alpha = 1.0
+            if s.line_search:
+                lam = np.abs(res.y[pr.nx : pr.nx + N * pr.nx]).max(initial=0.0) * 2.0
+                mu = max(mu, 1.5 * lam + 1e-6)
+                defect0 = np.abs(Xg[1:] - fk).sum()
+                j0, gx, gu = self._cost(Xg, Ug, xr, ur)
+                phi0 = j0 + mu * defect0
+                dphi = 2.0 * ((gx * dX).sum() + (gu * dU).sum()) - mu * defect0
+                while True:
+                    Xt = Xg + alpha * dX
+                    Ut = Ug + alpha * dU
+                    ft = model.step(Xt[:-1], Ut)  # type: ignore[attr-defined]
+                    defect_t = np.abs(Xt[1:] - ft)
+                    phit = self._cost(Xt, Ut, xr, ur)[0] + mu * defect_t.sum()
+                    if dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha:
+                        break
+                    alpha *= 0.5
+                Xg, Ug = Xt, Ut
+                step_norm = alpha * max(np.abs(dX).max(), np.abs(dU).max())
+                if step_norm < s.tol_step and defect_t.max() < s.tol_defect:
+                    status = SolveStatus.SOLVED
+                    break
+            else:
+                Xg = Xg + dX
+                Ug = Ug + dU
+                converged_step = max(np.abs(dX).max(), np.abs(dU).max())
+                if s.max_iter == 1:
+                    status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+        self._mu = mu
+        if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
+            raise ConfigurationError("sqp.max_iter: no QP was solved")
+        U = np.clip(Ug, pr.u_min, pr.u_max)
+        X = Xg
+        self._last_X, self._last_U = X, U
+        obj = self._cost(X, U, xr, ur)[0]
+        return Solution(
+            u=U[0].copy(),
+            X=X,
+            U=U,
+            status=status,
+            iterations=total_iter,
+            solve_time=total_time,
+            qp_status=res.status,
+            objective=obj,
+            sqp_iterations=n_qp,
+        )
+
+    def _fail(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray, iters: int, t: float) -> Solution:
+        """First QP of the step failed: documented fallback (see :class:`SparseQPController`)."""
+        X, U = self._fallback_plan(x, ur)
+        self._last = None
+        self._backend.cold_start()
+        return Solution(
+            u=U[0].copy(),
+            X=X,
+            U=U,
+            status=SolveStatus.FALLBACK,
+            iterations=iters,
+            solve_time=t,
+            qp_status=res.status,
+            objective=self._cost(X, U, xr, ur)[0],
+        )
+
+
+class NLMPC(SQPController):
+    """Nonlinear MPC (paper implementation 3): SQP on the model's own discrete step.
+
+    For :class:`plants.QuadrupleTank` that step is the RK4 discretisation of the
+    Torricelli ODE with analytic Jacobians of the RK4 map.  Everything else is
+    :class:`SQPController`; the network MPC uses the same core with the network as model.
+    """
