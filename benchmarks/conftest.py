@@ -27,7 +27,7 @@ class Recorded:
     u_ref: np.ndarray
 
     def cycle(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        return itertools.cycle(zip(self.x[:-1], self.x_ref, self.u_ref))
+        return itertools.cycle(zip(self.x[:-1], self.x_ref, self.u_ref, strict=True))
 
 
 @pytest.fixture(scope="session")

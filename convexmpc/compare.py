@@ -116,9 +116,9 @@ def format_table(results: Sequence[ControllerResult]) -> str:
     lines = [head, "-" * len(head)]
     for r in results:
         paper = PAPER_TABLE5.get(r.name)
-        tanks = " ".join(f"{v:7.3f}" for v in r.error.per_tank_mm)
+        tanks = " ".join(f"{v:7.4g}" for v in r.error.per_tank_mm)
         lines.append(
-            f"{r.name:<10} {r.error.sse_mm:8.3f} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
+            f"{r.name:<10} {r.error.sse_mm:8.4g} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
             f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} "
             f"{(f'{paper.sse_mm:.3f}' if paper else '-'):>12} {(f'{paper.step_s:.3f}' if paper else '-'):>8}"
         )

@@ -30,9 +30,11 @@ _ACCEPTABLE = {"solved", "solved inaccurate"}
 class OSQPSettings:
     """OSQP settings used by the controllers (OSQP's names; see the OSQP documentation).
 
-    The defaults are tighter than OSQP's own (1e-3) so a controller's plan agrees with an
-    interior-point reference to about 1e-6; ``polishing`` then recovers the exact active-set
-    solution on most steps.
+    The defaults are tighter than OSQP's own (1e-3), and ``polishing`` recovers the exact
+    active-set solution.  ``refine`` (not an OSQP setting) re-solves the QP with Clarabel
+    when OSQP does not end with a polished solution (iteration limit, numerical trouble,
+    failed polishing), so the plan is exact to ~1e-9 whatever ADMM did; OSQP is then
+    warm-started from that solution.  Set it False to measure OSQP alone.
     """
 
     eps_abs: float = 1e-6
@@ -47,6 +49,7 @@ class OSQPSettings:
     sigma: float = 1e-6
     alpha: float = 1.6
     time_limit: float | None = None
+    refine: bool = True
 
     def __post_init__(self) -> None:
         for name in ("eps_abs", "eps_rel"):
@@ -65,6 +68,7 @@ class OSQPSettings:
     def to_osqp(self) -> dict[str, object]:
         """Keyword arguments for ``osqp.OSQP.setup``."""
         out: dict[str, object] = asdict(self)
+        del out["refine"]
         if self.time_limit is None:
             del out["time_limit"]
         out["verbose"] = False
@@ -82,6 +86,18 @@ class QPResult:
     iterations: int
     solve_time: float
     objective: float
+    polished: bool = False
+    refined: bool = False
+
+    @property
+    def description(self) -> str:
+        """Status string, noting a Clarabel refinement."""
+        return f"{self.status} (refined by clarabel)" if self.refined else self.status
+
+    @property
+    def exact(self) -> bool:
+        """Solved and polished (an active-set-exact solution)."""
+        return self.status in _SOLVED and self.polished
 
     @property
     def acceptable(self) -> bool:
@@ -166,4 +182,5 @@ class OSQPBackend:
             iterations=int(info.iter),
             solve_time=float(info.solve_time + info.polish_time),
             objective=float(info.obj_val),
+            polished=int(info.status_polish) == 1,
         )

@@ -12,9 +12,11 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.clarabel_backend import polish_active_set, solve_clarabel
 from convexmpc.layout import SparseLayout
 from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
 from convexmpc.problem import MPCProblem
@@ -143,8 +145,36 @@ class SparseQPController:
             self._backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
         elif self.warm_start_mode == "none":
             self._backend.cold_start()
-        res = self._backend.solve()
+        res = self._solve_qp()
         return self._finish(res, xv, xr, ur)
+
+    def _solve_qp(self) -> QPResult:
+        """OSQP solve, refined by Clarabel when OSQP gives no polished solution (see OSQPSettings.refine)."""
+        res = self._backend.solve()
+        if res.exact or not self.settings.refine:
+            return res
+        P = self.layout.P_pattern.copy()
+        P.data = self._Px.copy()
+        A = self.layout.A_pattern.copy()
+        A.data = self._Ax.copy()
+        ref = solve_clarabel(P, self._q, A, self._l, self._u)
+        if ref.status == "solved" and np.isfinite(ref.x).all():
+            polished = polish_active_set(P, self._q, A, self._l, self._u, ref.x, ref.y)
+            xs, ys = polished if polished is not None else (ref.x, ref.y)
+            self._backend.warm_start(xs, ys)
+            obj = float(0.5 * xs @ ((P + sp.triu(P, 1).T) @ xs) + self._q @ xs)
+            return QPResult(
+                x=xs,
+                y=ys,
+                status="solved",
+                iterations=res.iterations + ref.iterations,
+                solve_time=res.solve_time + ref.solve_time,
+                objective=obj,
+                polished=polished is not None,
+                refined=True,
+            )
+        # both failed: report OSQP's status (infeasible, ...) with the refinement's if more telling
+        return res if res.status != "solved" else ref
 
     # ---- writing numbers (subclasses call these; _flush sends what changed) ------------------
     def _read_inputs(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -250,25 +280,26 @@ class SparseQPController:
             status=status,
             iterations=res.iterations,
             solve_time=res.solve_time,
-            qp_status=res.status,
+            qp_status=res.description,
             objective=obj,
         )
 
     def _fallback_plan(self, x: FloatArray, ur: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Plan used when the QP fails: the previous plan shifted by one step, else the reference input.
 
-        Inputs are clipped to the bounds; the predicted states are those of the previous
-        plan (shifted) or the measured state held constant.
+        Inputs are clipped to the bounds; the predicted states are the model's response
+        to them from the measured state (so the reported objective is that plan's cost).
         """
         pr = self.problem
         N = self.horizon
-        if self._last_U is not None and self._last_X is not None:
+        if self._last_U is not None:
             U = np.concatenate([self._last_U[1:], self._last_U[-1:]], axis=0)
-            X = np.concatenate([self._last_X[1:], self._last_X[-1:]], axis=0)
-            X[0] = x
         else:
             U = np.array(ur, dtype=np.float64)
-            X = np.tile(x, (N + 1, 1))
         U = np.clip(U, pr.u_min, pr.u_max)
+        X = np.empty((N + 1, pr.nx))
+        X[0] = x
+        for k in range(N):
+            X[k + 1] = self.model.step(X[k], U[k])  # type: ignore[attr-defined]
         self._last_U, self._last_X = U, X
         return X, U

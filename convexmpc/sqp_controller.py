@@ -144,7 +144,7 @@ class SQPController(SparseQPController):
                     self._backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
                 elif self.warm_start_mode == "none":
                     self._backend.cold_start()
-            res = self._backend.solve()
+            res = self._solve_qp()
             n_qp += 1
             total_iter += res.iterations
             total_time += res.solve_time
@@ -200,7 +200,7 @@ class SQPController(SparseQPController):
             status=status,
             iterations=total_iter,
             solve_time=total_time,
-            qp_status=res.status,
+            qp_status=res.description,
             objective=obj,
             sqp_iterations=n_qp,
         )
@@ -217,7 +217,7 @@ class SQPController(SparseQPController):
             status=SolveStatus.FALLBACK,
             iterations=iters,
             solve_time=t,
-            qp_status=res.status,
+            qp_status=res.description,
             objective=self._cost(X, U, xr, ur)[0],
         )
 

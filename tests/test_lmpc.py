@@ -20,7 +20,7 @@ import pytest
 import qpsolvers
 import scipy.sparse as sp
 
-from convexmpc import LMPC, BoundsError, ConfigurationError, MPCProblem, SolveStatus, SolverError
+from convexmpc import LMPC, BoundsError, ConfigurationError, MPCProblem, SolverError, SolveStatus
 from convexmpc.cvxpy_formulation import CvxpyMPC, CvxpySolution
 from convexmpc.layout import SparseLayout
 from convexmpc.metrics import steady_state_error
@@ -37,9 +37,12 @@ BOUND_TOL = 1e-6  # "at a bound"
 # ---------------------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------------------
-def random_refs(plant: QuadrupleTank, rng: np.random.Generator, n: int, lo: float, hi: float) -> list[tuple[np.ndarray, np.ndarray]]:
+Ref = tuple[np.ndarray, np.ndarray]
+
+
+def random_refs(plant: QuadrupleTank, rng: np.random.Generator, n: int, lo: float, hi: float) -> list[Ref]:
     """Steady states of random (h1, h2) in [lo, hi]; those outside the bounds are skipped."""
-    refs: list[tuple[np.ndarray, np.ndarray]] = []
+    refs: list[Ref] = []
     for _ in range(10_000):
         h1, h2 = rng.uniform(lo, hi, 2)
         try:
@@ -219,7 +222,8 @@ def test_fast_path_matches_cvxpy(scenario: str) -> None:
     refs.append((refs[0][0] + ramp * (refs[1][0] - refs[0][0]), np.tile(refs[1][1], (N, 1))))
     states = [*rng.uniform(lo, hi, (12, 4)), *np.array(outside)]
 
-    mismatches, n_cmp, n_outside, n_infeasible, n_u_active, n_x_active = [], 0, 0, 0, 0, 0
+    mismatches: list[str] = []
+    n_cmp = n_outside = n_infeasible = n_u_active = n_x_active = ref_u_active = ref_x_active = 0
     for x in states:
         outside_box = bool((x < model.x_min).any() or (x > model.x_max).any())
         for x_ref, u_ref in refs:
@@ -242,13 +246,18 @@ def test_fast_path_matches_cvxpy(scenario: str) -> None:
                     f"max|plan diff|={err:.2e}, objective {sol.objective:.10g} vs {ref.objective:.10g}, "
                     f"u={sol.u.tolist()} vs {ref.U[0].tolist()}"
                 )
+            # coverage of the case set, on the oracle's plan and on the fast path's
+            ref_u_active += at_bound(ref.U, model.u_min, model.u_max)
+            ref_x_active += at_bound(ref.X[1:], model.x_min, model.x_max)
             n_u_active += at_bound(sol.U, model.u_min, model.u_max)
             n_x_active += at_bound(sol.X[1:], model.x_min, model.x_max)
     summary = f"{n_cmp} compared, {n_outside} from outside the bounds, {n_infeasible} infeasible"
-    assert not mismatches, f"{scenario}: {len(mismatches)} mismatches ({summary}):\n" + "\n".join(mismatches)
     assert n_cmp >= 50, summary
     assert n_outside >= 5, summary
     assert n_infeasible >= 5, summary
+    assert ref_u_active >= 5, f"input bounds active in only {ref_u_active} oracle plans"
+    assert ref_x_active >= 3, f"state bounds active in only {ref_x_active} oracle plans"
+    assert not mismatches, f"{scenario}: {len(mismatches)} mismatches ({summary}):\n" + "\n".join(mismatches)
     assert n_u_active >= 5, f"input bounds active in only {n_u_active} cases"
     assert n_x_active >= 3, f"state bounds active in only {n_x_active} cases"
 
@@ -280,13 +289,16 @@ def test_fast_path_matches_qpsolvers(params: TankParameters) -> None:
                 X, U = qp.unpack(z)
                 err = plan_error(sol.X, sol.U, X, U)
                 if err > PLAN_TOL:
-                    mismatches.append(f"{solver}: x={x.tolist()}, h_ref={x_ref[:2].tolist()}: status {sol.status}, diff {err:.2e}")
+                    mismatches.append(
+                        f"{solver}: x={x.tolist()}, (h1, h2)_ref={x_ref[:2].tolist()}: "
+                        f"status {sol.status} ({sol.qp_status}, {sol.iterations} it), max|plan diff|={err:.2e}"
+                    )
                 elif solver == "daqp":  # the active-set solution: exact objective
                     assert sol.objective == pytest.approx(qp.objective(z), rel=OBJ_RTOL)
-            n_x_active += at_bound(sol.X[1:], model.x_min, model.x_max)
-    assert not mismatches, "\n".join(mismatches)
+            n_x_active += at_bound(qp.unpack(zs[QP_SOLVERS[0]])[0][1:], model.x_min, model.x_max)
     if params is TIGHT:
-        assert n_x_active > 0
+        assert n_x_active > 0, "no case with a state bound active in the oracle plan"
+    assert not mismatches, "\n".join(mismatches)
 
 
 def test_layout_qp_data_is_the_written_out_qp(plant: QuadrupleTank) -> None:
@@ -317,14 +329,14 @@ def test_layout_qp_data_is_the_written_out_qp(plant: QuadrupleTank) -> None:
     np.testing.assert_allclose(2.0 * ctrl._q[order], qp.g, rtol=1e-12, atol=1e-12)
     A = sp.csc_matrix((ctrl._Ax, lay.A_pattern.indices, lay.A_pattern.indptr), shape=lay.A_pattern.shape).toarray()
     n_eq = (N + 1) * nx
-    l, u = ctrl._l, ctrl._u
+    lo, hi = ctrl._l, ctrl._u
     np.testing.assert_array_equal(A[:n_eq][:, order], qp.Aeq)
-    np.testing.assert_allclose(l[:n_eq], qp.beq, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(u[:n_eq], qp.beq, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lo[:n_eq], qp.beq, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(hi[:n_eq], qp.beq, rtol=0, atol=1e-15)
     # remaining rows: one box row per layout variable
     np.testing.assert_array_equal(A[n_eq:], np.eye(lay.n))
-    np.testing.assert_array_equal(l[n_eq:][order], qp.lb)
-    np.testing.assert_array_equal(u[n_eq:][order], qp.ub)
+    np.testing.assert_array_equal(lo[n_eq:][order], qp.lb)
+    np.testing.assert_array_equal(hi[n_eq:][order], qp.ub)
 
 
 # ---------------------------------------------------------------------------------------
