@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from convexmpc import LMPC
 from convexmpc.schedule import Schedule
@@ -28,6 +29,13 @@ class Recorded:
 
     def cycle(self) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         return itertools.cycle(zip(self.x[:-1], self.x_ref, self.u_ref, strict=True))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _one_blas_thread() -> Iterator[None]:
+    """Time the controllers with one BLAS thread, as simulate() runs them (tiny matrices)."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -21,6 +21,7 @@ from convexmpc.layout import SparseLayout
 from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
 from convexmpc.problem import MPCProblem
 from convexmpc.solution import Solution, SolveStatus
+from convexmpc.terminal import is_definite
 from convexmpc.validation import as_trajectory, as_vector, check_in_box, check_model
 
 __all__ = ["SparseQPController", "WarmStart", "default_weights"]
@@ -69,6 +70,7 @@ class SparseQPController:
             u_max=model.u_max,  # type: ignore[attr-defined]
         )
         self.layout = SparseLayout.build(self.problem)
+        self._q_definite = is_definite(self.problem.Q)
         if settings is not None and not isinstance(settings, OSQPSettings):
             raise ConfigurationError(f"settings: expected an OSQPSettings instance or None, got {type(settings).__name__}")
         self.settings = settings or OSQPSettings()

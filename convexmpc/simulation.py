@@ -7,16 +7,19 @@ Only ``controller.step`` is timed, never the plant.
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
 from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.schedule import Schedule
 from convexmpc.solution import Solution, SolveStatus
 from convexmpc.validation import as_vector, check_model
+from plants.protocol import ModelPlant, Plant
 
 __all__ = ["Controller", "Trajectory", "simulate", "PAPER_X0"]
 
@@ -47,7 +50,10 @@ class Trajectory:
     t : ndarray, shape (K+1,)
         Sample times, seconds.
     x : ndarray, shape (K+1, nx)
-        True plant states at the sample times.
+        True plant states (levels) at the sample times.
+    y : ndarray, shape (K+1, nx)
+        What the sensors read at the sample times (equal to ``x`` for an exact plant);
+        the controller was given ``y``.
     u : ndarray, shape (K, nu)
         Applied inputs (held over ``[t_k, t_{k+1})``).
     x_ref, u_ref : ndarray, shapes (K, nx), (K, nu)
@@ -62,6 +68,7 @@ class Trajectory:
 
     t: FloatArray
     x: FloatArray
+    y: FloatArray
     u: FloatArray
     x_ref: FloatArray
     u_ref: FloatArray
@@ -87,15 +94,24 @@ def simulate(
     x0: ArrayLike | None = None,
     *,
     duration: float | None = None,
+    seed: int | None = None,
     progress: bool = False,
+    blas_threads: int | None = 1,
 ) -> Trajectory:
-    """Run the closed loop ``u_k = controller.step(x_k, ...)``, ``x_{k+1} = plant.step(x_k, u_k)``.
+    """Run the closed loop: measure, ``controller.step``, ``plant.advance``; repeat.
+
+    The three lines of every step::
+
+        sol = controller.step(plant.measure(), x_ref, u_ref)
+        plant.advance(sol.u)
+        # record plant.true_state()
 
     Parameters
     ----------
     plant
-        A :class:`plants.protocol.Model` that is simulated (it need not be the
-        controller's model).
+        A stateful :class:`plants.protocol.Plant` (the fine-scale tank, an FMU), or a
+        :class:`plants.protocol.Model`, which is wrapped in :class:`plants.ModelPlant`.
+        It need not be the controller's model.
     controller
         Anything with ``step(x, x_ref, u_ref) -> Solution`` and ``reset()``.
     schedule
@@ -104,15 +120,25 @@ def simulate(
         Initial state; default: the paper's (0.6, 0.6, 0.6, 0.6) m for a four-state plant.
     duration
         Simulated time in seconds; default: the schedule's duration.
+    seed
+        Seed of the plant's measurement noise (passed to ``plant.reset``).
     progress
         Show a progress bar (tqdm).
+    blas_threads
+        BLAS threads during the loop (None: leave as is).  The matrices of an MPC step are
+        tiny; OpenBLAS's thread pool only adds overhead, and with another busy process on
+        the machine it can make a step 20x slower, so the default is one thread.
 
     Returns
     -------
     Trajectory
     """
-    check_model(plant, "plant")
-    nx, nu, dt = int(plant.nx), int(plant.nu), float(plant.dt)  # type: ignore[attr-defined]
+    if not hasattr(plant, "advance"):
+        check_model(plant, "plant")
+        sim: Plant = ModelPlant(plant)  # type: ignore[arg-type]
+    else:
+        sim = plant  # type: ignore[assignment]
+    nx, nu, dt = int(sim.nx), int(sim.nu), float(sim.dt)
     if schedule is None:
         schedule = Schedule.paper(plant)
     if x0 is None:
@@ -129,34 +155,41 @@ def simulate(
         raise DimensionError(f"schedule: expected references of shapes ({nx},) and ({nu},), got {seg0.x_ref.shape} and {seg0.u_ref.shape}")
 
     xs = np.empty((steps + 1, nx))
+    ys = np.empty((steps + 1, nx))
     us = np.empty((steps, nu))
     xr = np.empty((steps, nx))
     ur = np.empty((steps, nu))
     times = np.empty(steps)
     iters = np.empty(steps, dtype=np.int64)
     status: list[SolveStatus] = []
-    xs[0] = x
+    sim.reset(x, seed=seed)
+    xs[0] = sim.true_state()
+    ys[0] = sim.measure()
     controller.reset()
     rng = range(steps)
     if progress:
         from tqdm import tqdm
 
         rng = tqdm(rng, desc=type(controller).__name__, unit="step", leave=False)
-    for k in rng:
-        x_ref, u_ref = schedule.at(k * dt)
-        t0 = time.perf_counter()
-        sol = controller.step(x, x_ref, u_ref)
-        times[k] = time.perf_counter() - t0
-        x = plant.step(x, sol.u)  # type: ignore[attr-defined]
-        xs[k + 1] = x
-        us[k] = sol.u
-        xr[k] = x_ref
-        ur[k] = u_ref
-        iters[k] = sol.iterations
-        status.append(sol.status)
+    limiter = threadpool_limits(limits=blas_threads, user_api="blas") if blas_threads is not None else nullcontext()
+    with limiter:
+        for k in rng:
+            x_ref, u_ref = schedule.at(k * dt)
+            t0 = time.perf_counter()
+            sol = controller.step(ys[k], x_ref, u_ref)
+            times[k] = time.perf_counter() - t0
+            sim.advance(sol.u)
+            xs[k + 1] = sim.true_state()
+            ys[k + 1] = sim.measure()
+            us[k] = sol.u
+            xr[k] = x_ref
+            ur[k] = u_ref
+            iters[k] = sol.iterations
+            status.append(sol.status)
     return Trajectory(
         t=np.arange(steps + 1) * dt,
         x=xs,
+        y=ys,
         u=us,
         x_ref=xr,
         u_ref=ur,

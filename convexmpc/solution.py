@@ -17,7 +17,8 @@ class SolveStatus(str, Enum):
     """Outcome of one controller step.
 
     ``SOLVED``
-        The optimisation converged to the requested tolerances.
+        The optimisation converged to the requested tolerances.  In real-time-iteration
+        mode (one QP per step by design, ``SQPSettings.rti()``) it means that QP solved.
     ``SOLVED_INACCURATE``
         The solver stopped with a usable but less accurate point (OSQP's
         "solved inaccurate"); its first input is applied.

@@ -137,7 +137,7 @@ class SQPController(SparseQPController):
             c = fk - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
             self._set_dynamics(A, B, c)
             if it == 0:
-                self._set_terminal(self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q))
+                self._set_terminal(self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q, q_definite=self._q_definite))
             self._flush()
             if it == 0:
                 if self.warm_start_mode == "shift" and self._last is not None:
@@ -186,6 +186,11 @@ class SQPController(SparseQPController):
                 converged_step = max(np.abs(dX).max(), np.abs(dU).max())
                 if s.max_iter == 1:
                     status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+                elif it == s.max_iter - 1 and converged_step < s.tol_step:
+                    # the cap is reached: check the last iterate here (no further linearisation follows)
+                    defect = np.abs(Xg[1:] - model.step(Xg[:-1], Ug)).max()  # type: ignore[attr-defined]
+                    if defect < s.tol_defect:
+                        status = SolveStatus.SOLVED
         self._mu = mu
         if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
             raise ConfigurationError("sqp.max_iter: no QP was solved")

@@ -7,7 +7,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import BoundsError
 
-__all__ = ["dlyap_terminal", "spectral_radius"]
+__all__ = ["dlyap_terminal", "is_definite", "spectral_radius"]
 
 FloatArray = NDArray[np.float64]
 
@@ -17,12 +17,24 @@ def spectral_radius(A: FloatArray) -> float:
     return float(np.abs(np.linalg.eigvals(A)).max())
 
 
-def dlyap_terminal(A: FloatArray, Q: FloatArray) -> FloatArray:
+def is_definite(M: FloatArray) -> bool:
+    """True if the symmetric matrix ``M`` is positive definite (Cholesky succeeds)."""
+    try:
+        np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = None) -> FloatArray:
     """Solve ``P - A^T P A = Q`` for ``P`` (the paper's terminal weight).
 
     Solved through its Kronecker form ``(I - A^T (x) A^T) vec(P) = vec(Q)``, which for the
     small state dimensions of an MPC costs a few microseconds (it is checked against
     ``control.dlyap`` in the tests).  The solution is PSD only if ``A`` is Schur stable.
+
+    ``q_definite`` may pass the known answer to "is Q positive definite?" (controllers
+    check it once), which saves a factorisation per call.
 
     Raises
     ------
@@ -34,7 +46,8 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray) -> FloatArray:
     at = A.T
     # row-major vec: vec(A^T P A) = kron(A^T, A^T) vec(P)
     kron = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
-    lhs = np.eye(nx * nx) - kron
+    lhs = -kron
+    lhs.flat[:: nx * nx + 1] += 1.0
     try:
         p = np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx)
     except np.linalg.LinAlgError:
@@ -43,12 +56,10 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray) -> FloatArray:
         p = 0.5 * (p + p.T)
         # Lyapunov: with Q positive definite, a positive definite solution exists iff A is
         # Schur stable, so a successful Cholesky factorisation is the stability check.
-        try:
-            np.linalg.cholesky(Q)
-            np.linalg.cholesky(p)
+        if q_definite is None:
+            q_definite = is_definite(Q)
+        if q_definite and is_definite(p):
             return p
-        except np.linalg.LinAlgError:
-            pass
     rho = spectral_radius(A)
     if rho >= 1.0 - 1e-12 or p is None:
         raise BoundsError(

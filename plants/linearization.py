@@ -37,6 +37,16 @@ class AffineModel:
         return self.A @ x + self.B @ u + self.c
 
 
+def _derivatives_and_jacobians(model: ContinuousModel, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(f, df/dx, df/du)``, in one pass where the model offers ``derivatives_and_jacobians``."""
+    combined = getattr(model, "derivatives_and_jacobians", None)
+    if combined is not None:
+        f, a, b = combined(x, u)
+        return f, a, b
+    a, b = model.continuous_jacobians(x, u)
+    return model.derivatives(x, u), a, b
+
+
 def zoh(a: FloatArray, b: FloatArray, dt: float, f0: FloatArray | None = None) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Exact zero-order-hold discretisation of ``dx/dt = a x + b u + f0``.
 
@@ -74,8 +84,7 @@ def linearize_zoh(model: ContinuousModel, x0: FloatArray, u0: FloatArray) -> Aff
     """
     x0 = np.asarray(x0, dtype=np.float64)
     u0 = np.asarray(u0, dtype=np.float64)
-    ac, bc = model.continuous_jacobians(x0, u0)
-    f0 = model.derivatives(x0, u0)
+    f0, ac, bc = _derivatives_and_jacobians(model, x0, u0)
     ad, bd, ed = zoh(ac, bc, model.dt, f0)
     c = x0 - ad @ x0 - bd @ u0 + ed
     return AffineModel(A=ad, B=bd, c=c, x_lin=x0.copy(), u_lin=u0.copy(), dt=model.dt)
@@ -134,8 +143,7 @@ def linearize_zoh_batch(model: ContinuousModel, x0: FloatArray, u0: FloatArray) 
     """
     x0 = np.asarray(x0, dtype=np.float64)
     u0 = np.asarray(u0, dtype=np.float64)
-    ac, bc = model.continuous_jacobians(x0, u0)
-    f0 = model.derivatives(x0, u0)
+    f0, ac, bc = _derivatives_and_jacobians(model, x0, u0)
     k, nx = x0.shape
     nu = u0.shape[-1]
     m = np.zeros((k, nx + nu + 1, nx + nu + 1))

@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Model", "ContinuousModel", "step_and_jacobians"]
+__all__ = ["Model", "ContinuousModel", "Plant", "ModelPlant", "step_and_jacobians"]
 
 FloatArray = NDArray[np.float64]
 
@@ -99,3 +99,94 @@ def step_and_jacobians(model: Model, x: FloatArray, u: FloatArray) -> tuple[Floa
         return x_next, a, b
     a, b = model.jacobians(x, u)
     return model.step(x, u), a, b
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A simulated process that the closed loop drives: stateful, measured, advanced by ``dt``.
+
+    The fine-scale tank and FMU co-simulation are plants; any :class:`Model` becomes one
+    through :class:`ModelPlant`.  ``nx`` is the number of *measured* states (the levels),
+    which may be fewer than the plant's internal states.
+    """
+
+    @property
+    def nx(self) -> int:
+        """Number of measured states."""
+        ...
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        ...
+
+    @property
+    def dt(self) -> float:
+        """Time advanced by :meth:`advance`, seconds."""
+        ...
+
+    def reset(self, x0: FloatArray, *, seed: int | None = None) -> None:
+        """Start from measured-state values ``x0`` (internal states at their steady values); seed the noise."""
+        ...
+
+    def advance(self, u: FloatArray) -> None:
+        """Hold input ``u`` for ``dt`` seconds."""
+        ...
+
+    def true_state(self) -> FloatArray:
+        """The true values of the measured states now."""
+        ...
+
+    def measure(self) -> FloatArray:
+        """What the sensors read now (noise, quantisation, ...)."""
+        ...
+
+
+class ModelPlant:
+    """A :class:`Model` used as a :class:`Plant`: exact state feedback, no noise.
+
+    Parameters
+    ----------
+    model
+        The model whose ``step`` advances the state.
+    """
+
+    def __init__(self, model: Model) -> None:
+        self.model = model
+        self._x = np.zeros(model.nx)
+
+    @property
+    def nx(self) -> int:
+        return int(self.model.nx)
+
+    @property
+    def nu(self) -> int:
+        return int(self.model.nu)
+
+    @property
+    def dt(self) -> float:
+        return float(self.model.dt)
+
+    @property
+    def u_min(self) -> FloatArray:
+        return self.model.u_min
+
+    @property
+    def u_max(self) -> FloatArray:
+        return self.model.u_max
+
+    def reset(self, x0: FloatArray, *, seed: int | None = None) -> None:
+        """Set the state to ``x0`` (``seed`` is accepted and unused: the model is exact)."""
+        self._x = np.array(x0, dtype=np.float64)
+
+    def advance(self, u: FloatArray) -> None:
+        """``x <- model.step(x, u)``."""
+        self._x = np.asarray(self.model.step(self._x, u), dtype=np.float64)
+
+    def true_state(self) -> FloatArray:
+        """The state (a copy)."""
+        return self._x.copy()
+
+    def measure(self) -> FloatArray:
+        """The state (a copy): exact measurement."""
+        return self._x.copy()

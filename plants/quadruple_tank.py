@@ -240,6 +240,19 @@ class QuadrupleTank:
         batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
         return np.broadcast_to(a, batch + (4, 4)).copy(), np.broadcast_to(self._bc, batch + (4, 2)).copy()  # type: ignore[attr-defined]
 
+    def derivatives_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(derivatives, df/dh, df/dq)`` in one evaluation (used by the ZOH linearisation)."""
+        xa, ua = self._check(x, u)
+        f, a = self._f_jac(xa, ua @ self._bct)  # type: ignore[attr-defined]
+        batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
+        if not batch:
+            return f, a, self._bc.copy()  # type: ignore[attr-defined]
+        return (
+            np.broadcast_to(f, (*batch, 4)).copy(),
+            np.broadcast_to(a, (*batch, 4, 4)).copy(),
+            np.broadcast_to(self._bc, (*batch, 4, 2)).copy(),  # type: ignore[attr-defined]
+        )
+
     # -- discrete step (RK4) -----------------------------------------------------------------
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Levels after ``dt`` seconds under constant flows ``u`` (RK4); batched."""

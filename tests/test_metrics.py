@@ -48,6 +48,7 @@ def make_traj(x: np.ndarray, step_time: np.ndarray | None = None, t: np.ndarray 
     return Trajectory(
         t=np.arange(k + 1) * DT if t is None else t,
         x=x,
+        y=x,
         u=np.zeros((k, 2)),
         x_ref=np.zeros((k, nx)),
         u_ref=np.zeros((k, 2)),

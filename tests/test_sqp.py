@@ -60,7 +60,7 @@ def fd_jacobians(step, x: np.ndarray, u: np.ndarray, h: float = FD_H) -> tuple[n
     eu = np.eye(nu) * h
     xs = np.concatenate([x + ex, x - ex, np.tile(x, (2 * nu, 1))])
     us = np.concatenate([np.tile(u, (2 * nx, 1)), u + eu, u - eu])
-    f = np.array([step(xi, ui) for xi, ui in zip(xs, us)])
+    f = np.array([step(xi, ui) for xi, ui in zip(xs, us, strict=True)])
     A = ((f[:nx] - f[nx : 2 * nx]) / (2 * h)).T
     B = ((f[2 * nx : 2 * nx + nu] - f[2 * nx + nu :]) / (2 * h)).T
     return A, B
@@ -70,9 +70,8 @@ def nlp_cost(X: np.ndarray, U: np.ndarray, xr: np.ndarray, ur: np.ndarray, P: np
     """Paper eq. (2): sum_k |x_k - xr|_Q^2 + |u_k - ur|_R^2 + |x_N - xr|_P^2, Q = I, R = 0.01 I."""
     dx = X - xr
     du = U - ur
-    return float(
-        sum(dx[k] @ Q_W @ dx[k] for k in range(N)) + dx[N] @ P @ dx[N] + sum(du[k] @ R_W @ du[k] for k in range(N))
-    )
+    stages = sum(dx[k] @ Q_W @ dx[k] + du[k] @ R_W @ du[k] for k in range(N))
+    return float(stages + dx[N] @ P @ dx[N])
 
 
 def random_cases(seed: int, n: int, lo: float = 0.22, hi: float = 1.3) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -99,7 +98,7 @@ def case(x: tuple[float, ...], h12: tuple[float, float]) -> tuple[np.ndarray, np
 SATURATED = case((0.25, 0.25, 0.25, 0.25), (0.9, 0.75))
 STATE_BOUND = case((0.21, 0.8, 0.21, 0.6), (0.25, 0.3))
 NOTHING_ACTIVE = case((0.6, 0.6, 0.6, 0.6), (0.62, 0.6))
-KKT_CASES = random_cases(11, 5) + [SATURATED, STATE_BOUND, NOTHING_ACTIVE]
+KKT_CASES = [*random_cases(11, 5), SATURATED, STATE_BOUND, NOTHING_ACTIVE]
 
 
 class Recorder:
@@ -125,6 +124,7 @@ class Recorder:
 @pytest.mark.parametrize("x, xr, ur", KKT_CASES)
 def test_nlmpc_step_satisfies_nlp_kkt(x: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> None:
     ctrl = NLMPC(PLANT)
+    assert ctrl.multipliers() is None  # documented: None before the first step
     sol = ctrl.step(x, xr, ur)
     assert sol.status is SolveStatus.SOLVED
     X, U = sol.X, sol.U
@@ -167,7 +167,6 @@ def test_nlmpc_step_satisfies_nlp_kkt(x: np.ndarray, xr: np.ndarray, ur: np.ndar
     for val, mult_b, lo, hi in ((X[1:], mult.states[1:], X_MIN, X_MAX), (U, mult.inputs, U_MIN, U_MAX)):
         at_hi = val >= hi - act
         at_lo = val <= lo + act
-        assert (mult_b[mult_b > tiny] != 0).all()
         assert at_hi[mult_b > tiny].all(), "positive bound multiplier on an inactive upper bound"
         assert at_lo[mult_b < -tiny].all(), "negative bound multiplier on an inactive lower bound"
         assert (np.abs(mult_b[~(at_hi | at_lo)]) <= tiny).all()
@@ -246,7 +245,7 @@ def solve_slsqp(x0, xr, ur, P, u_start) -> np.ndarray:
         np.asarray(u_start, dtype=float).ravel(),
         jac=grad,
         method="SLSQP",
-        bounds=list(zip(np.tile(U_MIN, N), np.tile(U_MAX, N))),
+        bounds=list(zip(np.tile(U_MIN, N), np.tile(U_MAX, N), strict=True)),
         constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
         options={"ftol": 1e-12, "maxiter": 1000},
     )
@@ -299,7 +298,7 @@ def _casadi_solver(P: np.ndarray):
     x0p, xrp, urp = ca.MX.sym("x0", 4), ca.MX.sym("xr", 4), ca.MX.sym("ur", 2)
     Xv = [ca.MX.sym(f"x{k}", 4) for k in range(1, N + 1)]
     Uv = [ca.MX.sym(f"u{k}", 2) for k in range(N)]
-    Xall = [x0p] + Xv
+    Xall = [x0p, *Xv]
     J = 0
     gcon = []
     for k in range(N):
@@ -327,7 +326,10 @@ def test_nlmpc_matches_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur: np.ndarra
     np.testing.assert_allclose(np.asarray(F(x, sol.u)).ravel(), PLANT.step(x, sol.u), rtol=0, atol=1e-12)
     rng = np.random.default_rng(3)
     starts = [
-        (np.clip(sol.X[1:] + rng.normal(0, 0.02, (N, NX)), X_MIN, X_MAX), np.clip(sol.U + rng.normal(0, 0.3, (N, NU)), U_MIN, U_MAX)),
+        (
+            np.clip(sol.X[1:] + rng.normal(0, 0.02, (N, NX)), X_MIN, X_MAX),
+            np.clip(sol.U + rng.normal(0, 0.3, (N, NU)), U_MIN, U_MAX),
+        ),
         (np.clip(np.tile(x, (N, 1)), X_MIN, X_MAX), NEUTRAL_U),
     ]
     for Xs, Us in starts:
@@ -341,7 +343,7 @@ def test_nlmpc_matches_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur: np.ndarra
 # --------------------------------------------------------------------------------------
 # 3. convergence from cold starts and far away; RTI
 # --------------------------------------------------------------------------------------
-FAR_CASES = [case((0.25,) * 4, (0.9, 0.75)), case((1.25,) * 4, (0.3, 0.3)), case((0.2, 1.36, 0.2, 1.3), (0.9, 0.3))]
+FAR_CASES = [case((0.25,) * 4, (0.9, 0.75)), case((1.25,) * 4, (0.3, 0.3)), case((0.2, 1.36, 0.2, 1.3), (0.8, 0.6))]
 
 
 @pytest.mark.parametrize("x, xr, ur", FAR_CASES)
@@ -363,6 +365,19 @@ def test_nlmpc_converges_from_cold_start_far_away(x: np.ndarray, xr: np.ndarray,
         f"x={x.tolist()} ref={xr[:2].tolist()}: line search {sol.status} in {sol.sqp_iterations} QPs; "
         f"full steps {sol_full.status} in {sol_full.sqp_iterations} QPs, |du0|={np.abs(sol_full.u - sol.u).max():.2e}"
     )
+
+
+@pytest.mark.parametrize("line_search", [True, False])
+@pytest.mark.parametrize("x, xr, ur", FAR_CASES[:2])
+def test_cap_equal_to_qps_needed_keeps_status(x: np.ndarray, xr: np.ndarray, ur: np.ndarray, line_search: bool) -> None:
+    """A run that converged in n QPs converges the same way when max_iter is exactly n."""
+    free = NLMPC(PLANT, sqp=SQPSettings(line_search=line_search)).step(x, xr, ur)
+    assert free.status is SolveStatus.SOLVED
+    n = free.sqp_iterations
+    capped = NLMPC(PLANT, sqp=SQPSettings(line_search=line_search, max_iter=n)).step(x, xr, ur)
+    assert capped.sqp_iterations == n
+    np.testing.assert_array_equal(capped.U, free.U)  # the very same iterates ...
+    assert capped.status is SolveStatus.SOLVED  # ... so the same verdict
 
 
 @pytest.fixture(scope="module")
@@ -409,7 +424,7 @@ def test_nlmpc_tracks_paper_schedule(closed_loops: dict, schedule: Schedule) -> 
     assert err.sse_mm < 0.01
     # every segment reached: each tank within 0.01 mm of its set-point at the segment's end
     for seg in schedule.segments:
-        i = int(round(seg.t_end / PLANT.dt))
+        i = round(seg.t_end / PLANT.dt)
         np.testing.assert_allclose(traj.x[i], seg.x_ref, rtol=0, atol=1e-5)
     assert traj.fallbacks == 0
     assert all(s.status is not SolveStatus.FALLBACK for s in sols)
@@ -425,7 +440,7 @@ def test_ltvmpc_tracks_paper_schedule(closed_loops: dict, schedule: Schedule, mo
     # each set-point reached within 10 mm (every tank, over the last 600 s of its segment)
     assert err.per_segment_tank_mm.max() < 10.0
     for seg in schedule.segments:
-        i = int(round(seg.t_end / PLANT.dt))
+        i = round(seg.t_end / PLANT.dt)
         assert np.abs(traj.x[i] - seg.x_ref).max() < 10e-3
     _assert_inputs_in_bounds(traj)
     assert all(s.sqp_iterations == 1 for s in sols)
@@ -496,7 +511,7 @@ class StepOnlyTank:
     """The quadruple tank seen through the bare protocol: no step_and_jacobians,
     no continuous dynamics, no nominal_state, no steady-state helpers."""
 
-    __slots__ = ("_plant", "nx", "nu", "dt", "x_min", "x_max", "u_min", "u_max")
+    __slots__ = ("_plant", "dt", "nu", "nx", "u_max", "u_min", "x_max", "x_min")
 
     def __init__(self, plant: QuadrupleTank) -> None:
         self._plant = plant
@@ -560,7 +575,8 @@ class VanDerPol:
     def jacobians(self, x, u, eps=1e-6):
         x = np.asarray(x, dtype=float)
         u = np.asarray(u, dtype=float)
-        x, u = np.broadcast_arrays(x, u[..., None, :].repeat(1, -2)[..., 0, :] if False else u)  # noqa: SIM108
+        batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        x, u = np.broadcast_to(x, (*batch, 2)), np.broadcast_to(u, (*batch, 1))
         A = np.stack([(self.step(x + eps * e, u) - self.step(x - eps * e, u)) / (2 * eps) for e in np.eye(2)], axis=-1)
         B = np.stack([(self.step(x, u + eps * e) - self.step(x, u - eps * e)) / (2 * eps) for e in np.eye(1)], axis=-1)
         return A, B
@@ -646,7 +662,7 @@ CONTRACT_CTRLS = {
 @pytest.mark.parametrize("name", sorted(CONTRACT_CTRLS))
 def test_solution_contract(name: str) -> None:
     ctrl = CONTRACT_CTRLS[name]()
-    for x, xr, ur in random_cases(5, 3) + [SATURATED, STATE_BOUND]:
+    for x, xr, ur in [*random_cases(5, 3), SATURATED, STATE_BOUND]:
         for _ in range(3):
             sol = ctrl.step(x, xr, ur)
             assert sol.u.shape == (NU,) and sol.X.shape == (N + 1, NX) and sol.U.shape == (N, NU)
