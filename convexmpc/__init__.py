@@ -19,34 +19,34 @@ from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import MPCProblem
-from convexmpc.simulation import Trajectory, simulate
 from convexmpc.schedule import Schedule, Segment
+from convexmpc.simulation import Trajectory, simulate
 from convexmpc.solution import Solution, SolveStatus
 from convexmpc.sqp import Multipliers, SQPSettings
 from convexmpc.sqp_controller import NLMPC, SQPController
 
 __all__ = [
+    "LMPC",
+    "LTVMPC",
+    "NLMPC",
     "BoundsError",
     "ConfigurationError",
     "ConvexMPCError",
     "DimensionError",
-    "LMPC",
-    "LTVMPC",
+    "MPCProblem",
     "Multipliers",
-    "NLMPC",
+    "NotFiniteError",
+    "OSQPSettings",
     "SQPController",
     "SQPSettings",
     "Schedule",
     "Segment",
-    "Trajectory",
-    "simulate",
-    "MPCProblem",
-    "NotFiniteError",
-    "OSQPSettings",
     "Solution",
     "SolveStatus",
     "SolverError",
+    "Trajectory",
     "WeightError",
+    "simulate",
 ]
 
 __version__ = "0.1.0"

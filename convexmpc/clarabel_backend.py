@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from convexmpc.osqp_backend import QPResult
 
-__all__ = ["solve_clarabel", "polish_active_set"]
+__all__ = ["polish_active_set", "solve_clarabel"]
 
 FloatArray = NDArray[np.float64]
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from convexmpc.errors import ConfigurationError, ConvexMPCError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,7 +59,7 @@ def _compare(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"controllers: expected at least one controller name, got {args.controllers!r}")
     if args.json and Path(args.json).exists() and not args.force:
         raise ConfigurationError(f"--json: {args.json} exists; pass --force to replace it")
-    plant, schedule, results = run_comparison(keys, args.plant, horizon=args.horizon, progress=args.progress)
+    _plant, schedule, results = run_comparison(keys, args.plant, horizon=args.horizon, progress=args.progress)
     print(f"plant: {args.plant}   schedule: paper Table 3, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
     print(format_table(results))
     print("paper columns: Table 5 of the study (Julia/JuMP/Ipopt, Modelica plant), for comparison only")

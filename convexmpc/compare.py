@@ -14,7 +14,7 @@ from convexmpc.schedule import Schedule
 from convexmpc.simulation import Controller, Trajectory, simulate
 from convexmpc.sqp_controller import NLMPC
 
-__all__ = ["PAPER_TABLE5", "ControllerResult", "CONTROLLERS", "PLANTS", "run_comparison", "format_table", "result_to_json"]
+__all__ = ["CONTROLLERS", "PAPER_TABLE5", "PLANTS", "ControllerResult", "format_table", "result_to_json", "run_comparison"]
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""The MPC problem written in CVXPY: the readable reference and the test oracle.
+r"""The MPC problem written in CVXPY: the readable reference and the test oracle.
 
 The problem is built once with :class:`cvxpy.Parameter` objects for everything that
 changes between steps (measured state, references, linearisations, terminal weight), and
@@ -8,11 +8,11 @@ with it; the tests check that.
 
 .. math::
 
-    \\min_{x,u}\\; (x_N - x^r_N)^T P (x_N - x^r_N)
-        + \\sum_{k=0}^{N-1} (x_k - x^r_k)^T Q (x_k - x^r_k) + (u_k - u^r_k)^T R (u_k - u^r_k)
+    \min_{x,u}\; (x_N - x^r_N)^T P (x_N - x^r_N)
+        + \sum_{k=0}^{N-1} (x_k - x^r_k)^T Q (x_k - x^r_k) + (u_k - u^r_k)^T R (u_k - u^r_k)
 
-    \\text{s.t.}\\; x_0 = x_m,\\; x_{k+1} = A_k x_k + B_k u_k + c_k,\\;
-        x_{\\min} \\le x_k \\le x_{\\max}\\ (k = 1..N),\\; u_{\\min} \\le u_k \\le u_{\\max}
+    \text{s.t.}\; x_0 = x_m,\; x_{k+1} = A_k x_k + B_k u_k + c_k,\;
+        x_{\min} \le x_k \le x_{\max}\ (k = 1..N),\; u_{\min} \le u_k \le u_{\max}
 
 The terminal term is written ``|L^T e|^2`` with ``P = L L^T`` and ``e = x_N - x^r_N`` an
 auxiliary variable, because ``quad_form(x, P)`` with a Parameter ``P`` is not DPP.
@@ -110,7 +110,7 @@ class CvxpyMPC:
                 cons.append(self.X[k][np.flatnonzero(finite_hi)] <= problem.x_max[finite_hi])
         cons += [self.U >= np.tile(problem.u_min, (N, 1)), self.U <= np.tile(problem.u_max, (N, 1))]
         self.cvx_problem = cp.Problem(cp.Minimize(cost), cons)
-        if not self.cvx_problem.is_dpp("dcp", quad_form_dpp="qp"):
+        if not self.cvx_problem.is_dpp():
             raise SolverError("internal: the CVXPY MPC formulation is not DPP")  # pragma: no cover
 
     def set_parameters(
@@ -157,7 +157,7 @@ class CvxpyMPC:
             # weakly weighted problem (R = 0.01): tighten it for an oracle.
             solver_options = dict(CLARABEL_TIGHT)
         try:
-            self.cvx_problem.solve(solver=solver, **solver_options)
+            self.cvx_problem.solve(solver=solver, enforce_dpp=True, **solver_options)
         except cp.error.SolverError as exc:
             raise SolverError(f"CVXPY/{solver} failed: {exc}") from exc
         status = str(self.cvx_problem.status)

@@ -9,13 +9,13 @@ working.  Messages name the offending argument and say what was expected.
 from __future__ import annotations
 
 __all__ = [
+    "BoundsError",
+    "ConfigurationError",
     "ConvexMPCError",
     "DimensionError",
     "NotFiniteError",
-    "BoundsError",
-    "WeightError",
-    "ConfigurationError",
     "SolverError",
+    "WeightError",
 ]
 
 

@@ -1,8 +1,8 @@
-"""Sparse QP layout of the MPC problem (states and inputs as decision variables).
+r"""Sparse QP layout of the MPC problem (states and inputs as decision variables).
 
 The QP is OSQP's standard form
 
-.. math::  \\min_z \\tfrac12 z^T P z + q^T z \\quad \\text{s.t.}\\quad l \\le A z \\le u
+.. math::  \min_z \tfrac12 z^T P z + q^T z \quad \text{s.t.}\quad l \le A z \le u
 
 with ``z = (x_0, ..., x_N, u_0, ..., u_{N-1})``.  Rows of ``A``:
 
@@ -126,7 +126,7 @@ class SparseLayout:
         cols.append(ar(n))
         a_pat, a_pos = _csc_with_map(rows, cols, (m, n))
         data = np.zeros(a_pat.nnz)
-        data[a_pos[: a_start]] = 1.0
+        data[a_pos[:a_start]] = 1.0
         data[a_pos[neg_start:box_start]] = -1.0
         data[a_pos[box_start:]] = 1.0
         a_pat.data = data

@@ -18,7 +18,7 @@ FloatArray = NDArray[np.float64]
 
 
 class LMPC(SparseQPController):
-    """Linear MPC on the sparse QP (paper implementation 1).
+    r"""Linear MPC on the sparse QP (paper implementation 1).
 
     The model is linearised once at ``(x_lin, u_lin)``: exact zero-order hold of the
     Jacobian linearisation for a model that exposes continuous dynamics (as the paper
@@ -29,9 +29,9 @@ class LMPC(SparseQPController):
 
     .. math::
 
-        \\min_{x,u}\\; \\|x_N - x^r\\|_P^2 + \\sum_{k=0}^{N-1} \\|x_k - x^r\\|_Q^2 + \\|u_k - u^r\\|_R^2
-        \\quad\\text{s.t.}\\; x_{k+1} = A x_k + B u_k + c,\\; x_0 = x_m,\\;
-        x_{\\min} \\le x_{1..N} \\le x_{\\max},\\; u_{\\min} \\le u_k \\le u_{\\max}
+        \min_{x,u}\; \|x_N - x^r\|_P^2 + \sum_{k=0}^{N-1} \|x_k - x^r\|_Q^2 + \|u_k - u^r\|_R^2
+        \quad\text{s.t.}\; x_{k+1} = A x_k + B u_k + c,\; x_0 = x_m,\;
+        x_{\min} \le x_{1..N} \le x_{\max},\; u_{\min} \le u_k \le u_{\max}
 
     in which only ``x_m`` (bounds ``l, u``) and the references (``q``) change.
 

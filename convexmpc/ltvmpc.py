@@ -21,7 +21,7 @@ Relinearize = Literal["state", "trajectory"]
 
 
 class LTVMPC(SparseQPController):
-    """Linear time-varying MPC on the sparse QP (paper implementation 2).
+    r"""Linear time-varying MPC on the sparse QP (paper implementation 2).
 
     Every step the model is relinearised and only the numbers of the existing QP change:
     the ``A_k, B_k`` values of the constraint matrix, the offsets ``c_k`` and the measured
@@ -29,8 +29,8 @@ class LTVMPC(SparseQPController):
 
     .. math::
 
-        \\min_{x,u}\\; \\|x_N - x^r\\|_{P_t}^2 + \\sum_{k=0}^{N-1} \\|x_k - x^r\\|_Q^2 + \\|u_k - u^r\\|_R^2
-        \\quad\\text{s.t.}\\; x_{k+1} = A_k x_k + B_k u_k + c_k,\\; x_0 = x_m,\\; \\text{bounds}
+        \min_{x,u}\; \|x_N - x^r\|_{P_t}^2 + \sum_{k=0}^{N-1} \|x_k - x^r\|_Q^2 + \|u_k - u^r\|_R^2
+        \quad\text{s.t.}\; x_{k+1} = A_k x_k + B_k u_k + c_k,\; x_0 = x_m,\; \text{bounds}
 
     with, for ``relinearize="state"`` (the paper), ``A_k, B_k, c_k`` the exact ZOH of the
     Jacobian linearisation at the measured state and the last applied input (the same for
@@ -96,7 +96,9 @@ class LTVMPC(SparseQPController):
 
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         model = self.model
-        x0 = np.clip(0.5 * (np.nan_to_num(self.problem.x_min) + np.nan_to_num(self.problem.x_max)), self.problem.x_min, self.problem.x_max)
+        x0 = np.clip(
+            0.5 * (np.nan_to_num(self.problem.x_min) + np.nan_to_num(self.problem.x_max)), self.problem.x_min, self.problem.x_max
+        )
         x0 = getattr(model, "nominal_state", x0)
         u0 = steady_input(model, np.asarray(x0, dtype=np.float64))  # type: ignore[arg-type]
         lin = self._linearize(np.asarray(x0, dtype=np.float64), u0)
@@ -127,9 +129,11 @@ class LTVMPC(SparseQPController):
             self._set_dynamics(A, B, c)
             A_term = A[0]
             self.linear_model = AffineModel(A=A[0], B=B[0], c=c[0], x_lin=x.copy(), u_lin=us[0].copy(), dt=float(self.model.dt))  # type: ignore[attr-defined]
-        self._set_terminal(self._P_fixed if self._P_fixed is not None else dlyap_terminal(A_term, self.problem.Q, q_definite=self._q_definite))
+        self._set_terminal(
+            self._P_fixed if self._P_fixed is not None else dlyap_terminal(A_term, self.problem.Q, q_definite=self._q_definite)
+        )
 
-    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike):  # type: ignore[no-untyped-def]  # noqa: D102
+    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike):  # type: ignore[no-untyped-def]
         sol = super().step(x, x_ref, u_ref)
         self._u_prev = sol.u
         return sol

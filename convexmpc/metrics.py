@@ -11,7 +11,7 @@ from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import Trajectory
 
-__all__ = ["TrackingError", "TimingStats", "steady_state_error", "step_time_stats"]
+__all__ = ["TimingStats", "TrackingError", "steady_state_error", "step_time_stats"]
 
 FloatArray = NDArray[np.float64]
 

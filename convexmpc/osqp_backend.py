@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError, SolverError
 
-__all__ = ["OSQPSettings", "QPResult", "OSQPBackend"]
+__all__ = ["OSQPBackend", "OSQPSettings", "QPResult"]
 
 FloatArray = NDArray[np.float64]
 
@@ -63,7 +63,9 @@ class OSQPSettings:
         if self.time_limit is not None and not self.time_limit > 0:
             raise ConfigurationError(f"time_limit: expected None or a positive number of seconds, got {self.time_limit!r}")
         if not (self.rho > 0 and self.sigma > 0 and 0 < self.alpha < 2):
-            raise ConfigurationError(f"rho, sigma, alpha: expected rho > 0, sigma > 0, 0 < alpha < 2, got {self.rho}, {self.sigma}, {self.alpha}")
+            raise ConfigurationError(
+                f"rho, sigma, alpha: expected rho > 0, sigma > 0, 0 < alpha < 2, got {self.rho}, {self.sigma}, {self.alpha}"
+            )
 
     def to_osqp(self) -> dict[str, object]:
         """Keyword arguments for ``osqp.OSQP.setup``."""

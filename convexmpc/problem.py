@@ -54,15 +54,15 @@ def _weight(name: str, value: ArrayLike, size: int, *, strict: bool) -> FloatArr
 
 @dataclass(frozen=True, eq=False)
 class MPCProblem:
-    """Structure of the tracking MPC problem (paper eqs. 2-8).
+    r"""Structure of the tracking MPC problem (paper eqs. 2-8).
 
     .. math::
 
-        \\min_{x, u}\\; (x_N - x^r_N)^T P (x_N - x^r_N)
-            + \\sum_{k=0}^{N-1} (x_k - x^r_k)^T Q (x_k - x^r_k) + (u_k - u^r_k)^T R (u_k - u^r_k)
+        \min_{x, u}\; (x_N - x^r_N)^T P (x_N - x^r_N)
+            + \sum_{k=0}^{N-1} (x_k - x^r_k)^T Q (x_k - x^r_k) + (u_k - u^r_k)^T R (u_k - u^r_k)
 
-        \\text{s.t.}\\; x_{k+1} = A_k x_k + B_k u_k + c_k,\\; x_0 = x_m,\\;
-            x_{\\min} \\le x_k \\le x_{\\max}\\ (k \\ge 1),\\; u_{\\min} \\le u_k \\le u_{\\max}
+        \text{s.t.}\; x_{k+1} = A_k x_k + B_k u_k + c_k,\; x_0 = x_m,\;
+            x_{\min} \le x_k \le x_{\max}\ (k \ge 1),\; u_{\min} \le u_k \le u_{\max}
 
     The initial state is not constrained by the state bounds (it is measured, not chosen).
 

@@ -15,8 +15,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.errors import ConfigurationError
 from convexmpc.clarabel_backend import polish_active_set, solve_clarabel
+from convexmpc.errors import ConfigurationError
 from convexmpc.layout import SparseLayout
 from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
 from convexmpc.problem import MPCProblem

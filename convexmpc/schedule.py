@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -10,7 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError, DimensionError
 
-__all__ = ["Segment", "Schedule", "PAPER_LEVELS"]
+__all__ = ["PAPER_LEVELS", "Schedule", "Segment"]
 
 FloatArray = NDArray[np.float64]
 
@@ -55,7 +56,7 @@ class Schedule:
             raise ConfigurationError("segments: expected at least one segment")
         if segs[0].t_start != 0.0:
             raise ConfigurationError(f"segments: the first segment must start at 0 s, got {segs[0].t_start}")
-        for a, b in zip(segs, segs[1:]):
+        for a, b in itertools.pairwise(segs):
             if b.t_start != a.t_end:
                 raise ConfigurationError(f"segments: gap or overlap between {a.t_end} s and {b.t_start} s")
             if b.x_ref.shape != a.x_ref.shape or b.u_ref.shape != a.u_ref.shape:

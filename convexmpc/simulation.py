@@ -21,7 +21,7 @@ from convexmpc.solution import Solution, SolveStatus
 from convexmpc.validation import as_vector, check_model
 from plants.protocol import ModelPlant, Plant
 
-__all__ = ["Controller", "Trajectory", "simulate", "PAPER_X0"]
+__all__ = ["PAPER_X0", "Controller", "Trajectory", "simulate"]
 
 FloatArray = NDArray[np.float64]
 
@@ -149,10 +149,12 @@ def simulate(
     t_end = schedule.duration if duration is None else float(duration)
     if not (np.isfinite(t_end) and t_end >= dt):
         raise ConfigurationError(f"duration: expected at least one sampling period ({dt} s), got {t_end}")
-    steps = int(round(t_end / dt))
+    steps = round(t_end / dt)
     seg0 = schedule.segments[0]
     if seg0.x_ref.shape != (nx,) or seg0.u_ref.shape != (nu,):
-        raise DimensionError(f"schedule: expected references of shapes ({nx},) and ({nu},), got {seg0.x_ref.shape} and {seg0.u_ref.shape}")
+        raise DimensionError(
+            f"schedule: expected references of shapes ({nx},) and ({nu},), got {seg0.x_ref.shape} and {seg0.u_ref.shape}"
+        )
 
     xs = np.empty((steps + 1, nx))
     ys = np.empty((steps + 1, nx))
@@ -187,7 +189,7 @@ def simulate(
             iters[k] = sol.iterations
             status.append(sol.status)
     return Trajectory(
-        t=np.arange(steps + 1) * dt,
+        t=np.arange(steps + 1, dtype=np.float64) * dt,
         x=xs,
         y=ys,
         u=us,

@@ -8,7 +8,7 @@ from enum import Enum
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SolveStatus", "Solution"]
+__all__ = ["Solution", "SolveStatus"]
 
 FloatArray = NDArray[np.float64]
 

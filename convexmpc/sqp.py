@@ -1,13 +1,13 @@
-"""A model-agnostic SQP core on the shared sparse QP (used by NLMPC and NNMPC).
+r"""A model-agnostic SQP core on the shared sparse QP (used by NLMPC and NNMPC).
 
 The nonlinear program solved at every control step is
 
 .. math::
 
-    \\min_{x,u}\\; \\|x_N - x^r_N\\|_P^2 + \\sum_{k=0}^{N-1} \\|x_k - x^r_k\\|_Q^2 + \\|u_k - u^r_k\\|_R^2
+    \min_{x,u}\; \|x_N - x^r_N\|_P^2 + \sum_{k=0}^{N-1} \|x_k - x^r_k\|_Q^2 + \|u_k - u^r_k\|_R^2
 
-    \\text{s.t.}\\; x_0 = x_m,\\; x_{k+1} = f(x_k, u_k),\\;
-        x_{\\min} \\le x_k \\le x_{\\max}\\ (k \\ge 1),\\; u_{\\min} \\le u_k \\le u_{\\max}
+    \text{s.t.}\; x_0 = x_m,\; x_{k+1} = f(x_k, u_k),\;
+        x_{\min} \le x_k \le x_{\max}\ (k \ge 1),\; u_{\min} \le u_k \le u_{\max}
 
 with ``f = model.step``.  Each SQP iteration linearises ``f`` along the current guess
 ``(x̄, ū)`` (``model.jacobians``; multiple shooting: the guess need not satisfy the
@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
 
-__all__ = ["SQPSettings", "Multipliers"]
+__all__ = ["Multipliers", "SQPSettings"]
 
 FloatArray = NDArray[np.float64]
 

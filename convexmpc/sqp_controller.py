@@ -14,7 +14,7 @@ from convexmpc.terminal import dlyap_terminal
 from plants.linearization import steady_input
 from plants.protocol import step_and_jacobians
 
-__all__ = ["SQPController", "NLMPC"]
+__all__ = ["NLMPC", "SQPController"]
 
 FloatArray = NDArray[np.float64]
 
@@ -137,7 +137,9 @@ class SQPController(SparseQPController):
             c = fk - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
             self._set_dynamics(A, B, c)
             if it == 0:
-                self._set_terminal(self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q, q_definite=self._q_definite))
+                self._set_terminal(
+                    self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q, q_definite=self._q_definite)
+                )
             self._flush()
             if it == 0:
                 if self.warm_start_mode == "shift" and self._last is not None:

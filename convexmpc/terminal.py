@@ -63,7 +63,6 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = No
     rho = spectral_radius(A)
     if rho >= 1.0 - 1e-12 or p is None:
         raise BoundsError(
-            f"A: the terminal weight from P - A'PA = Q needs a Schur-stable A, got spectral radius {rho:.6g}; "
-            "pass P= explicitly"
+            f"A: the terminal weight from P - A'PA = Q needs a Schur-stable A, got spectral radius {rho:.6g}; pass P= explicitly"
         )
     return p  # Q only semi-definite and A stable: P is PSD

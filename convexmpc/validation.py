@@ -16,12 +16,12 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError, WeightError
 
 __all__ = [
-    "as_vector",
     "as_matrix",
     "as_trajectory",
+    "as_vector",
     "check_in_box",
-    "check_psd",
     "check_positive_int",
+    "check_psd",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -95,8 +95,7 @@ def check_in_box(name: str, arr: FloatArray, lower: FloatArray, upper: FloatArra
     i = int(idx[-1])
     val = float(arr[tuple(idx)])
     raise BoundsError(
-        f"{name}: entry {tuple(int(j) for j in idx)} = {val:.6g} is outside "
-        f"[{float(lower[i]):.6g}, {float(upper[i]):.6g}]"
+        f"{name}: entry {tuple(int(j) for j in idx)} = {val:.6g} is outside [{float(lower[i]):.6g}, {float(upper[i]):.6g}]"
     )
 
 

@@ -5,12 +5,12 @@ from plants.protocol import ContinuousModel, Model, ModelPlant, Plant, step_and_
 from plants.quadruple_tank import NOMINAL_LEVELS, QuadrupleTank, TankParameters
 
 __all__ = [
+    "NOMINAL_LEVELS",
     "AffineModel",
     "ContinuousModel",
     "Model",
     "ModelPlant",
     "Plant",
-    "NOMINAL_LEVELS",
     "QuadrupleTank",
     "TankParameters",
     "linearize_step",

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from plants.protocol import ContinuousModel, Model
 
-__all__ = ["AffineModel", "zoh", "linearize_zoh", "linearize_zoh_batch", "linearize_step", "steady_input"]
+__all__ = ["AffineModel", "linearize_step", "linearize_zoh", "linearize_zoh_batch", "steady_input", "zoh"]
 
 FloatArray = NDArray[np.float64]
 

@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Model", "ContinuousModel", "Plant", "ModelPlant", "step_and_jacobians"]
+__all__ = ["ContinuousModel", "Model", "ModelPlant", "Plant", "step_and_jacobians"]
 
 FloatArray = NDArray[np.float64]
 

@@ -1,4 +1,4 @@
-"""The Torricelli quadruple tank (paper eqs. 10-13, Table 1 parameters).
+r"""The Torricelli quadruple tank (paper eqs. 10-13, Table 1 parameters).
 
 Levels ``h = (h1, h2, h3, h4)`` in metres, pump flows ``q = (qa, qb)`` in m³/h.  Pump a
 feeds tank 1 (fraction ``gamma_a``) and tank 4 (the rest); pump b feeds tank 2
@@ -6,10 +6,10 @@ feeds tank 1 (fraction ``gamma_a``) and tank 4 (the rest); pump b feeds tank 2
 
 .. math::
 
-    S \\dot h_1 &= -a_1 \\sqrt{2 g h_1} + a_3 \\sqrt{2 g h_3} + \\gamma_a q_a / 3600 \\\\
-    S \\dot h_2 &= -a_2 \\sqrt{2 g h_2} + a_4 \\sqrt{2 g h_4} + \\gamma_b q_b / 3600 \\\\
-    S \\dot h_3 &= -a_3 \\sqrt{2 g h_3} + (1 - \\gamma_b) q_b / 3600 \\\\
-    S \\dot h_4 &= -a_4 \\sqrt{2 g h_4} + (1 - \\gamma_a) q_a / 3600
+    S \dot h_1 &= -a_1 \sqrt{2 g h_1} + a_3 \sqrt{2 g h_3} + \gamma_a q_a / 3600 \\
+    S \dot h_2 &= -a_2 \sqrt{2 g h_2} + a_4 \sqrt{2 g h_4} + \gamma_b q_b / 3600 \\
+    S \dot h_3 &= -a_3 \sqrt{2 g h_3} + (1 - \gamma_b) q_b / 3600 \\
+    S \dot h_4 &= -a_4 \sqrt{2 g h_4} + (1 - \gamma_a) q_a / 3600
 
 Near-empty tanks: ``sqrt(h)`` is replaced below ``h_reg`` (1 mm by default) by the
 quadratic ``h (3 h_reg - h) / (2 h_reg^1.5)``, which matches value and slope at ``h_reg``
@@ -32,7 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
 
-__all__ = ["TankParameters", "QuadrupleTank", "NOMINAL_LEVELS"]
+__all__ = ["NOMINAL_LEVELS", "QuadrupleTank", "TankParameters"]
 
 FloatArray = NDArray[np.float64]
 
@@ -97,9 +97,9 @@ class TankParameters:
             val = getattr(self, name)
             if not (0.0 <= val <= 1.0):
                 raise BoundsError(f"{name}: expected a valve split in [0, 1], got {val!r}")
-        if any(lo >= hi for lo, hi in zip(self.h_min, self.h_max)):
+        if any(lo >= hi for lo, hi in zip(self.h_min, self.h_max, strict=False)):
             raise BoundsError(f"h_min/h_max: expected h_min < h_max, got {self.h_min} and {self.h_max}")
-        if any(lo >= hi for lo, hi in zip(self.q_min, self.q_max)):
+        if any(lo >= hi for lo, hi in zip(self.q_min, self.q_max, strict=False)):
             raise BoundsError(f"q_min/q_max: expected q_min < q_max, got {self.q_min} and {self.q_max}")
 
 
@@ -149,13 +149,19 @@ class QuadrupleTank:
         s = p.S
         # dh/dt = (k * phi(h)) @ M.T + q @ Bc.T, with k_i = a_i sqrt(2 g).
         m = np.array([[-1.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0], [0.0, 0.0, -1.0, 0.0], [0.0, 0.0, 0.0, -1.0]]) / s
-        bc = np.array(
-            [[p.gamma_a, 0.0], [0.0, p.gamma_b], [0.0, 1.0 - p.gamma_b], [1.0 - p.gamma_a, 0.0]]
-        ) / (3600.0 * s)
+        bc = np.array([[p.gamma_a, 0.0], [0.0, p.gamma_b], [0.0, 1.0 - p.gamma_b], [1.0 - p.gamma_a, 0.0]]) / (3600.0 * s)
         k = np.array(p.a) * math.sqrt(2.0 * p.g)
         e46 = np.hstack([np.eye(4), np.zeros((4, 2))])
         b46 = np.hstack([np.zeros((4, 4)), bc])
-        for name, arr in (("_m", m), ("_mt", m.T.copy()), ("_bc", bc), ("_bct", bc.T.copy()), ("_k", k), ("_e46", e46), ("_b46", b46)):
+        for name, arr in (
+            ("_m", m),
+            ("_mt", m.T.copy()),
+            ("_bc", bc),
+            ("_bct", bc.T.copy()),
+            ("_k", k),
+            ("_e46", e46),
+            ("_b46", b46),
+        ):
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "_x_min", _readonly(p.h_min))
@@ -238,7 +244,7 @@ class QuadrupleTank:
         if xa.ndim == 1 and ua.ndim == 1:
             return a, self._bc.copy()  # type: ignore[attr-defined]
         batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
-        return np.broadcast_to(a, batch + (4, 4)).copy(), np.broadcast_to(self._bc, batch + (4, 2)).copy()  # type: ignore[attr-defined]
+        return np.broadcast_to(a, (*batch, 4, 4)).copy(), np.broadcast_to(self._bc, (*batch, 4, 2)).copy()  # type: ignore[attr-defined]
 
     def derivatives_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``(derivatives, df/dh, df/dq)`` in one evaluation (used by the ZOH linearisation)."""
@@ -275,7 +281,7 @@ class QuadrupleTank:
         """
         xa, ua = self._check(x, u)
         batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
-        xa = np.broadcast_to(xa, batch + (4,))
+        xa = np.broadcast_to(xa, (*batch, 4))
         bu = ua @ self._bct  # type: ignore[attr-defined]
         h = self.dt / self.substeps
         e = self._e46  # type: ignore[attr-defined]  # [I | 0]
