@@ -1,0 +1,43 @@
+"""Every example runs as a script and prints what it promises (a smoke test, in CI)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+#: script -> regular expressions its output must match
+EXPECTED = {
+    "01_simulate_tank.py": [r"\(0\.50, 0\.75\) -> h3=0\.305 m, h4=1\.200 m, q=\(2\.201, 1\.361\)", r"after 1 h: 0\.\d mm"],
+    "02_lmpc_in_20_lines.py": [r"offset after 3000 s: \[", r"OSQP it\."],
+    "03_cvxpy_beside_fast_path.py": [r"largest difference in the plan: \d\.\de-(0[6-9]|1\d)", r"ratio \d+x"],
+    "04_ltv_vs_nonlinear.py": [r"NLMPC \(SQP, converged\)\s+sse =\s+0\.00\d\d mm", r"LMPC \(fixed linearisation\)\s+sse ="],
+    "05_bring_your_own_plant.py": [r"final angle 60\.0\d deg \(target 60\), status solved"],
+}
+
+
+def test_every_example_is_covered() -> None:
+    scripts = sorted(p.name for p in EXAMPLES.glob("[0-9][0-9]_*.py"))
+    assert scripts == sorted(EXPECTED), "add the new example to EXPECTED (and to examples/README.md)"
+    index = (EXAMPLES / "README.md").read_text()
+    for name in scripts:
+        assert name in index, f"{name} is missing from examples/README.md"
+
+
+@pytest.mark.parametrize("script", sorted(EXPECTED))
+def test_example_runs(script: str) -> None:
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / script)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=EXAMPLES.parent,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for pattern in EXPECTED[script]:
+        assert re.search(pattern, proc.stdout), f"{script}: no match for {pattern!r} in:\n{proc.stdout[-2000:]}"
