@@ -97,7 +97,9 @@ class SparseQPController:
         self._xr = np.zeros((self.horizon + 1, nx))
         self._ur = np.zeros((self.horizon, nu))
         self._cost_const = 0.0
+        self._cost_const_stages = 0.0
         self._q_dirty = True
+        self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     # ---- hooks -----------------------------------------------------------------------
@@ -210,11 +212,11 @@ class SparseQPController:
         self._write_offsets(c)
 
     def _set_terminal(self, P: FloatArray) -> None:
-        """Write a new terminal weight (values of the ``P`` matrix and the linear cost)."""
+        """Write a new terminal weight (values of the ``P`` matrix and the terminal part of ``q``)."""
         self._P_terminal = P
         self._Px[self.layout.P_idx] = P[self.layout.triu_x]
         self._Px_dirty = True
-        self._q_dirty = True
+        self._qN_dirty = True
 
     def _write_offsets(self, c: FloatArray) -> None:
         nx, N = self.problem.nx, self.horizon
@@ -229,15 +231,19 @@ class SparseQPController:
         pr = self.problem
         N = self.horizon
         backend = self._backend
-        if self._q_dirty:
+        nx = pr.nx
+        if self._q_dirty:  # references changed: the whole linear cost
             xr, ur = self._xr, self._ur
             self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
-            # constant of the cost, to report the paper's objective from OSQP's
-            self._cost_const = float(
-                np.einsum("ki,ij,kj->", xr[:N], pr.Q, xr[:N])
-                + xr[N] @ self._P_terminal @ xr[N]
-                + np.einsum("ki,ij,kj->", ur, pr.R, ur)
-            )
+            # constant of the cost (stage part), to report the paper's objective from OSQP's
+            self._cost_const_stages = float(np.einsum("ki,ij,kj->", xr[:N], pr.Q, xr[:N]) + np.einsum("ki,ij,kj->", ur, pr.R, ur))
+            self._qN_dirty = True
+        if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only
+            xN = self._xr[N]
+            pxN = self._P_terminal @ xN
+            self._q[N * nx : (N + 1) * nx] = -pxN
+            self._cost_const = self._cost_const_stages + float(xN @ pxN)
+            self._q_dirty = True
         if self._q_dirty or self._lu_dirty:
             backend.update(
                 q=self._q if self._q_dirty else None,
@@ -246,7 +252,7 @@ class SparseQPController:
             )
         if self._Px_dirty or self._Ax_dirty:
             backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
-        self._q_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     # ---- results -----------------------------------------------------------------------
     def _finish(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray) -> Solution:

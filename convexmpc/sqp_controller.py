@@ -126,14 +126,15 @@ class SQPController(SparseQPController):
         status = SolveStatus.MAX_ITER
         res: QPResult | None = None
         mu = 0.0
-        converged_step = np.inf
         n_qp = 0
+        nx = pr.nx
+        cost_here: tuple[float, FloatArray, FloatArray] | None = None  # cost, gradients at the iterate
+        # linearisation at the current iterate (recomputed only when a backtracked step was taken)
+        lin: tuple[FloatArray, FloatArray, FloatArray] | None = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
         for it in range(s.max_iter):
-            fk, A, B = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
-            if it > 0 and not s.line_search:
-                if converged_step < s.tol_step and np.abs(Xg[1:] - fk).max() < s.tol_defect:
-                    status = SolveStatus.SOLVED
-                    break
+            if lin is None:
+                lin = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
+            fk, A, B = lin
             c = fk - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
             self._set_dynamics(A, B, c)
             if it == 0:
@@ -160,39 +161,59 @@ class SQPController(SparseQPController):
             dX = Xq - Xg
             dX[0] = 0.0
             dU = Uq - Ug
+            last = it == s.max_iter - 1
+            if s.max_iter == 1 and not s.line_search:  # real-time iteration: one full step
+                Xg, Ug = Xg + dX, Ug + dU
+                status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+                break
+            # the full step, linearised there: needed by the merit function and by the next QP
+            Xt, Ut = Xg + dX, Ug + dU
+            lin_t = step_and_jacobians(model, Xt[:-1], Ut)  # type: ignore[arg-type]
             alpha = 1.0
             if s.line_search:
-                lam = np.abs(res.y[pr.nx : pr.nx + N * pr.nx]).max(initial=0.0) * 2.0
+                lam = np.abs(res.y[nx : nx + N * nx]).max(initial=0.0) * 2.0
                 mu = max(mu, 1.5 * lam + 1e-6)
                 defect0 = np.abs(Xg[1:] - fk).sum()
-                j0, gx, gu = self._cost(Xg, Ug, xr, ur)
+                if cost_here is None:
+                    cost_here = self._cost(Xg, Ug, xr, ur)
+                j0, gx, gu = cost_here
                 phi0 = j0 + mu * defect0
                 dphi = 2.0 * ((gx * dX).sum() + (gu * dU).sum()) - mu * defect0
+                ft = lin_t[0]
                 while True:
-                    Xt = Xg + alpha * dX
-                    Ut = Ug + alpha * dU
-                    ft = model.step(Xt[:-1], Ut)  # type: ignore[attr-defined]
-                    defect_t = np.abs(Xt[1:] - ft)
-                    phit = self._cost(Xt, Ut, xr, ur)[0] + mu * defect_t.sum()
+                    cost_t = self._cost(Xt, Ut, xr, ur)
+                    phit = cost_t[0] + mu * np.abs(Xt[1:] - ft).sum()
                     if dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha:
                         break
                     alpha *= 0.5
-                Xg, Ug = Xt, Ut
-                step_norm = alpha * max(np.abs(dX).max(), np.abs(dU).max())
-                if step_norm < s.tol_step and defect_t.max() < s.tol_defect:
+                    Xt, Ut = Xg + alpha * dX, Ug + alpha * dU
+                    ft = model.step(Xt[:-1], Ut)  # type: ignore[attr-defined]
+                cost_here = cost_t  # the cost and its gradient at the accepted point
+            Xg, Ug = Xt, Ut
+            if alpha == 1.0:
+                lin = lin_t
+                # KKT of the NLP at the new iterate with the QP's multipliers: the QP's own
+                # KKT hold exactly there, so the residual is the change of the Jacobians
+                # times the dynamics multipliers, plus the dynamics defect.
+                fn, An, Bn = lin_t
+                y = 2.0 * res.y[nx : nx + N * nx].reshape(N, nx)
+                stat = max(
+                    np.abs(np.einsum("kij,ki->kj", An[1:] - A[1:], y[1:])).max(initial=0.0),
+                    np.abs(np.einsum("kij,ki->kj", Bn - B, y)).max(),
+                )
+                defect = np.abs(Xg[1:] - fn).max()
+                if defect < s.tol_defect and stat < s.tol_kkt:
                     status = SolveStatus.SOLVED
                     break
             else:
-                Xg = Xg + dX
-                Ug = Ug + dU
-                converged_step = max(np.abs(dX).max(), np.abs(dU).max())
-                if s.max_iter == 1:
-                    status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
-                elif it == s.max_iter - 1 and converged_step < s.tol_step:
-                    # the cap is reached: check the last iterate here (no further linearisation follows)
-                    defect = np.abs(Xg[1:] - model.step(Xg[:-1], Ug)).max()  # type: ignore[attr-defined]
-                    if defect < s.tol_defect:
-                        status = SolveStatus.SOLVED
+                lin = None
+                defect = np.abs(Xg[1:] - ft).max()
+            step_norm = alpha * max(np.abs(dX).max(), np.abs(dU).max())
+            if step_norm < s.tol_step and defect < s.tol_defect:
+                status = SolveStatus.SOLVED
+                break
+            if last:
+                break
         self._mu = mu
         if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
             raise ConfigurationError("sqp.max_iter: no QP was solved")

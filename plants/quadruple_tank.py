@@ -159,6 +159,7 @@ class QuadrupleTank:
             ("_bc", bc),
             ("_bct", bc.T.copy()),
             ("_k", k),
+            ("_half_k", 0.5 * k),
             ("_e46", e46),
             ("_b46", b46),
         ):
@@ -216,6 +217,10 @@ class QuadrupleTank:
 
     def _f_jac(self, x: FloatArray, bu: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Derivative and its state Jacobian ``M diag(k phi'(x))``."""
+        if x.min() >= self.params.h_reg:  # plain sqrt: the usual case, fewer operations
+            root = np.sqrt(x)
+            f = (root * self._k) @ self._mt + bu  # type: ignore[attr-defined]
+            return f, self._m * (self._half_k / root)[..., None, :]  # type: ignore[attr-defined]
         phi, dphi = self._phi(x)
         f = (phi * self._k) @ self._mt + bu  # type: ignore[attr-defined]
         a = self._m * (dphi * self._k)[..., None, :]  # type: ignore[attr-defined]
@@ -286,24 +291,27 @@ class QuadrupleTank:
         h = self.dt / self.substeps
         e = self._e46  # type: ignore[attr-defined]  # [I | 0]
         b0 = self._b46  # type: ignore[attr-defined]  # [0 | Bc]
+        bcb = np.broadcast_to(self._bc, (*batch, 4, 2))  # type: ignore[attr-defined]
+        fj = self._f_jac
+        half = 0.5 * h
         total: FloatArray | None = None
         for _ in range(self.substeps):
-            k1, a1 = self._f_jac(xa, bu)
-            d1 = a1 @ e + b0
-            k2, a2 = self._f_jac(xa + (0.5 * h) * k1, bu)
-            d2 = a2 @ (e + (0.5 * h) * d1) + b0
-            k3, a3 = self._f_jac(xa + (0.5 * h) * k2, bu)
-            d3 = a3 @ (e + (0.5 * h) * d2) + b0
-            k4, a4 = self._f_jac(xa + h * k3, bu)
+            k1, a1 = fj(xa, bu)
+            d1 = np.concatenate([a1, bcb], axis=-1)  # a1 @ [I | 0] + [0 | Bc]
+            k2, a2 = fj(xa + half * k1, bu)
+            d2 = a2 @ (e + half * d1) + b0
+            k3, a3 = fj(xa + half * k2, bu)
+            d3 = a3 @ (e + half * d2) + b0
+            k4, a4 = fj(xa + h * k3, bu)
             d4 = a4 @ (e + h * d3) + b0
-            xa = xa + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            sub = e + (h / 6.0) * (d1 + 2.0 * d2 + 2.0 * d3 + d4)  # d x_next / d (x, u)
+            xa = xa + (h / 6.0) * (k1 + k4 + 2.0 * (k2 + k3))
+            sub = e + (h / 6.0) * (d1 + d4 + 2.0 * (d2 + d3))  # d x_next / d (x, u)
             if total is None:
                 total = sub
             else:  # chain rule: d/dx = Sx Tx, d/du = Sx Tu + Su
                 total = np.concatenate([sub[..., :4] @ total[..., :4], sub[..., :4] @ total[..., 4:] + sub[..., 4:]], axis=-1)
         jac = cast(FloatArray, total)  # substeps >= 1, so the loop ran
-        return xa, np.ascontiguousarray(jac[..., :4]), np.ascontiguousarray(jac[..., 4:])
+        return xa, jac[..., :4], jac[..., 4:]
 
     def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Jacobians ``(d step/dx, d step/du)`` of the RK4 step; batched."""

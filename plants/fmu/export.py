@@ -1,0 +1,47 @@
+"""Export the quadruple tank as an FMI 2.0 co-simulation FMU (with pythonfmu)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from convexmpc.errors import ConfigurationError
+
+__all__ = ["export_fmu"]
+
+_HERE = Path(__file__).resolve().parent
+
+
+def export_fmu(dest: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Build ``QuadrupleTankFMU.fmu`` at ``dest`` (a ``.fmu`` path).
+
+    The FMU contains the slave script and the ``plants`` and ``convexmpc`` packages; it
+    runs on any FMI 2.0 co-simulation master that can load pythonfmu FMUs, with numpy and
+    scipy available to its Python.  The file is written atomically; an existing file is
+    replaced only with ``overwrite``.
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    target = Path(dest)
+    if target.suffix != ".fmu":
+        raise ConfigurationError(f"dest: expected a path ending in .fmu, got {target}")
+    if target.exists() and not overwrite:
+        raise ConfigurationError(f"dest: {target} exists; pass overwrite=True to replace it")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    pkg_root = _HERE.parent.parent  # the folder holding plants/ and convexmpc/
+    with tempfile.TemporaryDirectory(prefix="convexmpc_fmu_") as tmp:
+        tmpd = Path(tmp)
+        # copy the packages without caches, so the FMU holds sources only
+        for pkg in ("plants", "convexmpc"):
+            shutil.copytree(pkg_root / pkg, tmpd / "pkgs" / pkg, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        built = FmuBuilder.build_FMU(
+            _HERE / "quadtank_slave.py",
+            dest=tmpd / "QuadrupleTankFMU.fmu",
+            project_files=[tmpd / "pkgs" / "plants", tmpd / "pkgs" / "convexmpc"],
+        )
+        staged = target.parent / f".{target.name}.tmp"
+        shutil.copyfile(built, staged)
+        os.replace(staged, target)
+    return target
