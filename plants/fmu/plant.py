@@ -215,7 +215,7 @@ class FMUPlant:
     def __del__(self) -> None:
         try:
             self.close()
-        except Exception:  # noqa: S110 - best effort at interpreter shutdown
+        except Exception:
             pass
 
     # ---- helpers -----------------------------------------------------------------------

@@ -1,19 +1,16 @@
-"""The FMU slave of the quadruple tank (built into an FMU by :func:`plants.fmu_export.export_fmu`).
+"""The FMU slave of the quadruple tank (built into an FMU by :func:`plants.fmu.export.export_fmu`).
 
 This file is the script pythonfmu packs into the FMU.  At run time the FMU's embedded
 Python imports it from the FMU's resources, together with the ``plants`` package (shipped
 in the FMU) and the host environment's numpy/scipy.
 
-Variables
----------
-parameters
-    ``plant`` (String: ``"torricelli"`` or ``"fine"``), ``noise`` (Boolean, fine plant's
-    level-sensor noise and quantisation), ``seed`` (Integer), ``h1_0`` .. ``h4_0`` (Real,
-    initial levels in m), ``dt`` (Real, internal step of the plant, s).
-inputs
-    ``qa``, ``qb``: pump flow commands, m³/h.
-outputs
-    ``h1`` .. ``h4``: true levels, m; ``y1`` .. ``y4``: measured levels, m.
+FMU variables:
+
+- parameters: ``plant`` (String: ``"torricelli"`` or ``"fine"``), ``noise`` (Boolean, fine plant's
+  level-sensor noise and quantisation), ``seed`` (Integer), ``h1_0`` .. ``h4_0`` (Real,
+  initial levels in m), ``dt`` (Real, internal step of the plant, s);
+- inputs: ``qa``, ``qb``, pump flow commands, m³/h;
+- outputs: ``h1`` .. ``h4``, true levels, m; ``y1`` .. ``y4``, measured levels, m.
 
 ``do_step`` advances the plant by whole multiples of ``dt``; a communication step that is
 not a multiple of ``dt`` is refused (the step returns False).
