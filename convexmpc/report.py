@@ -1,0 +1,172 @@
+"""Figures 2-5, trajectory CSVs and a Markdown report of a comparison run."""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from convexmpc.compare import PAPER_TABLE5, ControllerResult
+from convexmpc.io import atomic_write_text
+from convexmpc.schedule import Schedule
+
+__all__ = ["FIGURES", "plot_levels", "plot_phase", "write_report", "write_trajectory_csv"]
+
+#: file name -> (caption, kind, tank indices)
+FIGURES: dict[str, tuple[str, str, tuple[int, int]]] = {
+    "fig2_h1_h2.png": ("Fig. 2: h1 and h2 over time, with their references", "time", (0, 1)),
+    "fig3_h3_h4.png": ("Fig. 3: h3 and h4 over time, with their references", "time", (2, 3)),
+    "fig4_h2_vs_h1.png": ("Fig. 4: h2 over h1 (state trajectory), with the set-points", "phase", (0, 1)),
+    "fig5_h4_vs_h3.png": ("Fig. 5: h4 over h3 (state trajectory), with the set-points", "phase", (2, 3)),
+}
+
+#: colour and line style per controller (distinct styles, so overlapping curves stay visible)
+_STYLE = {
+    "LMPC": ("tab:blue", "-"),
+    "LTV-MPC": ("tab:orange", "--"),
+    "NLMPC": ("tab:green", "-."),
+    "NN-MPC": ("tab:red", ":"),
+}
+
+
+def _style(name: str) -> dict[str, str]:
+    base = name.split("+")[0]
+    colour, ls = _STYLE.get(base, ("tab:gray", "-"))
+    return {"color": colour, "ls": ls if "+" not in name else (0, (1, 1))}
+
+
+def _slug(name: str) -> str:
+    return name.lower().replace("-", "").replace("+", "_").replace(" ", "_")
+
+
+def write_trajectory_csv(result: ControllerResult, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """One row per sample: time, true and measured levels, inputs, references, step time."""
+    tr = result.trajectory
+    k = tr.u.shape[0]
+    nan_u = np.full((1, tr.u.shape[1]), np.nan)
+    cols = [
+        tr.t[:, None],
+        tr.x,
+        tr.y,
+        np.vstack([tr.u, nan_u]),
+        np.vstack([tr.x_ref, np.full((1, tr.x_ref.shape[1]), np.nan)]),
+        np.vstack([tr.u_ref, nan_u]),
+        np.append(tr.step_time * 1e3, np.nan)[:, None],
+    ]
+    header = (
+        "t_s,h1_m,h2_m,h3_m,h4_m,y1_m,y2_m,y3_m,y4_m,qa_m3h,qb_m3h,"
+        "h1_ref_m,h2_ref_m,h3_ref_m,h4_ref_m,qa_ref_m3h,qb_ref_m3h,step_ms"
+    )
+    buf = io.StringIO()
+    np.savetxt(buf, np.hstack(cols), delimiter=",", header=header, comments="", fmt="%.9g")
+    if k + 1 != tr.t.size:  # pragma: no cover - Trajectory invariant
+        raise ValueError("trajectory: inconsistent lengths")
+    return atomic_write_text(path, buf.getvalue(), overwrite=overwrite)
+
+
+def _figure():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_levels(results: Sequence[ControllerResult], tanks: tuple[int, int], path: str | os.PathLike[str]) -> Path:
+    """Two stacked panels: level of each tank over time for every controller, with the reference."""
+    plt = _figure()
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    for ax, i in zip(axes, tanks, strict=True):
+        ref = results[0].trajectory
+        ax.step(ref.t[:-1], ref.x_ref[:, i], where="post", color="k", ls="--", lw=1.2, label="reference")
+        for r in results:
+            ax.plot(r.trajectory.t, r.trajectory.x[:, i], lw=1.3, label=r.name, **_style(r.name))
+        ax.set_ylabel(f"h{i + 1} (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time (s)")
+    fig.suptitle(f"Water levels h{tanks[0] + 1} and h{tanks[1] + 1}")
+    fig.tight_layout()
+    return _save(fig, plt, path)
+
+
+def plot_phase(
+    results: Sequence[ControllerResult], tanks: tuple[int, int], schedule: Schedule, path: str | os.PathLike[str]
+) -> Path:
+    """State trajectory ``h_j`` over ``h_i`` for every controller, set-points marked."""
+    plt = _figure()
+    i, j = tanks
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    for r in results:
+        ax.plot(r.trajectory.x[:, i], r.trajectory.x[:, j], lw=1.2, label=r.name, **_style(r.name))
+    pts = np.array([seg.x_ref[[i, j]] for seg in schedule.segments])
+    ax.plot(pts[:, 0], pts[:, 1], "kx", ms=10, mew=2, label="set-points")
+    x0 = results[0].trajectory.x[0]
+    ax.plot(x0[i], x0[j], "ko", mfc="none", ms=8, label="start")
+    ax.set_xlabel(f"h{i + 1} (m)")
+    ax.set_ylabel(f"h{j + 1} (m)")
+    ax.set_title(f"h{j + 1} over h{i + 1}")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, plt, path)
+
+
+def _save(fig, plt, path: str | os.PathLike[str]) -> Path:  # type: ignore[no-untyped-def]
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, target)
+    return target
+
+
+def write_report(
+    results: Sequence[ControllerResult],
+    schedule: Schedule,
+    out: str | os.PathLike[str],
+    *,
+    plant_name: str,
+    table: str,
+    overwrite: bool = False,
+) -> Path:
+    """Write the CSVs, Figures 2-5 and ``report.md`` into the folder ``out``; return the report path."""
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    report = folder / "report.md"
+    if report.exists() and not overwrite:
+        from convexmpc.errors import ConfigurationError
+
+        raise ConfigurationError(f"out: {folder} already holds a report; pass --force to replace it")
+    for r in results:
+        write_trajectory_csv(r, folder / f"trajectory_{_slug(r.name)}.csv", overwrite=True)
+    for name, (_, kind, tanks) in FIGURES.items():
+        if kind == "time":
+            plot_levels(results, tanks, folder / name)
+        else:
+            plot_phase(results, tanks, schedule, folder / name)
+    lines = [
+        "# Four MPCs on the quadruple tank: comparison report",
+        "",
+        f"Plant: **{plant_name}**. Schedule: the paper's Table 3 ({schedule.duration:.0f} s, dt = 5 s), "
+        "initial levels 0.6 m. `sse_mm`: mean |h - h_ref| over the last 600 s of each segment and all four "
+        "tanks, averaged over segments (mm, true levels). Step times: wall time of `controller.step` alone.",
+        "",
+        "```",
+        table,
+        "```",
+        "",
+        "Paper (Table 5, Julia/JuMP/Ipopt on a Modelica plant): "
+        + ", ".join(f"{k} {v.sse_mm} mm / {v.step_s} s" for k, v in PAPER_TABLE5.items())
+        + ".",
+        "",
+    ]
+    for name, (caption, _, _) in FIGURES.items():
+        lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
+    lines += ["Trajectories: " + ", ".join(f"[{r.name}](trajectory_{_slug(r.name)}.csv)" for r in results), ""]
+    return atomic_write_text(report, "\n".join(lines), overwrite=True)
