@@ -32,7 +32,7 @@ _STYLE = {
 }
 
 
-def _style(name: str) -> dict[str, str]:
+def _style(name: str) -> dict[str, object]:
     base = name.split("+")[0]
     colour, ls = _STYLE.get(base, ("tab:gray", "-"))
     return {"color": colour, "ls": ls if "+" not in name else (0, (1, 1))}
