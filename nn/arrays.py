@@ -1,0 +1,134 @@
+"""Access to training arrays: validation, memory-mapped ``.npz``/``.npy``, chunked row gathers.
+
+The training data may be far larger than what should sit in memory (the paper-size set
+has ~8.3 M rows).  Everything here reads rows in chunks: :func:`chunks` gathers a chunk
+of (possibly shuffled) row indices at a time, reading memory maps in increasing row
+order, and checks the rows are finite.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, Protocol, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+
+__all__ = ["ArrayData", "as_arrays", "chunks", "open_arrays"]
+
+
+class ArrayData(Protocol):
+    """Any data set object with 2-D ``inputs`` (M, nu + nx) and ``targets`` (M, nx) arrays."""
+
+    @property
+    def inputs(self) -> NDArray[Any]: ...
+
+    @property
+    def targets(self) -> NDArray[Any]: ...
+
+
+def _npz_member(path: Path, key: str) -> NDArray[Any]:
+    """Memory-map an uncompressed ``.npz`` member; load it when it is compressed."""
+    name = f"{key}.npy"
+    with zipfile.ZipFile(path) as zf:
+        try:
+            info = zf.getinfo(name)
+        except KeyError as exc:
+            raise ConfigurationError(f"path: {path} has no array {key!r} (members: {zf.namelist()})") from exc
+        if info.compress_type != zipfile.ZIP_STORED:
+            with zf.open(info) as fh:
+                return np.asarray(np.lib.format.read_array(fh))
+        with open(path, "rb") as raw:
+            raw.seek(info.header_offset + 26)
+            n_name, n_extra = np.frombuffer(raw.read(4), dtype="<u2")
+            start = info.header_offset + 30 + int(n_name) + int(n_extra)
+            raw.seek(start)
+            version = np.lib.format.read_magic(raw)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(raw)
+            offset = raw.tell()
+    return np.memmap(path, dtype=dtype, mode="r", shape=shape, order="F" if fortran else "C", offset=offset)
+
+
+def open_arrays(
+    path: str | Path, *, inputs_key: str = "inputs", targets_key: str = "targets"
+) -> tuple[NDArray[Any], NDArray[Any]]:
+    """Open ``inputs`` and ``targets`` from an ``.npz`` file (``np.savez``) without reading them.
+
+    Uncompressed members are memory-mapped; compressed ones (``np.savez_compressed``)
+    have to be loaded.  A directory is read as ``inputs.npy`` and ``targets.npy`` inside
+    it, memory-mapped.
+    """
+    p = Path(path)
+    if p.is_dir():
+        try:
+            return np.load(p / f"{inputs_key}.npy", mmap_mode="r"), np.load(p / f"{targets_key}.npy", mmap_mode="r")
+        except FileNotFoundError as exc:
+            raise ConfigurationError(f"path: {p} must hold {inputs_key}.npy and {targets_key}.npy") from exc
+    if not p.is_file():
+        raise ConfigurationError(f"path: {p} does not exist")
+    return _npz_member(p, inputs_key), _npz_member(p, targets_key)
+
+
+def as_arrays(
+    data: NDArray[Any] | ArrayData | str | Path, targets: NDArray[Any] | None = None
+) -> tuple[NDArray[Any], NDArray[Any]]:
+    """Validate ``(inputs, targets)`` given as two arrays, a data set object or a path."""
+    if isinstance(data, (str, Path)):
+        inputs, tgt = open_arrays(data)
+    elif targets is None:
+        if not (hasattr(data, "inputs") and hasattr(data, "targets")):
+            raise ConfigurationError(
+                f"data: expected arrays (inputs, targets) or an object with .inputs and .targets, got {type(data).__name__}"
+            )
+        inputs, tgt = cast(ArrayData, data).inputs, cast(ArrayData, data).targets
+    else:
+        inputs, tgt = cast("NDArray[Any]", data), targets
+    if not isinstance(inputs, np.ndarray):
+        inputs = np.asarray(inputs, dtype=np.float32)
+    if not isinstance(tgt, np.ndarray):
+        tgt = np.asarray(tgt, dtype=np.float32)
+    if inputs.ndim != 2 or tgt.ndim != 2:
+        raise DimensionError(f"inputs, targets: expected 2-D arrays (M, nu + nx) and (M, nx), got {inputs.shape} and {tgt.shape}")
+    if inputs.shape[0] != tgt.shape[0]:
+        raise DimensionError(f"targets: expected {inputs.shape[0]} rows like inputs, got {tgt.shape[0]}")
+    if tgt.shape[1] >= inputs.shape[1]:
+        raise DimensionError(f"inputs: expected more columns (nu + nx) than targets (nx = {tgt.shape[1]}), got {inputs.shape[1]}")
+    if not (np.issubdtype(inputs.dtype, np.floating) and np.issubdtype(tgt.dtype, np.floating)):
+        raise DimensionError(f"inputs, targets: expected floating-point arrays, got {inputs.dtype} and {tgt.dtype}")
+    return inputs, tgt
+
+
+def _gather(arr: NDArray[Any], idx: NDArray[np.int64]) -> NDArray[np.float32]:
+    """Rows ``arr[idx]`` as float32; memory maps are read in increasing row order."""
+    if isinstance(arr, np.memmap):
+        order = np.argsort(idx, kind="stable")
+        block = np.asarray(arr[idx[order]], dtype=np.float32)
+        out = np.empty_like(block)
+        out[order] = block
+    else:
+        out = np.asarray(arr[idx], dtype=np.float32)
+    return out
+
+
+def chunks(
+    inputs: NDArray[Any], targets: NDArray[Any], idx: NDArray[np.int64], rows: int
+) -> Iterator[tuple[NDArray[np.float32], NDArray[np.float32]]]:
+    """Yield ``(inputs[idx_chunk], targets[idx_chunk])`` as float32, ``rows`` at a time, in ``idx`` order.
+
+    Raises
+    ------
+    NotFiniteError
+        If a gathered row holds NaN or infinity (the message lists the first such rows).
+    """
+    for start in range(0, idx.size, rows):
+        sel = idx[start : start + rows]
+        v, y = _gather(inputs, sel), _gather(targets, sel)
+        if not (np.isfinite(v).all() and np.isfinite(y).all()):
+            bad = sel[~(np.isfinite(v).all(axis=1) & np.isfinite(y).all(axis=1))]
+            raise NotFiniteError(f"inputs, targets: expected finite values, got NaN or inf in rows {bad[:5].tolist()}")
+        yield v, y

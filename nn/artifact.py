@@ -1,0 +1,354 @@
+"""Saving and loading a trained network: weights plus a JSON model card.
+
+An artifact is two files with one stem: ``<stem>.safetensors`` (the ``state_dict``,
+including the normalisation buffers; ``<stem>.pt`` written by ``torch.save`` and read
+with ``torch.load(weights_only=True)`` when ``safetensors`` is not installed) and
+``<stem>.json``, the card: architecture, normalisation, ``dt``, the plant fingerprint and
+data hash given by the caller, metrics and training settings, library versions, the
+creation time and the sha256 of the weights file.
+
+Both files are written atomically (temporary file in the same folder, then
+``os.replace``), weights first, and nothing is overwritten unless ``overwrite=True``.
+:func:`load_network` refuses, with :class:`ArtifactError` saying what mismatched and how
+to fix it, a card or weights file that is truncated or corrupt, weights whose sha256 or
+tensor shapes differ from the card's, and a card whose plant fingerprint, ``dt`` or
+architecture differ from what the caller expects.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import platform
+import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from convexmpc.errors import ConfigurationError
+from nn.network import FNN, Architecture, Normalization
+from nn.train import TrainResult
+
+__all__ = [
+    "CARD_FORMAT",
+    "ArtifactError",
+    "ArtifactPaths",
+    "ModelCard",
+    "hash_arrays",
+    "load_network",
+    "read_card",
+    "save_network",
+]
+
+#: Version of the card layout written by :func:`save_network`.
+CARD_FORMAT = 1
+
+_st: Any
+try:  # optional: safetensors is the preferred weights format
+    import safetensors.torch as _st
+except ImportError:  # pragma: no cover - exercised only without safetensors
+    _st = None
+
+
+class ArtifactError(ConfigurationError):
+    """A saved network does not match its card, is damaged, or is not the expected one."""
+
+
+@dataclass(frozen=True)
+class ArtifactPaths:
+    """Where an artifact lives: the card and the weights file."""
+
+    card: Path
+    weights: Path
+
+
+@dataclass(frozen=True)
+class ModelCard:
+    """The parsed JSON card of a saved network (see module docstring)."""
+
+    architecture: Architecture
+    normalization: Normalization
+    dt: float
+    plant_fingerprint: str
+    data_hash: str
+    metrics: dict[str, Any]
+    training: dict[str, Any]
+    versions: dict[str, str]
+    created: str
+    weights_file: str
+    weights_sha256: str
+    weights_format: str
+    tensor_shapes: dict[str, list[int]]
+    format: int = CARD_FORMAT
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary."""
+        return {
+            "format": self.format,
+            "architecture": self.architecture.to_dict(),
+            "normalization": self.normalization.to_dict(),
+            "dt": self.dt,
+            "plant_fingerprint": self.plant_fingerprint,
+            "data_hash": self.data_hash,
+            "metrics": self.metrics,
+            "training": self.training,
+            "versions": self.versions,
+            "created": self.created,
+            "weights_file": self.weights_file,
+            "weights_sha256": self.weights_sha256,
+            "weights_format": self.weights_format,
+            "tensor_shapes": self.tensor_shapes,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelCard:
+        """Inverse of :meth:`to_dict` (raises KeyError/TypeError/ValueError on a bad card)."""
+        return cls(
+            format=int(d["format"]),
+            architecture=Architecture.from_dict(d["architecture"]),
+            normalization=Normalization.from_dict(d["normalization"]),
+            dt=float(d["dt"]),
+            plant_fingerprint=str(d["plant_fingerprint"]),
+            data_hash=str(d["data_hash"]),
+            metrics=dict(d["metrics"]),
+            training=dict(d["training"]),
+            versions=dict(d["versions"]),
+            created=str(d["created"]),
+            weights_file=str(d["weights_file"]),
+            weights_sha256=str(d["weights_sha256"]),
+            weights_format=str(d["weights_format"]),
+            tensor_shapes={k: [int(n) for n in v] for k, v in d["tensor_shapes"].items()},
+        )
+
+
+def hash_arrays(*arrays: NDArray[Any], chunk_rows: int = 1 << 18) -> str:
+    """``"sha256:<hex>"`` of arrays' shapes, dtypes and bytes, read in row chunks (memory maps welcome)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        for start in range(0, max(a.shape[0], 1), chunk_rows):
+            h.update(np.ascontiguousarray(a[start : start + chunk_rows]).tobytes())
+    return "sha256:" + h.hexdigest()
+
+
+def _paths(path: str | os.PathLike[str]) -> ArtifactPaths:
+    p = Path(path)
+    if p.suffix in (".json", ".safetensors", ".pt"):
+        p = p.with_suffix("")
+    ext = ".safetensors" if _st is not None else ".pt"
+    return ArtifactPaths(card=p.with_name(p.name + ".json"), weights=p.with_name(p.name + ext))
+
+
+def _atomic_write_bytes(target: Path, data: bytes) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _versions() -> dict[str, str]:
+    import convexmpc
+
+    v = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "convexmpc": convexmpc.__version__,
+    }
+    if _st is not None:
+        import safetensors
+
+        v["safetensors"] = safetensors.__version__
+    return v
+
+
+def save_network(
+    path: str | os.PathLike[str],
+    network: FNN,
+    *,
+    dt: float,
+    plant_fingerprint: str,
+    data_hash: str,
+    result: TrainResult | None = None,
+    overwrite: bool = False,
+) -> ArtifactPaths:
+    """Write ``network`` as ``<stem>.safetensors`` + ``<stem>.json`` (atomically, weights first).
+
+    Parameters
+    ----------
+    path
+        The stem, or either file's name (``models/fnn_10x3``, ``models/fnn_10x3.json``).
+    network
+        The trained network (its buffers hold the normalisation).
+    dt
+        Sampling period the network predicts over, s.
+    plant_fingerprint, data_hash
+        Strings identifying the plant the data came from and the data set (see
+        :func:`hash_arrays`); :func:`load_network` compares the fingerprint.
+    result
+        The training result, for metrics and settings on the card.
+    overwrite
+        Replace existing files; otherwise an existing card or weights file raises.
+
+    Raises
+    ------
+    ConfigurationError
+        If a file exists and ``overwrite`` is false, or an argument is invalid.
+    """
+    if not isinstance(network, FNN):
+        raise ConfigurationError(f"network: expected an nn.network.FNN, got {type(network).__name__}")
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ConfigurationError(f"dt: expected a finite positive number of seconds, got {dt!r}")
+    for name, val in (("plant_fingerprint", plant_fingerprint), ("data_hash", data_hash)):
+        if not isinstance(val, str) or not val:
+            raise ConfigurationError(f"{name}: expected a non-empty string, got {val!r}")
+    paths = _paths(path)
+    for p in (paths.weights, paths.card):
+        if p.exists() and not overwrite:
+            raise ConfigurationError(f"path: {p} exists; pass overwrite=True to replace it")
+    tensors = {k: v.detach().cpu().to(torch.float32).contiguous() for k, v in network.state_dict().items()}
+    if _st is not None:
+        blob: bytes = _st.save(tensors, metadata={"format": f"convexmpc-fnn-{CARD_FORMAT}"})
+        fmt = "safetensors"
+    else:  # pragma: no cover
+        buf = io.BytesIO()
+        torch.save(tensors, buf)
+        blob, fmt = buf.getvalue(), "torch"
+    card = ModelCard(
+        architecture=network.architecture,
+        normalization=network.normalization,
+        dt=float(dt),
+        plant_fingerprint=plant_fingerprint,
+        data_hash=data_hash,
+        metrics=result.metrics() if result is not None else {},
+        training=result.settings.to_dict() if result is not None else {},
+        versions=_versions(),
+        created=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        weights_file=paths.weights.name,
+        weights_sha256=hashlib.sha256(blob).hexdigest(),
+        weights_format=fmt,
+        tensor_shapes={k: list(v.shape) for k, v in tensors.items()},
+    )
+    _atomic_write_bytes(paths.weights, blob)
+    _atomic_write_bytes(paths.card, (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8"))
+    return paths
+
+
+def read_card(path: str | os.PathLike[str]) -> ModelCard:
+    """Parse the card of an artifact (stem or file name); :class:`ArtifactError` if unreadable."""
+    card_path = _paths(path).card
+    try:
+        text = card_path.read_text(encoding="utf-8")
+    except FileNotFoundError as exc:
+        raise ArtifactError(f"path: no model card at {card_path}; save the network with nn.artifact.save_network") from exc
+    try:
+        card = ModelCard.from_dict(json.loads(text))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ArtifactError(f"path: the model card {card_path} is truncated or corrupt ({exc}); re-save the network") from exc
+    if card.format != CARD_FORMAT:
+        raise ArtifactError(f"path: card format {card.format} at {card_path} is not supported (expected {CARD_FORMAT})")
+    return card
+
+
+def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError as exc:
+        raise ArtifactError(f"path: weights file {path} named by the card is missing") from exc
+    digest = hashlib.sha256(blob).hexdigest()
+    if digest != card.weights_sha256:
+        raise ArtifactError(
+            f"path: weights file {path} has sha256 {digest[:16]}..., the card records {card.weights_sha256[:16]}...: "
+            "the file was modified, truncated or belongs to another card; re-save the network"
+        )
+    try:
+        if card.weights_format == "safetensors":
+            if _st is None:  # pragma: no cover
+                raise ArtifactError("path: the weights are safetensors; install the 'safetensors' package to load them")
+            return dict(_st.load(blob))
+        return dict(torch.load(io.BytesIO(blob), weights_only=True))
+    except ArtifactError:
+        raise
+    except Exception as exc:  # the parsers raise assorted types on damaged input
+        raise ArtifactError(f"path: weights file {path} is corrupt ({exc}); re-save the network") from exc
+
+
+def load_network(
+    path: str | os.PathLike[str],
+    *,
+    plant_fingerprint: str | None,
+    dt: float | None,
+    architecture: Architecture | None = None,
+    nx: int | None = None,
+    nu: int | None = None,
+) -> tuple[FNN, ModelCard]:
+    """Load a network saved by :func:`save_network`, refusing one that does not match.
+
+    Parameters
+    ----------
+    path
+        The stem or either file's name.
+    plant_fingerprint, dt
+        What the caller expects; pass None explicitly to skip a check.
+    architecture, nx, nu
+        Optional expected architecture, or just its state/input sizes.
+
+    Returns
+    -------
+    network, card
+        The network in eval mode (CPU, float32) and its card.
+
+    Raises
+    ------
+    ArtifactError
+        On a missing, truncated or corrupt file, a sha256 or tensor-shape mismatch between
+        the weights and the card, or a card that differs from the expectations.
+    """
+    card = read_card(path)
+    where = _paths(path).card
+    if plant_fingerprint is not None and card.plant_fingerprint != plant_fingerprint:
+        raise ArtifactError(
+            f"plant_fingerprint: the network at {where} was trained for plant {card.plant_fingerprint!r}, "
+            f"expected {plant_fingerprint!r}; retrain on data from this plant or load the matching artifact"
+        )
+    if dt is not None and not math.isclose(card.dt, float(dt), rel_tol=1e-12, abs_tol=0.0):
+        raise ArtifactError(
+            f"dt: the network at {where} predicts over {card.dt} s, expected {dt} s; retrain at this sampling period"
+        )
+    arch = card.architecture
+    if architecture is not None and arch != architecture:
+        raise ArtifactError(f"architecture: the card at {where} describes {arch}, expected {architecture}")
+    for name, want, have in (("nx", nx, arch.nx), ("nu", nu, arch.nu)):
+        if want is not None and want != have:
+            raise ArtifactError(f"{name}: the network at {where} has {name} = {have}, expected {want}")
+    expected_shapes = {k: list(v) for k, v in arch.tensor_shapes().items()}
+    if card.tensor_shapes != expected_shapes:
+        raise ArtifactError(f"path: the card at {where} lists tensor shapes {card.tensor_shapes} inconsistent with {arch}")
+    weights_path = where.with_name(card.weights_file)
+    tensors = _read_weights(weights_path, card)
+    shapes = {k: list(v.shape) for k, v in tensors.items()}
+    if shapes != expected_shapes:
+        raise ArtifactError(
+            f"path: tensors in {weights_path} have shapes {shapes}, the card's architecture needs {expected_shapes}"
+        )
+    net = FNN(arch, card.normalization, generator=torch.Generator())  # weights replaced below
+    net.load_state_dict(tensors)
+    if net.normalization != card.normalization:
+        raise ArtifactError(f"path: the normalisation buffers in {weights_path} differ from the card's; re-save the network")
+    return net.eval(), card

@@ -1,0 +1,244 @@
+r"""A trained network as a prediction model (:class:`plants.protocol.Model`).
+
+:class:`NetworkModel` wraps an :class:`~nn.network.FNN` with the sampling period and the
+state/input bounds of the plant it imitates.  ``step`` and the Jacobians are batched over
+leading axes like every model.
+
+Two Jacobian paths give the same numbers (to rounding, in float64):
+
+``"numpy"`` (default)
+    The weights are exported once to float64 numpy arrays with the standardisation folded
+    into the first and last layers, so the network is a plain MLP
+    ``y = W_L s(... s(W_0 v + b_0) ...) + b_L (+ x)``.  The Jacobian is the chain rule
+    ``W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0`` with
+    ``silu'(z) = sigma(z) (1 + z (1 - sigma(z)))``: a few small matrix products per layer
+    for the whole batch, fast enough inside an MPC step.
+``"autograd"``
+    A float64 copy of the torch module differentiated by
+    ``torch.func.vmap(torch.func.jacrev(...))`` over all points in one call: the reference.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import expit
+
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+from nn.network import FNN
+
+__all__ = ["JacobianPath", "NetworkModel"]
+
+FloatArray = NDArray[np.float64]
+JacobianPath = Literal["numpy", "autograd"]
+
+
+def _bound(value: ArrayLike, n: int, name: str) -> FloatArray:
+    arr = np.array(value, dtype=np.float64).reshape(-1)
+    if arr.shape != (n,):
+        raise DimensionError(f"{name}: expected shape ({n},), got {arr.shape}")
+    if np.isnan(arr).any():
+        raise NotFiniteError(f"{name}: expected numbers (infinite bounds allowed), got NaN")
+    arr.flags.writeable = False
+    return arr
+
+
+class NetworkModel:
+    """The trained FNN as a discrete-time model ``x_next = step(x, u)`` over ``dt``.
+
+    Parameters
+    ----------
+    network
+        The trained one-step predictor (input ``cat(u, x)``).
+    dt
+        Sampling period the network was trained for, s.
+    x_min, x_max, u_min, u_max
+        Bounds of the states and inputs (those of the plant the data came from).
+    jacobians
+        ``"numpy"`` (analytic, default) or ``"autograd"`` (torch.func reference).
+    nominal_state
+        Optional state at which controllers make their first linearisation.
+
+    Examples
+    --------
+    >>> model = NetworkModel.like(plant, network)          # doctest: +SKIP
+    >>> A, B = model.jacobians(X[:-1], U)                   # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        network: FNN,
+        *,
+        dt: float,
+        x_min: ArrayLike,
+        x_max: ArrayLike,
+        u_min: ArrayLike,
+        u_max: ArrayLike,
+        jacobians: JacobianPath = "numpy",
+        nominal_state: ArrayLike | None = None,
+    ) -> None:
+        if not isinstance(network, FNN):
+            raise ConfigurationError(f"network: expected an nn.network.FNN, got {type(network).__name__}")
+        if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
+            raise ConfigurationError(f"dt: expected a finite positive number of seconds, got {dt!r}")
+        if jacobians not in ("numpy", "autograd"):
+            raise ConfigurationError(f"jacobians: expected 'numpy' or 'autograd', got {jacobians!r}")
+        arch = network.architecture
+        self._nx, self._nu, self._dt = arch.nx, arch.nu, float(dt)
+        self._x_min, self._x_max = _bound(x_min, arch.nx, "x_min"), _bound(x_max, arch.nx, "x_max")
+        self._u_min, self._u_max = _bound(u_min, arch.nu, "u_min"), _bound(u_max, arch.nu, "u_max")
+        self.jacobian_path: JacobianPath = jacobians
+        self._nominal = None if nominal_state is None else _bound(nominal_state, arch.nx, "nominal_state")
+        self.residual = arch.residual
+        # float64 torch copy for the autograd path
+        self._torch = copy.deepcopy(network).to(device="cpu", dtype=torch.float64).eval()
+        for p in self._torch.parameters():
+            p.requires_grad_(False)
+        # numpy export with the standardisation folded into the outer layers
+        layers = [(lyr.weight.numpy().copy(), lyr.bias.numpy().copy()) for lyr in self._torch.linears()]
+        net = self._torch
+        in_mean, in_std = net.in_mean.numpy(), net.in_std.numpy()
+        out_mean, out_std = net.out_mean.numpy(), net.out_std.numpy()
+        w0, b0 = layers[0]
+        layers[0] = (w0 / in_std, b0 - (w0 / in_std) @ in_mean)
+        wl, bl = layers[-1]
+        layers[-1] = (wl * out_std[:, None], bl * out_std + out_mean)
+        # store transposed weights (rows are points): z = h @ W.T + b
+        self._wt = [np.ascontiguousarray(w.T) for w, _ in layers]
+        self._b = [b for _, b in layers]
+        self._w = [np.ascontiguousarray(w) for w, _ in layers]
+
+    @classmethod
+    def like(cls, plant: Any, network: FNN, **kwargs: Any) -> NetworkModel:
+        """A model with the ``dt`` and bounds (and ``nominal_state``, if any) of ``plant``."""
+        kwargs.setdefault("nominal_state", getattr(plant, "nominal_state", None))
+        return cls(network, dt=plant.dt, x_min=plant.x_min, x_max=plant.x_max, u_min=plant.u_min, u_max=plant.u_max, **kwargs)
+
+    # ---- protocol attributes ----------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        """Number of states."""
+        return self._nx
+
+    @property
+    def nu(self) -> int:
+        """Number of inputs."""
+        return self._nu
+
+    @property
+    def dt(self) -> float:
+        """Sampling period, s."""
+        return self._dt
+
+    @property
+    def x_min(self) -> FloatArray:
+        """Lower state bounds."""
+        return self._x_min
+
+    @property
+    def x_max(self) -> FloatArray:
+        """Upper state bounds."""
+        return self._x_max
+
+    @property
+    def u_min(self) -> FloatArray:
+        """Lower input bounds."""
+        return self._u_min
+
+    @property
+    def u_max(self) -> FloatArray:
+        """Upper input bounds."""
+        return self._u_max
+
+    @property
+    def nominal_state(self) -> FloatArray:
+        """First linearisation point for controllers (given, else the middle of the state box)."""
+        if self._nominal is not None:
+            return self._nominal
+        return 0.5 * (self._x_min + self._x_max)
+
+    # ---- evaluation -------------------------------------------------------------------------
+    def _inputs(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
+        xa = np.asarray(x, dtype=np.float64)
+        ua = np.asarray(u, dtype=np.float64)
+        if xa.shape[-1:] != (self._nx,):
+            raise DimensionError(f"x: expected shape (..., {self._nx}), got {xa.shape}")
+        if ua.shape[-1:] != (self._nu,):
+            raise DimensionError(f"u: expected shape (..., {self._nu}), got {ua.shape}")
+        try:
+            batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
+        except ValueError as exc:
+            raise DimensionError(f"x, u: leading shapes {xa.shape[:-1]} and {ua.shape[:-1]} do not broadcast") from exc
+        v = np.empty((*batch, self._nu + self._nx))
+        v[..., : self._nu] = ua
+        v[..., self._nu :] = xa
+        v = v.reshape(-1, self._nu + self._nx)
+        if not np.isfinite(v).all():
+            raise NotFiniteError("x, u: expected finite states and inputs, got NaN or inf")
+        return v, batch
+
+    def _forward(self, v: FloatArray, need_slopes: bool) -> tuple[FloatArray, list[FloatArray]]:
+        h = v
+        slopes: list[FloatArray] = []
+        last = len(self._wt) - 1
+        for i in range(last):
+            z = h @ self._wt[i] + self._b[i]
+            s = expit(z)
+            h = z * s
+            if need_slopes:
+                slopes.append(s * (1.0 + z * (1.0 - s)))
+        y = h @ self._wt[last] + self._b[last]
+        if self.residual:
+            y += v[:, self._nu :]
+        return y, slopes
+
+    def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        """Predicted state after ``dt``, shape ``broadcast(x, u)[:-1] + (nx,)``."""
+        v, batch = self._inputs(x, u)
+        y, _ = self._forward(v, need_slopes=False)
+        return y.reshape(*batch, self._nx)
+
+    def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(step(x, u), d step/dx, d step/du)``, batched; the path set by ``jacobians``."""
+        if self.jacobian_path == "autograd":
+            return self.step_and_jacobians_autograd(x, u)
+        v, batch = self._inputs(x, u)
+        y, slopes = self._forward(v, need_slopes=True)
+        w = self._w
+        j = w[-1] * slopes[-1][:, None, :]  # (n, nx, h_last)
+        for i in range(len(w) - 2, 0, -1):
+            j = (j @ w[i]) * slopes[i - 1][:, None, :]
+        j = j @ w[0]  # (n, nx, nu + nx)
+        a = j[:, :, self._nu :]
+        if self.residual:
+            a += np.eye(self._nx)
+        nx, nu = self._nx, self._nu
+        return y.reshape(*batch, nx), a.reshape(*batch, nx, nx), j[:, :, :nu].reshape(*batch, nx, nu)
+
+    def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """``(d step/dx, d step/du)`` of shapes ``(..., nx, nx)`` and ``(..., nx, nu)``."""
+        _, a, b = self.step_and_jacobians(x, u)
+        return a, b
+
+    def step_and_jacobians_autograd(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The autograd reference: ``vmap(jacrev)`` of the float64 torch network, one batched call."""
+        v, batch = self._inputs(x, u)
+        net = self._torch
+
+        def f(point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            out = net(point)
+            return out, out
+
+        with torch.no_grad():
+            jac, out = torch.func.vmap(torch.func.jacrev(f, has_aux=True))(torch.from_numpy(v))
+        j = jac.numpy()
+        nx, nu = self._nx, self._nu
+        return (
+            out.numpy().reshape(*batch, nx),
+            np.ascontiguousarray(j[:, :, nu:]).reshape(*batch, nx, nx),
+            np.ascontiguousarray(j[:, :, :nu]).reshape(*batch, nx, nu),
+        )
