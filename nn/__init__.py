@@ -1,5 +1,7 @@
-"""Neural-network prediction models: the feedforward one-step predictor, training, the sweep,
-artefacts, and the network as a :class:`plants.protocol.Model` for the SQP core.
+"""Neural-network prediction models.
+
+The feedforward one-step predictor, training, the sweep, artefacts, and the network as a
+:class:`plants.protocol.Model` for the SQP core.
 
 Importing :mod:`nn` imports torch; the MPC toolkit itself does not need it.
 """
