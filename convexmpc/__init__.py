@@ -17,6 +17,7 @@ from convexmpc.errors import (
 )
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
+from convexmpc.nnmpc import NNMPC
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import MPCProblem
 from convexmpc.schedule import Schedule, Segment
@@ -29,6 +30,7 @@ __all__ = [
     "LMPC",
     "LTVMPC",
     "NLMPC",
+    "NNMPC",
     "BoundsError",
     "ConfigurationError",
     "ConvexMPCError",
