@@ -12,11 +12,16 @@ PLANT_NAMES = ("torricelli", "fine")
 
 
 def make_plant(name: str, noise: bool, dt: float) -> Plant:
-    """Build the plant the FMU simulates: ``"torricelli"`` (exact model) or ``"fine"`` (multi-physics)."""
+    """Build the plant the FMU simulates: ``"torricelli"`` (exact model) or ``"fine"`` (multi-physics).
+
+    ``noise`` switches the fine plant's level-sensor noise and quantisation on (all its
+    physical effects are always on); the Torricelli plant is exact either way.
+    """
     if name == "torricelli":
         return ModelPlant(QuadrupleTank(dt=dt))
     if name == "fine":
-        from plants.fine_tank import FinePlant  # the fine-scale plant
+        from plants.fine_params import FineEffects
+        from plants.fine_tank import FinePlant
 
-        return FinePlant.default(noise=noise, dt=dt)
+        return FinePlant(effects=FineEffects.all_on() if noise else FineEffects.noise_free(), dt=dt)
     raise ConfigurationError(f"plant: expected one of {PLANT_NAMES}, got {name!r}")
