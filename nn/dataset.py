@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 from convexmpc.errors import ConfigurationError
 from nn.excitation import ExcitationSettings, excitation
 
-__all__ = ["DataSet", "generate_dataset", "load_dataset", "CARD_VERSION"]
+__all__ = ["CARD_VERSION", "DataSet", "generate_dataset", "load_dataset"]
 
 CARD_VERSION = 1
 

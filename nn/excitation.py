@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError, DimensionError
 
-__all__ = ["ExcitationSettings", "prbs_bits", "excitation"]
+__all__ = ["ExcitationSettings", "excitation", "prbs_bits"]
 
 FloatArray = NDArray[np.float64]
 
@@ -77,12 +77,12 @@ class ExcitationSettings:
     @property
     def prbs_samples(self) -> int:
         """Samples of the PRBS phase."""
-        return int(round(self.prbs_days * 86400.0 / self.dt))
+        return round(self.prbs_days * 86400.0 / self.dt)
 
     @property
     def constant_samples(self) -> int:
         """Samples of the random-constant phase."""
-        return int(round(self.constant_days * 86400.0 / self.dt))
+        return round(self.constant_days * 86400.0 / self.dt)
 
     def to_dict(self) -> dict[str, float | int]:
         """Plain dictionary (for data-set cards)."""
@@ -136,8 +136,8 @@ def excitation(settings: ExcitationSettings, u_min: ArrayLike, u_max: ArrayLike,
     rng = np.random.default_rng(seed)
     n_prbs = -(-settings.prbs_samples // runs)
     n_const = -(-settings.constant_samples // runs)
-    per_switch = int(round(settings.prbs_period / settings.dt))
-    per_hold = int(round(settings.hold_period / settings.dt))
+    per_switch = round(settings.prbs_period / settings.dt)
+    per_hold = round(settings.hold_period / settings.dt)
     out = np.empty((n_prbs + n_const, runs, 2))
     period = (1 << settings.register) - 1
     for r in range(runs):
