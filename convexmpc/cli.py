@@ -39,14 +39,72 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument(
         "--plant",
-        default="torricelli",
-        choices=sorted(PLANTS),
-        help="simulated plant (default: torricelli, the controllers' own model)",
+        default="fine",
+        metavar="PLANT",
+        help=(
+            f"simulated plant: {', '.join(sorted(PLANTS))} or fmu:PATH (an FMU exported by 'convexmpc export-fmu'); "
+            "default: fine, the fine-scale multi-physics tank"
+        ),
+    )
+    cmp_.add_argument("--noise", action="store_true", help="switch the fine plant's level-sensor noise and quantisation on")
+    cmp_.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    cmp_.add_argument(
+        "--out", metavar="DIR", help="also write results.json, per-controller trajectory CSVs, Figures 2-5 and report.md to DIR"
     )
     cmp_.add_argument("--horizon", type=int, default=5, help="prediction horizon N in samples of 5 s (default: 5)")
     cmp_.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH")
     cmp_.add_argument("--force", action="store_true", help="allow --json to replace an existing file")
     cmp_.add_argument("--progress", action="store_true", help="show a progress bar per controller")
+
+    gen = sub.add_parser(
+        "generate-data",
+        help="simulate the identification experiment (paper Table 2) on the fine plant and write a data set",
+        description=(
+            "Excite both pumps with a PRBS (switching every 500 s between q_min and q_max), then random constant "
+            "levels (uniform, held 1200 s), on the fine-scale plant with every effect on (sensor noise and "
+            "quantisation included), sampled every 5 s. Writes OUT/inputs.npy (rows cat(u_k, y_k)), "
+            "OUT/targets.npy (rows y_(k+1)) and OUT/card.json, y being the measured levels."
+        ),
+    )
+    gen.add_argument("--out", required=True, metavar="DIR", help="folder to create")
+    gen.add_argument("--profile", default="quick", choices=("quick", "paper"), help="quick: 1 + 15 days; paper: 30 + 450 days")
+    gen.add_argument(
+        "--runs", type=int, default=None, help="parallel runs the experiment is split across (default: the profile's)"
+    )
+    gen.add_argument("--seed", type=int, default=0, help="seed of the excitation, initial levels and sensor noise (default 0)")
+    gen.add_argument("--force", action="store_true", help="replace an existing data set")
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    fmu = sub.add_parser(
+        "export-fmu",
+        help="export the quadruple tank (fine-scale or Torricelli) as an FMI 2.0 co-simulation FMU",
+        description=(
+            "Build an FMI 2.0 co-simulation FMU (pythonfmu) of the quadruple tank. Parameters: plant "
+            "('fine' or 'torricelli'), noise, seed, h1_0..h4_0, dt; inputs qa, qb (m3/h); outputs h1..h4 (true "
+            "levels, m) and y1..y4 (measured). Use it with 'convexmpc compare --plant fmu:PATH'."
+        ),
+    )
+    fmu.add_argument("--out", required=True, metavar="PATH", help="the .fmu file to write")
+    fmu.add_argument("--force", action="store_true", help="replace an existing file")
+
+    idf = sub.add_parser(
+        "identify",
+        help="train the paper's 9 networks on a data set, print Table 4, save the selected one",
+        description=(
+            "Train 1-3 hidden layers x 5/10/15 SiLU neurons (RAdam, batch 128, 80/20 train/test split, "
+            "training part re-split 90/10 every 20 epochs), select the lowest validation MSE, print Table 4 "
+            "and save OUT.safetensors, OUT.json (model card) and OUT.sweep.json."
+        ),
+    )
+    idf.add_argument("--data", required=True, metavar="DIR", help="data set written by generate-data")
+    idf.add_argument("--out", required=True, metavar="STEM", help="path stem of the model files")
+    idf.add_argument("--profile", default="quick", choices=("quick", "paper"), help="quick: 30 epochs; paper: 100 epochs")
+    idf.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
+    idf.add_argument("--seed", type=int, default=0, help="training seed (splits, initial weights, batches)")
+    idf.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    idf.add_argument("--dask", metavar="ADDRESS", default=None, help="run the sweep on the Dask cluster at ADDRESS")
+    idf.add_argument("--force", action="store_true", help="replace existing model files")
+    idf.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
@@ -59,20 +117,66 @@ def _compare(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"controllers: expected at least one controller name, got {args.controllers!r}")
     if args.json and Path(args.json).exists() and not args.force:
         raise ConfigurationError(f"--json: {args.json} exists; pass --force to replace it")
-    _plant, schedule, results = run_comparison(keys, args.plant, horizon=args.horizon, progress=args.progress)
-    print(f"plant: {args.plant}   schedule: paper Table 3, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
-    print(format_table(results))
+    if args.out and (Path(args.out) / "report.md").exists() and not args.force:
+        raise ConfigurationError(f"--out: {args.out} already holds a report; pass --force to replace it")
+    _plant, schedule, results = run_comparison(
+        keys, args.plant, horizon=args.horizon, noise=args.noise, seed=args.seed, progress=args.progress
+    )
+    plant_desc = f"{args.plant}{' (sensor noise on)' if args.noise else ''}"
+    print(f"plant: {plant_desc}   schedule: paper Table 3, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
+    table = format_table(results)
+    print(table)
     print("paper columns: Table 5 of the study (Julia/JuMP/Ipopt, Modelica plant), for comparison only")
+    data = {
+        "plant": args.plant,
+        "noise": args.noise,
+        "seed": args.seed,
+        "horizon": args.horizon,
+        "duration_s": schedule.duration,
+        "python": platform.python_version(),
+        "controllers": {r.name: result_to_json(r) for r in results},
+    }
     if args.json:
-        data = {
-            "plant": args.plant,
-            "horizon": args.horizon,
-            "duration_s": schedule.duration,
-            "python": platform.python_version(),
-            "controllers": {r.name: result_to_json(r) for r in results},
-        }
-        path = write_json(args.json, data, overwrite=args.force)
-        print(f"wrote {path}")
+        print(f"wrote {write_json(args.json, data, overwrite=args.force)}")
+    if args.out:
+        from convexmpc.report import write_report
+
+        write_json(Path(args.out) / "results.json", data, overwrite=True)
+        report = write_report(results, schedule, args.out, plant_name=plant_desc, table=table, overwrite=True)
+        print(f"wrote {report} (with results.json, trajectory CSVs and Figures 2-5)")
+    return 0
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from nn.identify import run_generate
+
+    ds = run_generate(
+        args.out, profile=args.profile, runs=args.runs, seed=args.seed, overwrite=args.force, progress=not args.no_progress
+    )
+    card = ds.card
+    print(
+        f"wrote {ds.path}: {ds.rows} one-step pairs ({card['runs']} runs x {card['steps_per_run']} steps of "
+        f"{card['dt']:.0f} s), plant {card['plant_fingerprint']}, {card['seconds']:.1f} s"
+    )
+    return 0
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from nn.identify import run_identify
+
+    result, card = run_identify(
+        args.data,
+        args.out,
+        profile=args.profile,
+        epochs=args.epochs,
+        seed=args.seed,
+        workers=args.workers,
+        address=args.dask,
+        overwrite=args.force,
+        progress=not args.no_progress,
+    )
+    print(result.format_table(compare_paper=True))
+    print(f"wrote {card}")
     return 0
 
 
@@ -83,6 +187,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "compare":
             return _compare(args)
+        if args.command == "generate-data":
+            return _generate(args)
+        if args.command == "identify":
+            return _identify(args)
+        if args.command == "export-fmu":
+            from plants.fmu.export import export_fmu
+
+            print(f"wrote {export_fmu(args.out, overwrite=args.force)}")
+            return 0
     except ConvexMPCError as exc:
         print(f"convexmpc: error: {exc}", file=sys.stderr)
         return 2

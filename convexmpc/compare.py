@@ -10,11 +10,21 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
+from convexmpc.nnmpc import NNMPC
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import Controller, Trajectory, simulate
 from convexmpc.sqp_controller import NLMPC
 
-__all__ = ["CONTROLLERS", "PAPER_TABLE5", "PLANTS", "ControllerResult", "format_table", "result_to_json", "run_comparison"]
+__all__ = [
+    "CONTROLLERS",
+    "PAPER_TABLE5",
+    "PLANTS",
+    "ControllerResult",
+    "format_table",
+    "make_plant",
+    "result_to_json",
+    "run_comparison",
+]
 
 
 @dataclass(frozen=True)
@@ -48,24 +58,54 @@ def _nlmpc(model: object, horizon: int) -> Controller:
     return NLMPC(model, horizon=horizon)
 
 
-#: Controllers the comparison knows: command-line key -> (display name, factory(model, horizon)).
+def _nnmpc(model: object, horizon: int) -> Controller:
+    from nn.identify import load_shipped_model
+
+    return NNMPC(load_shipped_model(), horizon=horizon)
+
+
+#: Controllers the comparison knows: command-line key -> (display name, factory(Torricelli model, horizon)).
+#: LMPC, LTV-MPC and NLMPC predict with the Torricelli model; NN-MPC with the shipped network.
 CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = MappingProxyType(
     {
         "lmpc": ("LMPC", _lmpc),
         "ltv": ("LTV-MPC", _ltvmpc),
         "nlmpc": ("NLMPC", _nlmpc),
+        "nnmpc": ("NN-MPC", _nnmpc),
     }
 )
 
 
-def _torricelli() -> object:
+def _torricelli(noise: bool) -> object:
     from plants import QuadrupleTank
 
     return QuadrupleTank()
 
 
-#: Plants the comparison knows: key -> factory().
-PLANTS: Mapping[str, Callable[[], object]] = MappingProxyType({"torricelli": _torricelli})
+def _fine(noise: bool) -> object:
+    from plants.fine_params import FineEffects
+    from plants.fine_tank import FinePlant
+
+    return FinePlant(effects=FineEffects.all_on() if noise else FineEffects.noise_free())
+
+
+#: Plants the comparison knows: key -> factory(noise); ``fmu:PATH`` is handled by :func:`make_plant`.
+PLANTS: Mapping[str, Callable[[bool], object]] = MappingProxyType({"fine": _fine, "torricelli": _torricelli})
+
+
+def make_plant(key: str, *, noise: bool = False) -> object:
+    """The simulated plant: ``"fine"`` (default), ``"torricelli"``, or ``"fmu:PATH"`` (an FMU of the fine plant).
+
+    ``noise`` switches the fine plant's level-sensor noise and quantisation on (off by
+    default, like the paper's simulated plant); the Torricelli plant is exact.
+    """
+    if key.startswith("fmu:"):
+        from plants.fmu.plant import FMUPlant
+
+        return FMUPlant(key[4:], parameters={"plant": "fine", "noise": noise})
+    if key not in PLANTS:
+        raise ConfigurationError(f"plant: unknown {key!r}; expected one of {sorted(PLANTS)} or fmu:PATH")
+    return PLANTS[key](noise)
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,29 +120,32 @@ class ControllerResult:
 
 def run_comparison(
     controllers: Sequence[str],
-    plant_key: str = "torricelli",
+    plant_key: str = "fine",
     *,
     horizon: int = 5,
+    noise: bool = False,
+    seed: int | None = 0,
     progress: bool = False,
 ) -> tuple[object, Schedule, list[ControllerResult]]:
     """Run each controller on the paper's schedule and collect its metrics.
 
-    The controllers' prediction model is the Torricelli model; the simulated plant is
-    ``plant_key``.
+    The references come from the Torricelli static model (paper Table 3) whatever the
+    plant; the controllers' prediction models are the Torricelli model (LMPC, LTV-MPC,
+    NLMPC) and the shipped network (NN-MPC); the simulated plant is ``plant_key``.
     """
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ConfigurationError(f"controllers: unknown {unknown}; expected some of {sorted(CONTROLLERS)}")
-    if plant_key not in PLANTS:
-        raise ConfigurationError(f"plant: unknown {plant_key!r}; expected one of {sorted(PLANTS)}")
-    plant = PLANTS[plant_key]()
-    model = _torricelli()
+    if not controllers:
+        raise ConfigurationError("controllers: expected at least one controller")
+    plant = make_plant(plant_key, noise=noise)
+    model = _torricelli(False)
     schedule = Schedule.paper(model)
     results = []
     for key in controllers:
         name, factory = CONTROLLERS[key]
         ctrl = factory(model, horizon)
-        traj = simulate(plant, ctrl, schedule, progress=progress)
+        traj = simulate(plant, ctrl, schedule, seed=seed, progress=progress)
         results.append(ControllerResult(name, traj, steady_state_error(traj, schedule), step_time_stats(traj)))
     return plant, schedule, results
 
