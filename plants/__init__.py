@@ -9,7 +9,11 @@ from plants.quadruple_tank import NOMINAL_LEVELS, QuadrupleTank, TankParameters
 __all__ = [
     "NOMINAL_LEVELS",
     "AffineModel",
+    "BatchSimulator",
     "ContinuousModel",
+    "FineEffects",
+    "FineParameters",
+    "FinePlant",
     "Model",
     "ModelPlant",
     "Plant",
