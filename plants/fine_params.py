@@ -187,8 +187,10 @@ class FineParameters:
     valve_error                     (+0.02, -0.02)           --       Relative offsets of gamma_a, gamma_b: one coefficient of
                                                                       variation each; Pedroso & Batista (2022) report 1.5-2.5 %.
                                                                       :meth:`with_random_valve_error` draws them from a seed.
-    noise_variance                  1.0e-5                   m²       sigma = 3.2 mm; sensor-noise variances in the literature
-                                                                      range 1e-5 to 1e-3 (qtp-facts); this is the low end in m².
+    noise_variance                  1.0e-6                   m²       sigma = 1 mm: 0.07 % of the 1.36 m span, the accuracy class
+                                                                      of a hydrostatic (pressure) level transmitter.  The
+                                                                      literature's 1e-5 to 1e-3 (qtp-facts) is in each paper's
+                                                                      units (often cm² or V²), not m².
     quantisation_step               1.0e-3                   m        1 mm level-sensor resolution.
     =============================== ======================== ======== ==========================================================
 
@@ -216,7 +218,7 @@ class FineParameters:
     overflow_discharge_coefficient: float = 0.62
     tank_freeboard: float = 0.10
     valve_error: tuple[float, float] = (0.02, -0.02)
-    noise_variance: float = 1.0e-5
+    noise_variance: float = 1.0e-6
     quantisation_step: float = 1.0e-3
 
     def __post_init__(self) -> None:
