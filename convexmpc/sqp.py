@@ -52,7 +52,11 @@ class SQPSettings:
     ----------
     max_iter : int
         Maximum QP subproblems per control step (1 with ``line_search=False`` is the
-        real-time iteration, see :meth:`rti`).
+        real-time iteration, see :meth:`rti`).  Warm-started closed-loop steps take 1-3;
+        the cap is generous because Gauss-Newton SQP converges only linearly when the
+        dynamics' curvature times the multipliers is large next to the cost's Hessian
+        (cold starts far from the optimum, with a weak input weight R = 0.01 and a curved
+        model such as a network): there it may take tens of QPs.
     tol_step : float
         Stop when the accepted step's max-norm is below this (states in m, inputs in the
         model's units).
@@ -71,15 +75,22 @@ class SQPSettings:
     min_alpha : float
         Smallest step fraction tried; below it the step is taken anyway and the iteration
         is reported as not converged if the cap is reached.
+    damping : float
+        Levenberg-Marquardt weight added (as ``damping/2 |z - z_k|^2``, in OSQP's units) to
+        the next QP after a step the line search had to shorten, multiplied by 4 while steps
+        are shortened and divided by 4 after each full step (0 once small).  It keeps the
+        Gauss-Newton QP from over-reaching where the linearisation is poor (far from the
+        solution, curved models such as a network); it does not change the solution.
     """
 
-    max_iter: int = 20
+    max_iter: int = 100
     tol_step: float = 1e-6
     tol_defect: float = 1e-8
     tol_kkt: float = 1e-6
     line_search: bool = True
     armijo: float = 1e-4
     min_alpha: float = 1.0 / 64.0
+    damping: float = 0.1
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
@@ -89,6 +100,8 @@ class SQPSettings:
                 raise ConfigurationError(f"{name}: expected a positive tolerance, got {getattr(self, name)!r}")
         if not 0 < self.armijo < 0.5:
             raise ConfigurationError(f"armijo: expected a value in (0, 0.5), got {self.armijo!r}")
+        if not self.damping > 0:
+            raise ConfigurationError(f"damping: expected a positive weight, got {self.damping!r}")
         if not 0 < self.min_alpha <= 1:
             raise ConfigurationError(f"min_alpha: expected a value in (0, 1], got {self.min_alpha!r}")
 

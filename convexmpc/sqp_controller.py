@@ -61,6 +61,9 @@ class SQPController(SparseQPController):
         super().__init__(model, horizon, Q, R, settings, warm_start)
         self._P_fixed = None if P is None else self.problem.check_terminal(P)
         self._mu = 0.0
+        pat = self.layout.P_pattern
+        cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
+        self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
 
     # ---- setup -----------------------------------------------------------------------
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -129,6 +132,8 @@ class SQPController(SparseQPController):
         n_qp = 0
         nx = pr.nx
         cost_here: tuple[float, FloatArray, FloatArray] | None = None  # cost, gradients at the iterate
+        damping = 0.0  # Levenberg-Marquardt weight of the proximal term (0: plain Gauss-Newton QP)
+        damped = False  # the QP in OSQP holds the proximal term
         # linearisation at the current iterate (recomputed only when a backtracked step was taken)
         lin: tuple[FloatArray, FloatArray, FloatArray] | None = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
         for it in range(s.max_iter):
@@ -142,6 +147,17 @@ class SQPController(SparseQPController):
                     self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q, q_definite=self._q_definite)
                 )
             self._flush()
+            if damping > 0.0:
+                # proximal term damping/2 |z - z_bar|^2 (OSQP units): shorter steps where the
+                # Gauss-Newton model over-reaches; it vanishes at a fixed point
+                z_bar = np.concatenate([Xg.ravel(), Ug.ravel()])
+                Px = self._Px.copy()
+                Px[self._diag_pos] += damping
+                self._backend.update(Px=Px, q=self._q - damping * z_bar)
+                damped = True
+            elif damped:
+                self._backend.update(Px=self._Px, q=self._q)
+                damped = False
             if it == 0:
                 if self.warm_start_mode == "shift" and self._last is not None:
                     self._backend.warm_start(self._last.x[self.layout.shift_z], self._last.y[self.layout.shift_y])
@@ -190,7 +206,11 @@ class SQPController(SparseQPController):
                     ft = model.step(Xt[:-1], Ut)  # type: ignore[attr-defined]
                 cost_here = cost_t  # the cost and its gradient at the accepted point
             Xg, Ug = Xt, Ut
-            if alpha == 1.0:
+            used = damping
+            damping = damping / 4.0 if alpha == 1.0 else max(4.0 * damping, s.damping)
+            if damping < 1e-3 * s.damping:
+                damping = 0.0
+            if alpha == 1.0 and used == 0.0:
                 lin = lin_t
                 # KKT of the NLP at the new iterate with the QP's multipliers: the QP's own
                 # KKT hold exactly there, so the residual is the change of the Jacobians
@@ -215,6 +235,8 @@ class SQPController(SparseQPController):
             if last:
                 break
         self._mu = mu
+        if damped:  # leave the undamped QP in OSQP for the next step
+            self._backend.update(Px=self._Px, q=self._q)
         if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
             raise ConfigurationError("sqp.max_iter: no QP was solved")
         U = np.clip(Ug, pr.u_min, pr.u_max)

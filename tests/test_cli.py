@@ -11,6 +11,7 @@ import sys
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from convexmpc.cli import build_parser, main
@@ -38,12 +39,15 @@ def check_results(path: Path) -> dict[str, object]:
 
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int, str, str]:
-    """One in-process ``convexmpc compare --json PATH`` shared by the tests below."""
+    """One in-process ``convexmpc compare --json PATH`` (the default: all four controllers, fine plant)."""
     path = tmp_path_factory.mktemp("cli") / "results.json"
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
         code = main(["compare", "--json", str(path)])
     return path, code, out.getvalue(), err.getvalue()
+
+
+FAST = ["--controllers", "lmpc", "--plant", "torricelli"]
 
 
 def test_compare_exit_code_and_table(first_run: tuple[Path, int, str, str]) -> None:
@@ -57,6 +61,8 @@ def test_compare_exit_code_and_table(first_run: tuple[Path, int, str, str]) -> N
 def test_compare_json_content(first_run: tuple[Path, int, str, str]) -> None:
     path, _, _, _ = first_run
     data = check_results(path)
+    assert sorted(data["controllers"]) == ["LMPC", "LTV-MPC", "NLMPC", "NN-MPC"]  # type: ignore[call-overload]
+    assert data["plant"] == "fine"
     row = data["controllers"]["LMPC"]  # type: ignore[index]
     assert row["paper_sse_mm"] == pytest.approx(22.189)
     assert row["steps"] == 2400
@@ -72,7 +78,7 @@ def test_second_run_without_force_refuses_and_keeps_file(tmp_path: Path, capsys:
     path = tmp_path / "out.json"
     old = b'{"old": "content, not JSON of a run"}\n'
     path.write_bytes(old)
-    code = main(["compare", "--json", str(path)])
+    code = main(["compare", *FAST, "--json", str(path)])
     err = capsys.readouterr().err
     assert code == 2
     assert str(path) in err
@@ -80,7 +86,7 @@ def test_second_run_without_force_refuses_and_keeps_file(tmp_path: Path, capsys:
     assert path.read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
 
-    code = main(["compare", "--json", str(path), "--force"])
+    code = main(["compare", *FAST, "--json", str(path), "--force"])
     capsys.readouterr()
     assert code == 0
     assert path.read_bytes() != old
@@ -91,7 +97,7 @@ def test_second_run_without_force_refuses_and_keeps_file(tmp_path: Path, capsys:
 def test_second_run_on_real_results(first_run: tuple[Path, int, str, str], capsys: pytest.CaptureFixture[str]) -> None:
     path, _, _, _ = first_run
     before = path.read_bytes()
-    code = main(["compare", "--json", str(path)])
+    code = main(["compare", *FAST, "--json", str(path)])
     err = capsys.readouterr().err
     assert code == 2
     assert str(path) in err and "--force" in err
@@ -140,11 +146,32 @@ def test_bad_horizon_exit_code(capsys: pytest.CaptureFixture[str]) -> None:
     assert "horizon" in capsys.readouterr().err
 
 
-def test_unknown_plant_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as ei:
-        main(["compare", "--plant", "nosuchplant"])
-    assert ei.value.code == 2
-    assert "--plant" in capsys.readouterr().err
+def test_unknown_plant_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["compare", "--plant", "nosuchplant", "--controllers", "lmpc"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "plant" in err and "fmu:PATH" in err
+
+
+def test_out_folder_gets_report_figures_and_csvs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert main(["compare", *FAST, "--out", str(out)]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [
+        "fig2_h1_h2.png",
+        "fig3_h3_h4.png",
+        "fig4_h2_vs_h1.png",
+        "fig5_h4_vs_h3.png",
+        "report.md",
+        "results.json",
+        "trajectory_lmpc.csv",
+    ]
+    report = (out / "report.md").read_text()
+    assert "22.189" in report and "fig4_h2_vs_h1.png" in report
+    rows = np.loadtxt(out / "trajectory_lmpc.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (2401, 18)
+    assert main(["compare", *FAST, "--out", str(out)]) == 2  # no silent overwrite
+    assert "--force" in capsys.readouterr().err
 
 
 def test_subprocess_compare(tmp_path: Path) -> None:
