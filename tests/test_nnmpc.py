@@ -23,14 +23,17 @@ def tank() -> QuadrupleTank:
 
 @pytest.fixture(scope="module")
 def small_model(tank: QuadrupleTank) -> NetworkModel:
-    """A small network fitted to one-step pairs of the Torricelli model (a few epochs)."""
+    """A small network fitted to one-step pairs of the Torricelli model (15 epochs)."""
     rng = np.random.default_rng(0)
     x = rng.uniform(0.2, 1.3, (20000, 4))
     u = rng.uniform(0.0, 1.0, (20000, 2)) * tank.u_max
     inputs = np.hstack([u, x]).astype(np.float32)
     targets = tank.step(x, u).astype(np.float32)
     res = train(
-        inputs, targets, architecture=Architecture(nx=4, nu=2, hidden=(10, 10), residual=True), settings=TrainSettings(epochs=15, progress=False)
+        inputs,
+        targets,
+        architecture=Architecture(nx=4, nu=2, hidden=(10, 10), residual=True),
+        settings=TrainSettings(epochs=15, progress=False),
     )
     return NetworkModel.like(tank, res.network())
 
