@@ -16,6 +16,7 @@ TARGETS = {
     "test_lmpc_step_osqp": 100.0,
     "test_ltvmpc_step_osqp": 200.0,
     "test_nlmpc_step_osqp": 500.0,
+    "test_nnmpc_step_osqp": 700.0,
 }
 #: (ours, peer, minimum speed-up) pairs measured in the same run.
 RATIOS = [
