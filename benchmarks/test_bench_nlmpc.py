@@ -51,4 +51,4 @@ def test_nlmpc_step_casadi_ipopt(benchmark, plant: QuadrupleTank, recorded: Reco
     from peers.casadi_nmpc import CasadiNMPC
 
     ctrl = CasadiNMPC(plant)
-    run_cyclic(benchmark, ctrl.step, recorded, rounds=300)
+    run_cyclic(benchmark, ctrl.step, recorded, rounds=2400)
