@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--runs", type=int, default=None, help="parallel runs the experiment is split across (default: the profile's)"
     )
     gen.add_argument("--seed", type=int, default=0, help="seed of the excitation, initial levels and sensor noise (default 0)")
+    gen.add_argument("--prbs-days", type=float, default=None, help="override the profile's PRBS length, days")
+    gen.add_argument("--constant-days", type=float, default=None, help="override the profile's random-constant length, days")
     gen.add_argument("--force", action="store_true", help="replace an existing data set")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -151,7 +153,14 @@ def _generate(args: argparse.Namespace) -> int:
     from nn.identify import run_generate
 
     ds = run_generate(
-        args.out, profile=args.profile, runs=args.runs, seed=args.seed, overwrite=args.force, progress=not args.no_progress
+        args.out,
+        profile=args.profile,
+        runs=args.runs,
+        seed=args.seed,
+        prbs_days=args.prbs_days,
+        constant_days=args.constant_days,
+        overwrite=args.force,
+        progress=not args.no_progress,
     )
     card = ds.card
     print(

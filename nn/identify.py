@@ -98,16 +98,21 @@ def run_generate(
     profile: str = "quick",
     runs: int | None = None,
     seed: int = 0,
+    prbs_days: float | None = None,
+    constant_days: float | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> Any:
-    """Generate the identification data set of ``profile`` into the folder ``out``."""
+    """Generate the identification data set of ``profile`` (lengths overridable) into the folder ``out``."""
     from nn.dataset import generate_dataset
 
     prof = _profile(profile)
-    return generate_dataset(
-        data_simulator(), out, prof.excitation, runs=runs or prof.runs, seed=seed, overwrite=overwrite, progress=progress
-    )
+    exc = prof.excitation
+    if prbs_days is not None:
+        exc = replace(exc, prbs_days=prbs_days)
+    if constant_days is not None:
+        exc = replace(exc, constant_days=constant_days)
+    return generate_dataset(data_simulator(), out, exc, runs=runs or prof.runs, seed=seed, overwrite=overwrite, progress=progress)
 
 
 def run_identify(
