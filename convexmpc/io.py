@@ -10,11 +10,11 @@ from typing import Any
 
 from convexmpc.errors import ConfigurationError
 
-__all__ = ["atomic_write_text", "write_json"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json"]
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str, *, overwrite: bool = False) -> Path:
-    """Write ``text`` to ``path`` atomically (temporary file in the same folder, then rename).
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, fsync, rename).
 
     Raises
     ------
@@ -27,8 +27,8 @@ def atomic_write_text(path: str | os.PathLike[str], text: str, *, overwrite: boo
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
@@ -37,6 +37,13 @@ def atomic_write_text(path: str | os.PathLike[str], text: str, *, overwrite: boo
             os.unlink(tmp)
         raise
     return target
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, overwrite: bool = False) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_write_bytes`)."""
+    if not isinstance(text, str):
+        raise TypeError(f"text: expected a str, got {type(text).__name__}")
+    return atomic_write_bytes(path, text.encode("utf-8"), overwrite=overwrite)
 
 
 def write_json(path: str | os.PathLike[str], data: Any, *, overwrite: bool = False) -> Path:

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.io import atomic_write_bytes
 from nn.network import FNN, Architecture, Normalization
 from nn.train import TrainResult
 
@@ -147,21 +147,6 @@ def _paths(path: str | os.PathLike[str]) -> ArtifactPaths:
     return ArtifactPaths(card=p.with_name(p.name + ".json"), weights=p.with_name(p.name + ext))
 
 
-def _atomic_write_bytes(target: Path, data: bytes) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _versions() -> dict[str, str]:
     import convexmpc
 
@@ -245,8 +230,8 @@ def save_network(
         weights_format=fmt,
         tensor_shapes={k: list(v.shape) for k, v in tensors.items()},
     )
-    _atomic_write_bytes(paths.weights, blob)
-    _atomic_write_bytes(paths.card, (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8"))
+    atomic_write_bytes(paths.weights, blob, overwrite=True)  # existence was checked above
+    atomic_write_bytes(paths.card, (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8"), overwrite=True)
     return paths
 
 
