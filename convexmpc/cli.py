@@ -15,7 +15,7 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``convexmpc`` (one sub-command per job)."""
-    from convexmpc.compare import CONTROLLERS, PLANTS
+    from convexmpc.compare import CONTROLLERS, DEFAULT_CONTROLLERS, PLANTS
 
     parser = argparse.ArgumentParser(
         prog="convexmpc",
@@ -34,8 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument(
         "--controllers",
-        default=",".join(CONTROLLERS),
-        help=f"comma-separated controllers to run, from {', '.join(CONTROLLERS)} (default: all)",
+        default=",".join(DEFAULT_CONTROLLERS),
+        help=(
+            f"comma-separated controllers to run, from {', '.join(CONTROLLERS)} "
+            f"(default: {','.join(DEFAULT_CONTROLLERS)}; '+of' adds disturbance estimation and target calculation)"
+        ),
     )
     cmp_.add_argument(
         "--plant",

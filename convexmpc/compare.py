@@ -17,6 +17,7 @@ from convexmpc.sqp_controller import NLMPC
 
 __all__ = [
     "CONTROLLERS",
+    "DEFAULT_CONTROLLERS",
     "PAPER_TABLE5",
     "PLANTS",
     "ControllerResult",
@@ -64,6 +65,15 @@ def _nnmpc(model: object, horizon: int) -> Controller:
     return NNMPC(load_shipped_model(), horizon=horizon)
 
 
+def _offset_free(factory: Callable[[object, int], Controller]) -> Callable[[object, int], Controller]:
+    def make(model: object, horizon: int) -> Controller:
+        from convexmpc.offset_free import OffsetFreeMPC
+
+        return OffsetFreeMPC(factory(model, horizon))
+
+    return make
+
+
 #: Controllers the comparison knows: command-line key -> (display name, factory(Torricelli model, horizon)).
 #: LMPC, LTV-MPC and NLMPC predict with the Torricelli model; NN-MPC with the shipped network.
 CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = MappingProxyType(
@@ -72,8 +82,15 @@ CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = Map
         "ltv": ("LTV-MPC", _ltvmpc),
         "nlmpc": ("NLMPC", _nlmpc),
         "nnmpc": ("NN-MPC", _nnmpc),
+        "lmpc+of": ("LMPC+OF", _offset_free(_lmpc)),
+        "ltv+of": ("LTV-MPC+OF", _offset_free(_ltvmpc)),
+        "nlmpc+of": ("NLMPC+OF", _offset_free(_nlmpc)),
+        "nnmpc+of": ("NN-MPC+OF", _offset_free(_nnmpc)),
     }
 )
+
+#: What ``convexmpc compare`` runs without ``--controllers``: the paper's four.
+DEFAULT_CONTROLLERS: tuple[str, ...] = ("lmpc", "ltv", "nlmpc", "nnmpc")
 
 
 def _torricelli(noise: bool) -> object:

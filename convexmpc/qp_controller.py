@@ -80,6 +80,7 @@ class SparseQPController:
         self._Ax = self.layout.A_pattern.data.copy()
         self.layout.write_dynamics(self._Ax, A, B)
         self._c = np.array(np.broadcast_to(c, (self.horizon, nx)))
+        self._d = np.zeros(nx)  # additive disturbance of the prediction model (offset-free MPC)
         self._P_terminal = self.problem.check_terminal(P)
         self._Px = self.layout.cost_data(self._P_terminal)
         self._q = np.zeros(self.layout.n)
@@ -117,6 +118,16 @@ class SparseQPController:
         self._last_U = None
         self._last_X = None
         self._backend.cold_start()
+
+    @property
+    def disturbance(self) -> FloatArray:
+        """The additive disturbance ``d`` in the prediction ``x_{k+1} = f(x_k, u_k) + d`` (a copy)."""
+        return self._d.copy()
+
+    def set_disturbance(self, d: ArrayLike) -> None:
+        """Predict with ``x_{k+1} = f(x_k, u_k) + d`` from now on (offset-free MPC); ``d`` shape ``(nx,)``."""
+        self._d = as_vector("d", d, self.problem.nx).copy()
+        self._write_offsets(self._c)
 
     @property
     def terminal_weight(self) -> FloatArray:
@@ -221,7 +232,7 @@ class SparseQPController:
     def _write_offsets(self, c: FloatArray) -> None:
         nx, N = self.problem.nx, self.horizon
         self._c[:] = c
-        dyn = self._c.reshape(-1)
+        dyn = (self._c + self._d).reshape(-1)
         self._l[nx : nx + N * nx] = -dyn
         self._u[nx : nx + N * nx] = -dyn
         self._lu_dirty = True
@@ -308,6 +319,6 @@ class SparseQPController:
         X = np.empty((N + 1, pr.nx))
         X[0] = x
         for k in range(N):
-            X[k + 1] = self.model.step(X[k], U[k])  # type: ignore[attr-defined]
+            X[k + 1] = self.model.step(X[k], U[k]) + self._d  # type: ignore[attr-defined]
         self._last_U, self._last_X = U, X
         return X, U

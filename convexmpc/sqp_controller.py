@@ -135,12 +135,18 @@ class SQPController(SparseQPController):
         damping = 0.0  # Levenberg-Marquardt weight of the proximal term (0: plain Gauss-Newton QP)
         damped = False  # the QP in OSQP holds the proximal term
         # linearisation at the current iterate (recomputed only when a backtracked step was taken)
-        lin: tuple[FloatArray, FloatArray, FloatArray] | None = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
+        d = self._d
+
+        def lin_at(X: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            f, Aj, Bj = step_and_jacobians(model, X, U)  # type: ignore[arg-type]
+            return f + d, Aj, Bj  # the prediction model is f + d (zero unless offset-free)
+
+        lin: tuple[FloatArray, FloatArray, FloatArray] | None = lin_at(Xg[:-1], Ug)
         for it in range(s.max_iter):
             if lin is None:
-                lin = step_and_jacobians(model, Xg[:-1], Ug)  # type: ignore[arg-type]
+                lin = lin_at(Xg[:-1], Ug)
             fk, A, B = lin
-            c = fk - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
+            c = fk - d - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
             self._set_dynamics(A, B, c)
             if it == 0:
                 self._set_terminal(
@@ -184,7 +190,7 @@ class SQPController(SparseQPController):
                 break
             # the full step, linearised there: needed by the merit function and by the next QP
             Xt, Ut = Xg + dX, Ug + dU
-            lin_t = step_and_jacobians(model, Xt[:-1], Ut)  # type: ignore[arg-type]
+            lin_t = lin_at(Xt[:-1], Ut)
             alpha = 1.0
             if s.line_search:
                 lam = np.abs(res.y[nx : nx + N * nx]).max(initial=0.0) * 2.0
@@ -203,7 +209,7 @@ class SQPController(SparseQPController):
                         break
                     alpha *= 0.5
                     Xt, Ut = Xg + alpha * dX, Ug + alpha * dU
-                    ft = model.step(Xt[:-1], Ut)  # type: ignore[attr-defined]
+                    ft = model.step(Xt[:-1], Ut) + d  # type: ignore[attr-defined]
                 cost_here = cost_t  # the cost and its gradient at the accepted point
             Xg, Ug = Xt, Ut
             used = damping

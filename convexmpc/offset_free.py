@@ -1,0 +1,225 @@
+r"""Offset-free MPC: disturbance estimation, steady-state target calculation, tracking.
+
+:class:`OffsetFreeMPC` wraps any controller of this package.  Every step:
+
+1. the estimator (:class:`~convexmpc.estimation.DisturbanceEKF`) corrects ``(x, d)`` with
+   the measurement;
+2. the target ``(x_s, u_s)`` is computed for the set-points ``h1, h2`` (``x_ref[0:2]``):
+   :math:`x_s = f(x_s, u_s) + d`, with ``x_s[0:2]`` at the set-points, inside the bounds
+   (Newton from the previous target; a bounded least-squares problem when the exact
+   target would leave the bounds);
+3. the controller predicts with ``f + d`` (``controller.set_disturbance``) and tracks the
+   target from the estimated state;
+4. the estimator predicts with the applied input.
+
+``f`` is the controller's own one-step predictor, so the estimate, the target and the
+prediction agree and the closed loop has no steady-state offset whenever the target is
+reachable: the affine model of LMPC, the ZOH linearisation at the current point for
+LTV-MPC, the RK4 model of NLMPC, the network of NN-MPC.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+from numpy.typing import ArrayLike, NDArray
+
+from convexmpc.errors import ConfigurationError
+from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
+from convexmpc.lmpc import LMPC
+from convexmpc.ltvmpc import LTVMPC
+from convexmpc.solution import Solution
+from convexmpc.validation import as_vector
+from plants.linearization import AffineModel, linearize_zoh
+from plants.protocol import step_and_jacobians
+
+__all__ = ["AffinePredictor", "OffsetFreeMPC", "ZOHPredictor", "predictor_of", "steady_target"]
+
+FloatArray = NDArray[np.float64]
+
+
+class _Bounds:
+    """Bounds forwarded from the model a predictor stands for."""
+
+    def __init__(self, model: Any) -> None:
+        self.nx, self.nu, self.dt = int(model.nx), int(model.nu), float(model.dt)
+        self.x_min, self.x_max = np.asarray(model.x_min), np.asarray(model.x_max)
+        self.u_min, self.u_max = np.asarray(model.u_min), np.asarray(model.u_max)
+
+
+class AffinePredictor(_Bounds):
+    """The affine model ``x+ = A x + B u + c`` of LMPC as a model (step, Jacobians)."""
+
+    def __init__(self, lin: AffineModel, bounds_of: Any) -> None:
+        super().__init__(bounds_of)
+        self.lin = lin
+
+    def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        return np.asarray(x) @ self.lin.A.T + np.asarray(u) @ self.lin.B.T + self.lin.c
+
+    def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        return self.lin.A, self.lin.B
+
+
+class ZOHPredictor(_Bounds):
+    """LTV-MPC's one-step predictor: the exact ZOH of the linearisation at the point itself.
+
+    ``step(x, u) = x + E(x, u) f(x, u)`` with ``E = int_0^dt e^{A_c s} ds``; its Jacobians are
+    those of the ZOH model at ``(x, u)`` (``A_d, B_d``), as LTV-MPC uses them.
+    """
+
+    def __init__(self, model: Any) -> None:
+        super().__init__(model)
+        self.model = model
+
+    def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        lin = linearize_zoh(self.model, np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
+        return lin.predict(lin.x_lin, lin.u_lin), lin.A, lin.B
+
+    def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        return self.step_and_jacobians(x, u)[0]
+
+    def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        _, a, b = self.step_and_jacobians(x, u)
+        return a, b
+
+
+def predictor_of(controller: Any) -> Any:
+    """The one-step predictor a controller uses (see the module docstring)."""
+    if isinstance(controller, LMPC):
+        return AffinePredictor(controller.linear_model, controller.model)
+    if isinstance(controller, LTVMPC) and controller.discretization == "zoh":
+        return ZOHPredictor(controller.model)
+    return controller.model
+
+
+def steady_target(
+    model: Any,
+    setpoints: ArrayLike,
+    d: ArrayLike,
+    guess: tuple[FloatArray, FloatArray],
+    *,
+    tol: float = 1e-11,
+    max_iter: int = 20,
+) -> tuple[FloatArray, FloatArray, bool]:
+    """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``x_s[:2] = setpoints``, within bounds.
+
+    Newton's method on the free states ``x_s[2:]`` and the inputs, from ``guess``.  If it
+    fails or the result leaves the bounds, the bounded least-squares problem
+    ``min |f(x, u) + d - x|^2 + 1e4 |x[:2] - setpoints|^2`` over the box is solved instead
+    (the set-points are then met as closely as the bounds allow).
+
+    Returns
+    -------
+    x_s, u_s, exact
+        The target and whether it meets the set-points exactly.
+    """
+    r = np.asarray(setpoints, dtype=np.float64)
+    dv = np.asarray(d, dtype=np.float64)
+    nx = int(model.nx)
+    x = np.array(guess[0], dtype=np.float64)
+    u = np.array(guess[1], dtype=np.float64)
+    x[:2] = r
+    x_lo, x_hi = np.asarray(model.x_min), np.asarray(model.x_max)
+    u_lo, u_hi = np.asarray(model.u_min), np.asarray(model.u_max)
+    eye = np.eye(nx)
+    ok = False
+    for _ in range(max_iter):
+        f, A, B = step_and_jacobians(model, x, u)
+        res = f + dv - x
+        if np.abs(res).max() < tol:
+            ok = True
+            break
+        J = np.hstack([(A - eye)[:, 2:], B])
+        try:
+            step = np.linalg.solve(J, -res)
+        except np.linalg.LinAlgError:
+            break
+        x[2:] += step[: nx - 2]
+        u += step[nx - 2 :]
+        if not np.isfinite(x).all() or not np.isfinite(u).all():
+            break
+    inside = bool((x >= x_lo).all() and (x <= x_hi).all() and (u >= u_lo).all() and (u <= u_hi).all())
+    if ok and inside:
+        return x, u, True
+    # bounded least squares: the set-points as close as the bounds allow
+    z0 = np.clip(np.r_[guess[0], guess[1]], np.r_[x_lo, u_lo], np.r_[x_hi, u_hi])
+
+    def residual(z: FloatArray) -> FloatArray:
+        xx, uu = z[:nx], z[nx:]
+        return np.r_[np.asarray(model.step(xx, uu)) + dv - xx, 100.0 * (xx[:2] - r)]
+
+    sol = scipy.optimize.least_squares(residual, z0, bounds=(np.r_[x_lo, u_lo], np.r_[x_hi, u_hi]), xtol=1e-12, ftol=1e-12)
+    return sol.x[:nx], sol.x[nx:], False
+
+
+class OffsetFreeMPC:
+    """Offset-free wrapper: estimator, target calculation and the wrapped controller.
+
+    Parameters
+    ----------
+    controller
+        An :class:`~convexmpc.LMPC`, :class:`~convexmpc.LTVMPC`, :class:`~convexmpc.NLMPC`
+        or :class:`~convexmpc.NNMPC` (anything with ``set_disturbance``).
+    estimator
+        Noise covariances of the disturbance EKF.
+
+    Notes
+    -----
+    ``step(y, x_ref, u_ref)`` takes the *measurement* ``y``; ``x_ref[0:2]`` are the
+    set-points, the rest of ``x_ref`` and ``u_ref`` only seed the first target.  The
+    returned :class:`~convexmpc.Solution` is the wrapped controller's; :attr:`target`,
+    :attr:`x_hat`, :attr:`d_hat` expose the rest.
+    """
+
+    def __init__(self, controller: Any, estimator: EstimatorSettings | None = None) -> None:
+        if not hasattr(controller, "set_disturbance"):
+            raise ConfigurationError(
+                f"controller: expected a convexmpc controller with set_disturbance, got {type(controller).__name__}"
+            )
+        self.controller = controller
+        self.predictor = predictor_of(controller)
+        self.estimator = DisturbanceEKF(self.predictor, estimator)
+        self._target: tuple[FloatArray, FloatArray] | None = None
+        self.target_exact = True
+
+    @property
+    def target(self) -> tuple[FloatArray, FloatArray] | None:
+        """The last steady-state target ``(x_s, u_s)``."""
+        return self._target
+
+    @property
+    def x_hat(self) -> FloatArray:
+        """Estimated state."""
+        return self.estimator.x_hat
+
+    @property
+    def d_hat(self) -> FloatArray:
+        """Estimated disturbance."""
+        return self.estimator.d_hat
+
+    def reset(self) -> None:
+        """Reset the controller and the estimator."""
+        self.controller.reset()
+        self.controller.set_disturbance(np.zeros(self.estimator.nx))
+        self.estimator.reset()
+        self._target = None
+
+    def step(self, y: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+        """Estimate, compute the target, control, predict (see the class docstring)."""
+        nx = self.estimator.nx
+        yv = as_vector("y", y, nx)
+        xr = as_vector("x_ref", x_ref, nx)
+        ur = as_vector("u_ref", u_ref, int(self.predictor.nu))
+        self.estimator.correct(yv)
+        d = self.estimator.d_hat
+        guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
+        xs, us, exact = steady_target(self.predictor, xr[:2], d, guess)
+        self._target = (xs, us)
+        self.target_exact = exact
+        self.controller.set_disturbance(d)
+        sol = self.controller.step(self.estimator.x_hat, xs, us)
+        self.estimator.predict(sol.u)
+        return sol

@@ -1,0 +1,119 @@
+"""Offset-free MPC: integrating disturbance, EKF, steady-state target, tracking."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from convexmpc import LMPC, LTVMPC, NLMPC, Schedule, simulate
+from convexmpc.errors import ConfigurationError
+from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
+from convexmpc.metrics import steady_state_error
+from convexmpc.offset_free import AffinePredictor, OffsetFreeMPC, ZOHPredictor, predictor_of, steady_target
+from plants import FineEffects, FinePlant, QuadrupleTank
+
+MODEL = QuadrupleTank()
+
+
+class BiasedPumps:
+    """The Torricelli plant with pumps that deliver 5 % less than commanded plus 0.05 m³/h."""
+
+    def __init__(self) -> None:
+        self.model = QuadrupleTank()
+        self.nx, self.nu, self.dt = 4, 2, 5.0
+        self.x_min, self.x_max, self.u_min, self.u_max = MODEL.x_min, MODEL.x_max, MODEL.u_min, MODEL.u_max
+
+    def steady_state(self, h1: float, h2: float):  # type: ignore[no-untyped-def]
+        return self.model.steady_state(h1, h2)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.model.step(x, 0.95 * np.asarray(u) + 0.05)
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray):  # type: ignore[no-untyped-def]
+        a, b = self.model.jacobians(x, 0.95 * np.asarray(u) + 0.05)
+        return a, 0.95 * b
+
+
+@pytest.mark.parametrize("make", [LMPC, LTVMPC, NLMPC], ids=["LMPC", "LTV-MPC", "NLMPC"])
+def test_input_bias_is_removed(make) -> None:  # type: ignore[no-untyped-def]
+    plant = BiasedPumps()
+    sched = Schedule.paper(MODEL)
+    plain = steady_state_error(simulate(plant, make(MODEL), sched), sched)
+    of = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL)), sched), sched)
+    assert plain.sse_mm > 1.0, "the bias must cause an offset without integral action"
+    assert of.sse_mm < 0.01, f"offset-free sse_mm = {of.sse_mm:.4g} mm (plain {plain.sse_mm:.3f})"
+
+
+def test_disturbance_estimate_converges_to_the_model_residual() -> None:
+    plant = BiasedPumps()
+    ctrl = OffsetFreeMPC(LMPC(MODEL))
+    x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
+    traj = simulate(plant, ctrl, Schedule.constant(x_ref, u_ref, 4000.0))
+    # at steady state the disturbance is what the predictor misses: y+ - f(y, u)
+    f = ctrl.predictor.step(traj.x[-2], traj.u[-1])
+    np.testing.assert_allclose(ctrl.d_hat, traj.x[-1] - f, atol=1e-9)
+    xs, _us = ctrl.target
+    np.testing.assert_allclose(xs, traj.x[-1], atol=1e-8)  # the plant sits at the target
+    assert xs[:2] == pytest.approx(x_ref[:2], abs=1e-12)
+
+
+def test_fine_plant_controlled_levels_are_offset_free() -> None:
+    """h1, h2 reach their set-points; h3, h4 keep the plant's own steady-state difference."""
+    plant = FinePlant()
+    sched = Schedule.from_levels(MODEL, [(3000.0, 0.65, 0.65), (6000.0, 0.5, 0.75)])
+    for make in (LMPC, NLMPC):
+        err = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL)), sched), sched)
+        plain = steady_state_error(simulate(plant, make(MODEL), sched), sched)
+        assert (err.per_segment_tank_mm[:, :2] < 0.1).all(), err.per_segment_tank_mm
+        assert (plain.per_segment_tank_mm[:, :2] > 1.0).all()
+
+
+def test_noisy_runs_are_reproducible_and_better_on_h1_h2() -> None:
+    plant = FinePlant(effects=FineEffects.all_on())
+    sched = Schedule.from_levels(MODEL, [(3000.0, 0.65, 0.65)])
+    a = simulate(plant, OffsetFreeMPC(LMPC(MODEL)), sched, seed=4)
+    b = simulate(plant, OffsetFreeMPC(LMPC(MODEL)), sched, seed=4)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+    of = steady_state_error(a, sched).per_tank_mm
+    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched, seed=4), sched).per_tank_mm
+    assert (of[:2] < plain[:2]).all(), (of, plain)
+
+
+def test_predictors_match_the_controllers_models() -> None:
+    lmpc, ltv, nl = LMPC(MODEL), LTVMPC(MODEL), NLMPC(MODEL)
+    assert isinstance(predictor_of(lmpc), AffinePredictor)
+    assert isinstance(predictor_of(ltv), ZOHPredictor)
+    assert predictor_of(nl) is MODEL
+    x, u = np.array([0.4, 0.9, 0.5, 0.7]), np.array([1.2, 2.1])
+    lin = lmpc.linear_model
+    np.testing.assert_allclose(predictor_of(lmpc).step(x, u), lin.A @ x + lin.B @ u + lin.c, atol=1e-15)
+    # the ZOH predictor is LTV-MPC's one-step prediction at its own linearisation point
+    ltv.step(x, MODEL.steady_state(0.5, 0.5)[0], MODEL.steady_state(0.5, 0.5)[1])
+    zp = ZOHPredictor(MODEL).step(x, u)
+    np.testing.assert_allclose(zp, MODEL.step(x, u), atol=1e-5)  # close to the RK4 flow, not equal
+
+
+def test_steady_target_meets_the_equation_and_falls_back_inside_bounds() -> None:
+    d = np.array([1e-4, -2e-4, 5e-5, 0.0])
+    xr, ur = MODEL.steady_state(0.5, 0.75)
+    xs, us, exact = steady_target(MODEL, xr[:2], d, (xr, ur))
+    assert exact
+    np.testing.assert_allclose(MODEL.step(xs, us) + d, xs, atol=1e-11)
+    # a set-point whose exact target needs more than the pumps give: bounded least squares
+    xr2, ur2 = MODEL.steady_state(1.3, 1.3, check_bounds=False)
+    xs2, us2, exact2 = steady_target(MODEL, xr2[:2], np.zeros(4), (xr2, ur2))
+    assert not exact2
+    assert (us2 >= MODEL.u_min - 1e-12).all() and (us2 <= MODEL.u_max + 1e-12).all()
+    assert (xs2 <= MODEL.x_max + 1e-12).all()
+
+
+def test_estimator_settings_and_errors() -> None:
+    with pytest.raises(ConfigurationError, match="disturbance_noise"):
+        EstimatorSettings(disturbance_noise=0.0)
+    ekf = DisturbanceEKF(MODEL)
+    with pytest.raises(ConfigurationError, match="correct"):
+        ekf.x_hat  # noqa: B018
+    ekf.correct(np.full(4, 0.6))
+    assert ekf.d_hat == pytest.approx(np.zeros(4))
+    with pytest.raises(ConfigurationError, match="set_disturbance"):
+        OffsetFreeMPC(object())
