@@ -15,9 +15,11 @@ from convexmpc.errors import (
     SolverError,
     WeightError,
 )
+from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.nnmpc import NNMPC
+from convexmpc.offset_free import OffsetFreeMPC
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import MPCProblem
 from convexmpc.schedule import Schedule, Segment
@@ -35,10 +37,13 @@ __all__ = [
     "ConfigurationError",
     "ConvexMPCError",
     "DimensionError",
+    "DisturbanceEKF",
+    "EstimatorSettings",
     "MPCProblem",
     "Multipliers",
     "NotFiniteError",
     "OSQPSettings",
+    "OffsetFreeMPC",
     "SQPController",
     "SQPSettings",
     "Schedule",

@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.qp_controller import SparseQPController, WarmStart
-from convexmpc.terminal import dlyap_terminal
+from convexmpc.terminal import terminal_weight_for
 from plants.linearization import AffineModel, linearize_step, linearize_zoh, linearize_zoh_batch, steady_input
 from plants.protocol import step_and_jacobians
 
@@ -102,7 +102,8 @@ class LTVMPC(SparseQPController):
         x0 = getattr(model, "nominal_state", x0)
         u0 = steady_input(model, np.asarray(x0, dtype=np.float64))  # type: ignore[arg-type]
         lin = self._linearize(np.asarray(x0, dtype=np.float64), u0)
-        P = dlyap_terminal(lin.A, self.problem.Q) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
+        pr = self.problem
+        P = terminal_weight_for(lin.A, lin.B, pr.Q, pr.R) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
         return lin.A, lin.B, lin.c, P
 
     def reset(self) -> None:
@@ -130,7 +131,7 @@ class LTVMPC(SparseQPController):
             A_term = A[0]
             self.linear_model = AffineModel(A=A[0], B=B[0], c=c[0], x_lin=x.copy(), u_lin=us[0].copy(), dt=float(self.model.dt))  # type: ignore[attr-defined]
         self._set_terminal(
-            self._P_fixed if self._P_fixed is not None else dlyap_terminal(A_term, self.problem.Q, q_definite=self._q_definite)
+            self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A_term)
         )
 
     def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike):  # type: ignore[no-untyped-def]

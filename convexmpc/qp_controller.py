@@ -16,12 +16,12 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.clarabel_backend import polish_active_set, solve_clarabel
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import BoundsError, ConfigurationError
 from convexmpc.layout import SparseLayout
 from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
 from convexmpc.problem import MPCProblem
 from convexmpc.solution import Solution, SolveStatus
-from convexmpc.terminal import is_definite
+from convexmpc.terminal import dlyap_terminal, is_definite
 from convexmpc.validation import as_trajectory, as_vector, check_in_box, check_model
 
 __all__ = ["SparseQPController", "WarmStart", "default_weights"]
@@ -221,6 +221,18 @@ class SparseQPController:
         self.layout.write_dynamics(self._Ax, A, B)
         self._Ax_dirty = True
         self._write_offsets(c)
+
+    def _lyapunov_or_keep(self, A: FloatArray) -> FloatArray:
+        """``P - A^T P A = Q`` for this step's ``A``; the weight in use if ``A`` is not Schur stable.
+
+        A model linearised far from its data (a network outside its training range) can
+        have an unstable Jacobian; the controller then keeps its previous terminal weight
+        rather than fail mid-run.
+        """
+        try:
+            return dlyap_terminal(A, self.problem.Q, q_definite=self._q_definite)
+        except BoundsError:
+            return self._P_terminal
 
     def _set_terminal(self, P: FloatArray) -> None:
         """Write a new terminal weight (values of the ``P`` matrix and the terminal part of ``q``)."""

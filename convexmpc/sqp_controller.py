@@ -10,7 +10,7 @@ from convexmpc.osqp_backend import OSQPSettings, QPResult
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.solution import Solution, SolveStatus
 from convexmpc.sqp import Multipliers, SQPSettings
-from convexmpc.terminal import dlyap_terminal
+from convexmpc.terminal import terminal_weight_for
 from plants.linearization import steady_input
 from plants.protocol import step_and_jacobians
 
@@ -31,7 +31,8 @@ class SQPController(SparseQPController):
     P
         Fixed terminal weight; default None: every control step, ``P - A^T P A = Q`` with
         ``A = d step/dx`` at the measured state and the first input of the initial guess
-        (the previous plan shifted), as the paper does for NLMPC.
+        (the previous plan shifted), as the paper does for NLMPC.  Where that ``A`` is not
+        Schur stable the previous weight is kept (at setup: the Riccati solution).
     sqp
         Iteration settings (:class:`~convexmpc.sqp.SQPSettings`; ``SQPSettings.rti()`` for
         one iteration per control step).
@@ -73,7 +74,7 @@ class SQPController(SparseQPController):
         u0 = steady_input(self.model, x0)  # type: ignore[arg-type]
         xn, A, B = step_and_jacobians(self.model, x0, u0)  # type: ignore[arg-type]
         c = xn - A @ x0 - B @ u0
-        P = dlyap_terminal(A, pr.Q) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
+        P = terminal_weight_for(A, B, pr.Q, pr.R) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
         return A, B, c, P
 
     # ---- the NLP cost ------------------------------------------------------------------
@@ -150,7 +151,7 @@ class SQPController(SparseQPController):
             self._set_dynamics(A, B, c)
             if it == 0:
                 self._set_terminal(
-                    self._P_fixed if self._P_fixed is not None else dlyap_terminal(A[0], pr.Q, q_definite=self._q_definite)
+                    self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A[0])
                 )
             self._flush()
             if damping > 0.0:

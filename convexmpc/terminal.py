@@ -7,7 +7,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import BoundsError
 
-__all__ = ["dlyap_terminal", "is_definite", "spectral_radius"]
+__all__ = ["dlyap_terminal", "is_definite", "spectral_radius", "terminal_weight_for"]
 
 FloatArray = NDArray[np.float64]
 
@@ -66,3 +66,31 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = No
             f"A: the terminal weight from P - A'PA = Q needs a Schur-stable A, got spectral radius {rho:.6g}; pass P= explicitly"
         )
     return p  # Q only semi-definite and A stable: P is PSD
+
+
+def terminal_weight_for(A: FloatArray, B: FloatArray, Q: FloatArray, R: FloatArray) -> FloatArray:
+    """The paper's ``P - A^T P A = Q`` when ``A`` is Schur stable, else the Riccati solution.
+
+    For an unstable ``A`` the Lyapunov equation has no PSD solution; the stabilising
+    solution of the discrete algebraic Riccati equation (LQR cost-to-go) is then a
+    standard terminal weight (it exists when ``(A, B)`` is stabilisable).
+
+    Raises
+    ------
+    BoundsError
+        If neither exists.
+    """
+    try:
+        return dlyap_terminal(A, Q)
+    except BoundsError:
+        pass
+    import scipy.linalg
+
+    try:
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise BoundsError(
+            f"A: no terminal weight: A is not Schur stable (spectral radius {spectral_radius(A):.6g}) and the "
+            f"Riccati equation has no stabilising solution ({exc}); pass P= explicitly"
+        ) from exc
+    return 0.5 * (P + P.T)

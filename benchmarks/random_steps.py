@@ -1,0 +1,54 @@
+"""A long robustness run: random states (inside and outside the bounds), references and
+warm/cold starts for the four controllers; counts exceptions and out-of-bounds inputs.
+
+Usage: ``python benchmarks/random_steps.py [steps_per_controller]`` (default 2500 -> 10,000 steps).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC
+from nn.identify import load_shipped_model
+from plants import QuadrupleTank
+
+
+def main(n: int) -> int:
+    model = QuadrupleTank()
+    ctrls = {"LMPC": LMPC(model), "LTV-MPC": LTVMPC(model), "NLMPC": NLMPC(model), "NN-MPC": NNMPC(load_shipped_model())}
+    rng = np.random.default_rng(2026)
+    bad = 0
+    for name, ctrl in ctrls.items():
+        counts: dict[str, int] = {}
+        t0 = time.perf_counter()
+        for _ in range(n):
+            if rng.random() < 0.2:
+                ctrl.reset()
+            x = rng.uniform(0.0, 1.6, 4)
+            while True:
+                try:
+                    x_ref, u_ref = model.steady_state(*rng.uniform(0.25, 1.0, 2))
+                    break
+                except ValueError:
+                    continue
+            try:
+                sol = ctrl.step(x, x_ref, u_ref)
+            except Exception as exc:
+                counts[f"exception {type(exc).__name__}"] = counts.get(f"exception {type(exc).__name__}", 0) + 1
+                bad += 1
+                continue
+            ok = np.isfinite(sol.u).all() and (sol.u >= model.u_min).all() and (sol.u <= model.u_max).all()
+            if not ok:
+                bad += 1
+                counts["bad input"] = counts.get("bad input", 0) + 1
+            counts[str(sol.status)] = counts.get(str(sol.status), 0) + 1
+        print(f"{name:<8} {n} steps in {time.perf_counter() - t0:.1f} s: {dict(sorted(counts.items()))}")
+    print(f"total {n * len(ctrls)} steps, {bad} exceptions or out-of-bounds inputs")
+    return 0 if bad == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(int(sys.argv[1]) if len(sys.argv) > 1 else 2500))

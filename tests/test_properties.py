@@ -1,0 +1,57 @@
+"""Property tests: every controller returns a finite input within its bounds, whatever the state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, SolveStatus
+from nn.identify import load_shipped_model
+from plants import QuadrupleTank
+
+MODEL = QuadrupleTank()
+NETWORK = load_shipped_model()
+CONTROLLERS = {
+    "LMPC": LMPC(MODEL),
+    "LTV-MPC": LTVMPC(MODEL),
+    "NLMPC": NLMPC(MODEL),
+    "NN-MPC": NNMPC(NETWORK),
+}
+
+levels = st.floats(min_value=0.0, max_value=1.6, allow_nan=False)  # includes outside the 0.2..1.36 m bounds
+setpoints = st.tuples(st.floats(0.25, 1.0), st.floats(0.25, 1.0))
+
+
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(x=st.tuples(levels, levels, levels, levels), sp=setpoints, warm=st.booleans())
+def test_input_is_finite_and_in_bounds(name: str, x: tuple[float, ...], sp: tuple[float, float], warm: bool) -> None:
+    ctrl = CONTROLLERS[name]
+    if not warm:
+        ctrl.reset()
+    try:
+        x_ref, u_ref = MODEL.steady_state(*sp)
+    except ValueError:  # set-points the pumps cannot hold
+        return
+    sol = ctrl.step(np.array(x), x_ref, u_ref)
+    assert np.isfinite(sol.u).all() and np.isfinite(sol.X).all() and np.isfinite(sol.U).all()
+    assert (sol.u >= MODEL.u_min).all() and (sol.u <= MODEL.u_max).all()
+    assert (sol.U >= MODEL.u_min).all() and (sol.U <= MODEL.u_max).all()
+    assert isinstance(sol.status, SolveStatus)
+    assert np.isfinite(sol.objective)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    q=st.lists(st.floats(0.0, 100.0), min_size=4, max_size=4),
+    r=st.lists(st.floats(1e-4, 10.0), min_size=2, max_size=2),
+    x=st.tuples(levels, levels, levels, levels),
+)
+def test_random_weights_keep_inputs_in_bounds(q: list[float], r: list[float], x: tuple[float, ...]) -> None:
+    x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
+    for make in (LMPC, NLMPC):
+        sol = make(MODEL, Q=np.diag(q), R=np.diag(r)).step(np.array(x), x_ref, u_ref)
+        assert np.isfinite(sol.u).all()
+        assert (sol.u >= MODEL.u_min).all() and (sol.u <= MODEL.u_max).all()
