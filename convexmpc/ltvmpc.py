@@ -130,9 +130,7 @@ class LTVMPC(SparseQPController):
             self._set_dynamics(A, B, c)
             A_term = A[0]
             self.linear_model = AffineModel(A=A[0], B=B[0], c=c[0], x_lin=x.copy(), u_lin=us[0].copy(), dt=float(self.model.dt))  # type: ignore[attr-defined]
-        self._set_terminal(
-            self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A_term)
-        )
+        self._set_terminal(self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A_term))
 
     def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike):  # type: ignore[no-untyped-def]
         sol = super().step(x, x_ref, u_ref)

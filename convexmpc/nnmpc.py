@@ -13,7 +13,7 @@ from convexmpc.qp_controller import WarmStart
 from convexmpc.solution import Solution
 from convexmpc.sqp import SQPSettings
 from convexmpc.sqp_controller import SQPController
-from convexmpc.targets import model_steady_state
+from convexmpc.targets import steady_target
 
 __all__ = ["NNMPC"]
 
@@ -39,9 +39,10 @@ class NNMPC(SQPController):
         ``"given"`` (default, the paper): track the ``x_ref, u_ref`` passed to :meth:`step`
         (Table 3, from the Torricelli static model).  ``"model"``: keep the set-points
         ``x_ref[0], x_ref[1]`` (h1, h2) and replace the other references by the network's
-        own equilibrium (Newton on ``f_NN(x, u) = x``, from the given references), so a
-        network whose steady states differ from Torricelli's is not pulled towards the
-        wrong h3, h4, u.
+        own equilibrium (:func:`convexmpc.targets.steady_target`: Newton on
+        ``f_NN(x, u) = x`` from the given references; where that fails or leaves the bounds,
+        the closest equilibrium within them), so a network whose steady states differ from
+        Torricelli's is not pulled towards the wrong h3, h4, u.
     """
 
     def __init__(
@@ -70,7 +71,8 @@ class NNMPC(SQPController):
         key = xr.tobytes() + ur.tobytes()
         hit = self._targets.get(key)
         if hit is None:
-            hit = model_steady_state(self.model, (0, 1), xr[:2], xr, ur)  # type: ignore[arg-type]
+            xs, us, _exact = steady_target(self.model, xr[:2], np.zeros(xr.size), (xr, ur))
+            hit = (xs, us)
             self._targets[key] = hit
         return hit
 

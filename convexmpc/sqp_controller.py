@@ -150,9 +150,7 @@ class SQPController(SparseQPController):
             c = fk - d - np.einsum("kij,kj->ki", A, Xg[:-1]) - np.einsum("kij,kj->ki", B, Ug)
             self._set_dynamics(A, B, c)
             if it == 0:
-                self._set_terminal(
-                    self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A[0])
-                )
+                self._set_terminal(self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A[0]))
             self._flush()
             if damping > 0.0:
                 # proximal term damping/2 |z - z_bar|^2 (OSQP units): shorter steps where the

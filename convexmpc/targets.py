@@ -1,86 +1,79 @@
-"""Steady-state targets of a model: find ``(x_s, u_s)`` with ``step(x_s, u_s) = x_s``.
+"""Steady-state targets of a model: ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d``.
 
-Used by NN-MPC's ``target="model"`` option: the network's own equilibrium for the
-set-points (h1, h2), instead of the Torricelli static model's (paper Table 3).
+Used by offset-free MPC (:mod:`convexmpc.offset_free`, with the disturbance estimate) and
+by NN-MPC's ``target="model"`` option (the network's own equilibrium, ``d = 0``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.errors import BoundsError, SolverError
-from plants.protocol import Model, step_and_jacobians
+from plants.protocol import step_and_jacobians
 
-__all__ = ["model_steady_state"]
+__all__ = ["steady_target"]
 
 FloatArray = NDArray[np.float64]
 
 
-def model_steady_state(
-    model: Model,
-    fixed: Sequence[int],
-    values: ArrayLike,
-    x_guess: ArrayLike,
-    u_guess: ArrayLike,
+def steady_target(
+    model: Any,
+    setpoints: ArrayLike,
+    d: ArrayLike,
+    guess: tuple[FloatArray, FloatArray],
     *,
-    tol: float = 1e-12,
-    max_iter: int = 50,
-) -> tuple[FloatArray, FloatArray]:
-    """Equilibrium of ``model.step`` with the states ``fixed`` held at ``values``.
+    tol: float = 1e-11,
+    max_iter: int = 20,
+) -> tuple[FloatArray, FloatArray, bool]:
+    """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``x_s[:2] = setpoints``, within bounds.
 
-    Solves ``step(x, u) - x = 0`` (``nx`` equations) for the free states and all inputs
-    (``nx - len(fixed) + nu`` unknowns, which must equal ``nx``) by Newton's method with
-    backtracking on the residual norm, from ``(x_guess, u_guess)``.
+    Newton's method on the free states ``x_s[2:]`` and the inputs, from ``guess``.  If it
+    fails or the result leaves the bounds, the bounded least-squares problem
+    ``min |f(x, u) + d - x|^2 + 1e4 |x[:2] - setpoints|^2`` over the box is solved instead
+    (the set-points are then met as closely as the bounds allow).
 
-    Raises
-    ------
-    SolverError
-        If Newton does not reach ``tol`` within ``max_iter`` iterations.
-    BoundsError
-        If the equilibrium lies outside the model's state or input bounds.
+    Returns
+    -------
+    x_s, u_s, exact
+        The target and whether it meets the set-points exactly.
     """
-    nx, nu = int(model.nx), int(model.nu)
-    fixed_idx = np.asarray(fixed, dtype=np.intp)
-    free = np.setdiff1d(np.arange(nx), fixed_idx)
-    if free.size + nu != nx:
-        raise BoundsError(f"fixed: {fixed_idx.size} fixed states leave {free.size + nu} unknowns for {nx} equations")
-    x = np.array(x_guess, dtype=np.float64)
-    u = np.array(u_guess, dtype=np.float64)
-    x[fixed_idx] = np.asarray(values, dtype=np.float64)
-    eye = np.eye(nx)
-
-    def residual(xx: FloatArray, uu: FloatArray) -> FloatArray:
-        return np.asarray(model.step(xx, uu), dtype=np.float64) - xx
-
-    r = residual(x, u)
-    for _ in range(max_iter):
-        if np.abs(r).max() < tol:
-            break
-        _, A, B = step_and_jacobians(model, x, u)
-        J = np.hstack([(A - eye)[:, free], B])
-        dz = np.linalg.solve(J, -r)
-        alpha = 1.0
-        while True:
-            xt, ut = x.copy(), u + alpha * dz[free.size :]
-            xt[free] += alpha * dz[: free.size]
-            rt = residual(xt, ut)
-            if np.abs(rt).max() < np.abs(r).max() or alpha < 1e-4:
-                break
-            alpha *= 0.5
-        x, u, r = xt, ut, rt
-    else:
-        if np.abs(r).max() >= tol:
-            raise SolverError(
-                f"values: no equilibrium found for the fixed states {fixed_idx.tolist()} = "
-                f"{np.asarray(values).tolist()} (residual {np.abs(r).max():.2e})"
-            )
+    r = np.asarray(setpoints, dtype=np.float64)
+    dv = np.asarray(d, dtype=np.float64)
+    nx = int(model.nx)
+    x = np.array(guess[0], dtype=np.float64)
+    u = np.array(guess[1], dtype=np.float64)
+    x[:2] = r
     x_lo, x_hi = np.asarray(model.x_min), np.asarray(model.x_max)
     u_lo, u_hi = np.asarray(model.u_min), np.asarray(model.u_max)
-    if (x < x_lo - 1e-9).any() or (x > x_hi + 1e-9).any() or (u < u_lo - 1e-9).any() or (u > u_hi + 1e-9).any():
-        raise BoundsError(
-            f"values: the model's equilibrium x={x.round(4).tolist()}, u={u.round(4).tolist()} is outside the bounds"
-        )
-    return x, u
+    eye = np.eye(nx)
+    ok = False
+    for _ in range(max_iter):
+        f, A, B = step_and_jacobians(model, x, u)
+        res = f + dv - x
+        if np.abs(res).max() < tol:
+            ok = True
+            break
+        J = np.hstack([(A - eye)[:, 2:], B])
+        try:
+            step = np.linalg.solve(J, -res)
+        except np.linalg.LinAlgError:
+            break
+        x[2:] += step[: nx - 2]
+        u += step[nx - 2 :]
+        if not np.isfinite(x).all() or not np.isfinite(u).all():
+            break
+    inside = bool((x >= x_lo).all() and (x <= x_hi).all() and (u >= u_lo).all() and (u <= u_hi).all())
+    if ok and inside:
+        return x, u, True
+    # bounded least squares: the set-points as close as the bounds allow
+    z0 = np.clip(np.r_[guess[0], guess[1]], np.r_[x_lo, u_lo], np.r_[x_hi, u_hi])
+
+    def residual(z: FloatArray) -> FloatArray:
+        xx, uu = z[:nx], z[nx:]
+        return np.r_[np.asarray(model.step(xx, uu)) + dv - xx, 100.0 * (xx[:2] - r)]
+
+    sol = scipy.optimize.least_squares(residual, z0, bounds=(np.r_[x_lo, u_lo], np.r_[x_hi, u_hi]), xtol=1e-12, ftol=1e-12)
+    return sol.x[:nx], sol.x[nx:], False

@@ -143,3 +143,12 @@ def test_nnmpc_closed_loop_on_the_fine_plant_stays_in_bounds() -> None:
     assert (traj.u >= plant.u_min - 1e-12).all() and (traj.u <= plant.u_max + 1e-12).all()
     # levels stay within the state bounds, up to a small excursion the plant/model mismatch allows
     assert (traj.x[1:] >= plant.x_min - 0.01).all() and (traj.x[1:] <= plant.x_max + 0.01).all()
+
+
+def test_model_target_never_fails_mid_run() -> None:
+    """The shipped network has no exact equilibrium at some set-points: the closest one in the bounds is used."""
+    model = load_shipped_model()
+    sched = Schedule.from_levels(QuadrupleTank(), [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    traj = simulate(FinePlant(), NNMPC(model, target="model"), sched)
+    assert np.isfinite(traj.x).all()
+    assert (traj.u >= model.u_min).all() and (traj.u <= model.u_max).all()
