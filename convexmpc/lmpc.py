@@ -10,7 +10,7 @@ from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import dlyap_terminal
 from convexmpc.validation import as_vector, check_model
-from plants.linearization import AffineModel, linearize_step, linearize_zoh, steady_input
+from plants.linearization import AffineModel, choose_discretization, linearize_step, linearize_zoh, steady_input
 
 __all__ = ["LMPC"]
 
@@ -82,9 +82,7 @@ class LMPC(SparseQPController):
                 raise ConfigurationError("x_lin: required for a model without a 'nominal_state' attribute")
         self._x_lin_arg = as_vector("x_lin", x_lin, nx)
         self._u_lin_arg = None if u_lin is None else as_vector("u_lin", u_lin, nu)
-        if discretization not in (None, "zoh", "step"):
-            raise ConfigurationError(f"discretization: expected 'zoh', 'step' or None, got {discretization!r}")
-        self._discretization = discretization
+        self._discretization = choose_discretization(model, discretization)
         self._P_arg = P
         self.linear_model: AffineModel
         super().__init__(model, horizon, Q, R, settings, warm_start)
@@ -93,13 +91,8 @@ class LMPC(SparseQPController):
         model = self.model
         x_lin = self._x_lin_arg
         u_lin = self._u_lin_arg if self._u_lin_arg is not None else steady_input(model, x_lin)  # type: ignore[arg-type]
-        method = self._discretization
-        has_ct = hasattr(model, "continuous_jacobians") and hasattr(model, "derivatives")
-        if method is None:
-            method = "zoh" if has_ct else "step"
-        if method == "zoh" and not has_ct:
-            raise ConfigurationError("discretization: 'zoh' needs a model with derivatives() and continuous_jacobians()")
-        lin = linearize_zoh(model, x_lin, u_lin) if method == "zoh" else linearize_step(model, x_lin, u_lin)  # type: ignore[arg-type]
+        zoh = self._discretization == "zoh"
+        lin = linearize_zoh(model, x_lin, u_lin) if zoh else linearize_step(model, x_lin, u_lin)  # type: ignore[arg-type]
         self.linear_model = lin
         if self._P_arg is None:
             P = dlyap_terminal(lin.A, self.problem.Q)

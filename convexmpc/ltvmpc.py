@@ -11,7 +11,14 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import terminal_weight_for
-from plants.linearization import AffineModel, linearize_step, linearize_zoh, linearize_zoh_batch, steady_input
+from plants.linearization import (
+    AffineModel,
+    choose_discretization,
+    linearize_step,
+    linearize_zoh,
+    linearize_zoh_batch,
+    steady_input,
+)
 from plants.protocol import step_and_jacobians
 
 __all__ = ["LTVMPC"]
@@ -75,12 +82,7 @@ class LTVMPC(SparseQPController):
     ) -> None:
         if relinearize not in ("state", "trajectory"):
             raise ConfigurationError(f"relinearize: expected 'state' or 'trajectory', got {relinearize!r}")
-        if discretization not in (None, "zoh", "step"):
-            raise ConfigurationError(f"discretization: expected 'zoh', 'step' or None, got {discretization!r}")
-        has_ct = hasattr(model, "continuous_jacobians") and hasattr(model, "derivatives")
-        method = discretization or ("zoh" if has_ct else "step")
-        if method == "zoh" and not has_ct:
-            raise ConfigurationError("discretization: 'zoh' needs a model with derivatives() and continuous_jacobians()")
+        method = choose_discretization(model, discretization)
         self.relinearize: Relinearize = relinearize
         self.discretization = method
         self._P_arg = P
@@ -95,13 +97,9 @@ class LTVMPC(SparseQPController):
         return linearize_step(self.model, x, u)  # type: ignore[arg-type]
 
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        model = self.model
-        x0 = np.clip(
-            0.5 * (np.nan_to_num(self.problem.x_min) + np.nan_to_num(self.problem.x_max)), self.problem.x_min, self.problem.x_max
-        )
-        x0 = getattr(model, "nominal_state", x0)
-        u0 = steady_input(model, np.asarray(x0, dtype=np.float64))  # type: ignore[arg-type]
-        lin = self._linearize(np.asarray(x0, dtype=np.float64), u0)
+        x0 = self._setup_point()
+        u0 = steady_input(self.model, x0)  # type: ignore[arg-type]
+        lin = self._linearize(x0, u0)
         pr = self.problem
         P = terminal_weight_for(lin.A, lin.B, pr.Q, pr.R) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
         return lin.A, lin.B, lin.c, P

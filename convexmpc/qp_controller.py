@@ -222,6 +222,23 @@ class SparseQPController:
         self._Ax_dirty = True
         self._write_offsets(c)
 
+    def _cost(self, X: FloatArray, U: FloatArray, xr: FloatArray, ur: FloatArray) -> tuple[float, FloatArray, FloatArray]:
+        """Cost J and the weighted deviations (for the directional derivative)."""
+        pr = self.problem
+        N = self.horizon
+        dx = X - xr
+        du = U - ur
+        gx = dx @ pr.Q
+        gx[N] = self._P_terminal @ dx[N]
+        gu = du @ pr.R
+        return float((gx * dx).sum() + (gu * du).sum()), gx, gu
+
+    def _setup_point(self) -> FloatArray:
+        """State of the setup linearisation: ``model.nominal_state``, else the middle of the (finite) state bounds."""
+        pr = self.problem
+        mid = 0.5 * (np.where(np.isfinite(pr.x_min), pr.x_min, 0.0) + np.where(np.isfinite(pr.x_max), pr.x_max, 0.0))
+        return np.asarray(getattr(self.model, "nominal_state", mid), dtype=np.float64)
+
     def _lyapunov_or_keep(self, A: FloatArray) -> FloatArray:
         """``P - A^T P A = Q`` for this step's ``A``; the weight in use if ``A`` is not Schur stable.
 
@@ -294,13 +311,7 @@ class SparseQPController:
             self._last = None
             self._backend.cold_start()
         if status is SolveStatus.FALLBACK:
-            dx = X - xr
-            du = U - ur
-            obj = float(
-                np.einsum("ki,ij,kj->", dx[:-1], pr.Q, dx[:-1])
-                + dx[-1] @ self._P_terminal @ dx[-1]
-                + np.einsum("ki,ij,kj->", du, pr.R, du)
-            )
+            obj = self._cost(X, U, xr, ur)[0]
         else:
             # OSQP minimises half the cost without its constant term
             obj = 2.0 * res.objective + self._cost_const

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from convexmpc.compare import PAPER_TABLE5, ControllerResult
-from convexmpc.io import atomic_write_text
+from convexmpc.io import atomic_write_bytes, atomic_write_text
 from convexmpc.schedule import Schedule
 
 __all__ = ["FIGURES", "plot_levels", "plot_phase", "write_report", "write_trajectory_csv"]
@@ -117,13 +117,10 @@ def plot_phase(
 
 
 def _save(fig, plt, path: str | os.PathLike[str]) -> Path:  # type: ignore[no-untyped-def]
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
-    os.replace(tmp, target)
-    return target
+    return atomic_write_bytes(path, buf.getvalue(), overwrite=True)
 
 
 def write_report(

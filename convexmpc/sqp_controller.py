@@ -61,7 +61,6 @@ class SQPController(SparseQPController):
         self._P_arg = P
         super().__init__(model, horizon, Q, R, settings, warm_start)
         self._P_fixed = None if P is None else self.problem.check_terminal(P)
-        self._mu = 0.0
         pat = self.layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
         self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
@@ -69,25 +68,12 @@ class SQPController(SparseQPController):
     # ---- setup -----------------------------------------------------------------------
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         pr = self.problem
-        mid = 0.5 * (np.where(np.isfinite(pr.x_min), pr.x_min, 0.0) + np.where(np.isfinite(pr.x_max), pr.x_max, 0.0))
-        x0 = np.asarray(getattr(self.model, "nominal_state", mid), dtype=np.float64)
+        x0 = self._setup_point()
         u0 = steady_input(self.model, x0)  # type: ignore[arg-type]
         xn, A, B = step_and_jacobians(self.model, x0, u0)  # type: ignore[arg-type]
         c = xn - A @ x0 - B @ u0
         P = terminal_weight_for(A, B, pr.Q, pr.R) if self._P_arg is None else np.asarray(self._P_arg, dtype=np.float64)
         return A, B, c, P
-
-    # ---- the NLP cost ------------------------------------------------------------------
-    def _cost(self, X: FloatArray, U: FloatArray, xr: FloatArray, ur: FloatArray) -> tuple[float, FloatArray, FloatArray]:
-        """Cost J and the weighted deviations (for the directional derivative)."""
-        pr = self.problem
-        N = self.horizon
-        dx = X - xr
-        du = U - ur
-        gx = dx @ pr.Q
-        gx[N] = self._P_terminal @ dx[N]
-        gu = du @ pr.R
-        return float((gx * dx).sum() + (gu * du).sum()), gx, gu
 
     def multipliers(self) -> Multipliers | None:
         """Multipliers of the last accepted QP (None before the first step or after a fallback)."""
@@ -173,8 +159,8 @@ class SQPController(SparseQPController):
             total_iter += res.iterations
             total_time += res.solve_time
             if not res.acceptable:
-                if it == 0:
-                    return self._fail(res, xv, xr, ur, total_iter, total_time)
+                if it == 0:  # the first QP failed: the documented fallback of every controller
+                    return self._finish(res, xv, xr, ur)
                 status = SolveStatus.SOLVED_INACCURATE
                 break
             self._last = res
@@ -239,7 +225,6 @@ class SQPController(SparseQPController):
                 break
             if last:
                 break
-        self._mu = mu
         if damped:  # leave the undamped QP in OSQP for the next step
             self._backend.update(Px=self._Px, q=self._q)
         if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
@@ -258,22 +243,6 @@ class SQPController(SparseQPController):
             qp_status=res.description,
             objective=obj,
             sqp_iterations=n_qp,
-        )
-
-    def _fail(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray, iters: int, t: float) -> Solution:
-        """First QP of the step failed: documented fallback (see :class:`SparseQPController`)."""
-        X, U = self._fallback_plan(x, ur)
-        self._last = None
-        self._backend.cold_start()
-        return Solution(
-            u=U[0].copy(),
-            X=X,
-            U=U,
-            status=SolveStatus.FALLBACK,
-            iterations=iters,
-            solve_time=t,
-            qp_status=res.description,
-            objective=self._cost(X, U, xr, ur)[0],
         )
 
 

@@ -8,6 +8,7 @@ order, and checks the rows are finite.
 
 from __future__ import annotations
 
+import hashlib
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
 
-__all__ = ["ArrayData", "as_arrays", "chunks", "open_arrays"]
+__all__ = ["ArrayData", "as_arrays", "chunks", "hash_arrays", "open_arrays"]
 
 
 class ArrayData(Protocol):
@@ -132,3 +133,13 @@ def chunks(
             bad = sel[~(np.isfinite(v).all(axis=1) & np.isfinite(y).all(axis=1))]
             raise NotFiniteError(f"inputs, targets: expected finite values, got NaN or inf in rows {bad[:5].tolist()}")
         yield v, y
+
+
+def hash_arrays(*arrays: NDArray[Any], chunk_rows: int = 1 << 18) -> str:
+    """``"sha256:<hex>"`` of arrays' shapes, dtypes and bytes, read in row chunks (memory maps welcome)."""
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        for start in range(0, max(a.shape[0], 1), chunk_rows):
+            h.update(np.ascontiguousarray(a[start : start + chunk_rows]).tobytes())
+    return "sha256:" + h.hexdigest()

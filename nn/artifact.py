@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.io import atomic_write_bytes
+from nn.arrays import hash_arrays
 from nn.network import FNN, Architecture, Normalization
 from nn.train import TrainResult
 
@@ -127,16 +127,6 @@ class ModelCard:
             weights_format=str(d["weights_format"]),
             tensor_shapes={k: [int(n) for n in v] for k, v in d["tensor_shapes"].items()},
         )
-
-
-def hash_arrays(*arrays: NDArray[Any], chunk_rows: int = 1 << 18) -> str:
-    """``"sha256:<hex>"`` of arrays' shapes, dtypes and bytes, read in row chunks (memory maps welcome)."""
-    h = hashlib.sha256()
-    for a in arrays:
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        for start in range(0, max(a.shape[0], 1), chunk_rows):
-            h.update(np.ascontiguousarray(a[start : start + chunk_rows]).tobytes())
-    return "sha256:" + h.hexdigest()
 
 
 def _paths(path: str | os.PathLike[str]) -> ArtifactPaths:

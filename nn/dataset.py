@@ -14,7 +14,6 @@ existing data set is not replaced unless asked.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -28,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
+from nn.arrays import hash_arrays
 from nn.excitation import ExcitationSettings, excitation
 
 __all__ = ["CARD_VERSION", "DataSet", "generate_dataset", "load_dataset"]
@@ -134,7 +134,7 @@ def generate_dataset(
             bar.close()
         inp.flush()
         tgt.flush()
-        digest = _hash_arrays(inp, tgt)
+        digest = hash_arrays(inp, tgt)
         del inp, tgt
         card = {
             "card_version": CARD_VERSION,
@@ -162,15 +162,6 @@ def generate_dataset(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return load_dataset(target, verify=False)
-
-
-def _hash_arrays(*arrays: NDArray[Any], rows: int = 1 << 18) -> str:
-    h = hashlib.sha256()
-    for arr in arrays:
-        h.update(str((arr.shape, str(arr.dtype))).encode())
-        for start in range(0, arr.shape[0], rows):
-            h.update(np.ascontiguousarray(arr[start : start + rows]).tobytes())
-    return h.hexdigest()
 
 
 def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None = None, verify: bool = True) -> DataSet:
@@ -207,6 +198,6 @@ def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None 
         raise ConfigurationError(
             f"plant_fingerprint: the data set was generated from plant {card['plant_fingerprint']}, expected {plant_fingerprint}"
         )
-    if verify and _hash_arrays(inputs, targets) != card["data_hash"]:
+    if verify and hash_arrays(inputs, targets) != card["data_hash"]:
         raise ConfigurationError(f"path: the arrays in {folder} do not match the card's data_hash (modified or corrupt)")
     return DataSet(path=folder, inputs=inputs, targets=targets, card=card)

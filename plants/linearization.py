@@ -154,3 +154,23 @@ def linearize_zoh_batch(model: ContinuousModel, x0: FloatArray, u0: FloatArray) 
     ad, bd, ed = e[:, :nx, :nx], e[:, :nx, nx : nx + nu], e[:, :nx, -1]
     c = x0 - np.einsum("kij,kj->ki", ad, x0) - np.einsum("kij,kj->ki", bd, u0) + ed
     return ad, bd, c
+
+
+def choose_discretization(model: object, discretization: str | None) -> str:
+    """``"zoh"`` or ``"step"``: the requested one, or ZOH when the model has continuous dynamics.
+
+    Raises
+    ------
+    ConfigurationError
+        For another value, or ``"zoh"`` on a model without ``derivatives()`` and
+        ``continuous_jacobians()``.
+    """
+    from convexmpc.errors import ConfigurationError
+
+    if discretization not in (None, "zoh", "step"):
+        raise ConfigurationError(f"discretization: expected 'zoh', 'step' or None, got {discretization!r}")
+    has_ct = hasattr(model, "continuous_jacobians") and hasattr(model, "derivatives")
+    method = discretization or ("zoh" if has_ct else "step")
+    if method == "zoh" and not has_ct:
+        raise ConfigurationError("discretization: 'zoh' needs a model with derivatives() and continuous_jacobians()")
+    return method
