@@ -8,8 +8,11 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from convexmpc.errors import ConfigurationError, ConvexMPCError
 
 #: (benchmark name, target median in microseconds) for our controllers.
 TARGETS = {
@@ -25,13 +28,58 @@ RATIOS = [
 ]
 
 
+def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
+    """Read a pytest-benchmark JSON file.
+
+    Parameters
+    ----------
+    path
+        The file written by ``--benchmark-json``.
+
+    Returns
+    -------
+    data, rows
+        The parsed file and, per benchmark name, ``(median, p95, mean, rounds)`` in seconds.
+
+    Raises
+    ------
+    ConfigurationError
+        If the file is missing, unreadable, not JSON (empty or truncated) or lacks the
+        fields pytest-benchmark writes; the message names the file.
+    """
+    file = Path(path)
+    try:
+        data = json.loads(file.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigurationError(f"path: {file} is not valid JSON (empty, truncated or corrupt): {exc}") from exc
+    except OSError as exc:
+        raise ConfigurationError(f"path: {file} cannot be read ({exc})") from exc
+    rows: dict[str, tuple[float, float, float, int]] = {}
+    try:
+        for b in data["benchmarks"]:
+            samples = np.asarray(b["stats"].get("data") or [], dtype=float)
+            p95 = float(np.percentile(samples, 95)) if samples.size else float("nan")
+            rows[str(b["name"])] = (
+                float(b["stats"]["median"]),
+                p95,
+                float(b["stats"]["mean"]),
+                int(b["stats"]["rounds"]),
+            )
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ConfigurationError(
+            f"path: {file} is not a pytest-benchmark result (missing or bad field: {exc!r}); "
+            "write it with pytest --benchmark-json=PATH"
+        ) from exc
+    return data, rows
+
+
 def main(path: str) -> int:
-    data = json.loads(Path(path).read_text())
-    rows = {}
-    for b in data["benchmarks"]:
-        samples = np.asarray(b["stats"].get("data") or [], dtype=float)
-        p95 = float(np.percentile(samples, 95)) if samples.size else float("nan")
-        rows[b["name"]] = (b["stats"]["median"], p95, b["stats"]["mean"], b["stats"]["rounds"])
+    """Print the summary of the benchmark file ``path``; 0 if every target is met, 1 if not, 2 on a bad file."""
+    try:
+        data, rows = load_results(path)
+    except ConvexMPCError as exc:
+        print(f"summarize: error: {exc}", file=sys.stderr)
+        return 2
     print(f"machine: {data.get('machine_info', {}).get('cpu', {}).get('brand_raw', '?')}, {data.get('datetime', '')}")
     print(f"{'benchmark':<36} {'median us':>10} {'p95 us':>10} {'mean us':>10} {'rounds':>7} {'target us':>10}")
     ok = True

@@ -14,6 +14,10 @@ with it; the tests check that.
     \text{s.t.}\; x_0 = x_m,\; x_{k+1} = A_k x_k + B_k u_k + c_k,\;
         x_{\min} \le x_k \le x_{\max}\ (k = 1..N),\; u_{\min} \le u_k \le u_{\max}
 
+With soft state bounds (``problem.soft``, a :class:`~convexmpc.problem.SoftConstraints`)
+the bounds read ``x_min - s_k <= x_k <= x_max + s_k`` with slacks ``s_k >= 0`` and the
+cost gains ``l1 sum(s) + quadratic sum(s^2)``.
+
 The terminal term is written ``|L^T e|^2`` with ``P = L L^T`` and ``e = x_N - x^r_N`` an
 auxiliary variable, because ``quad_form(x, P)`` with a Parameter ``P`` is not DPP.
 """
@@ -40,12 +44,13 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True, eq=False)
 class CvxpySolution:
-    """Plan from the CVXPY formulation: ``X`` (N+1, nx), ``U`` (N, nu), objective, status."""
+    """Plan from the CVXPY formulation: ``X`` (N+1, nx), ``U`` (N, nu), objective, status; ``S`` (N, nx) slacks of soft bounds."""
 
     X: FloatArray
     U: FloatArray
     objective: float
     status: str
+    S: FloatArray | None = None
 
 
 #: Clarabel tolerances used when the formulation serves as a reference solution.
@@ -103,11 +108,22 @@ class CvxpyMPC:
             cons.append(self.X[k + 1] == self.A[k] @ self.X[k] + self.B[k] @ self.U[k] + self.c[k])
         finite_lo = np.isfinite(problem.x_min)
         finite_hi = np.isfinite(problem.x_max)
+        self.S: cp.Variable | None = None
+        soft = problem.soft
+        if soft is not None:
+            self.S = cp.Variable((N, nx), name="S", nonneg=True)
+            cost = cost + soft.l1 * cp.sum(self.S) + soft.quadratic * cp.sum_squares(self.S)
+        lo = np.flatnonzero(finite_lo)
+        hi = np.flatnonzero(finite_hi)
         for k in range(1, N + 1):
-            if finite_lo.any():
-                cons.append(self.X[k][np.flatnonzero(finite_lo)] >= problem.x_min[finite_lo])
-            if finite_hi.any():
-                cons.append(self.X[k][np.flatnonzero(finite_hi)] <= problem.x_max[finite_hi])
+            if self.S is None:
+                lo_bound, hi_bound = problem.x_min[lo], problem.x_max[hi]
+            else:
+                lo_bound, hi_bound = problem.x_min[lo] - self.S[k - 1][lo], problem.x_max[hi] + self.S[k - 1][hi]
+            if lo.size:
+                cons.append(self.X[k][lo] >= lo_bound)
+            if hi.size:
+                cons.append(self.X[k][hi] <= hi_bound)
         cons += [self.U >= np.tile(problem.u_min, (N, 1)), self.U <= np.tile(problem.u_max, (N, 1))]
         self.cvx_problem = cp.Problem(cp.Minimize(cost), cons)
         if not self.cvx_problem.is_dpp():
@@ -168,4 +184,5 @@ class CvxpyMPC:
             U=np.array(self.U.value),
             objective=float(self.cvx_problem.value),
             status=status,
+            S=None if self.S is None or self.S.value is None else np.array(self.S.value),
         )

@@ -4,16 +4,25 @@ The QP is OSQP's standard form
 
 .. math::  \min_z \tfrac12 z^T P z + q^T z \quad \text{s.t.}\quad l \le A z \le u
 
-with ``z = (x_0, ..., x_N, u_0, ..., u_{N-1})``.  Rows of ``A``:
+with ``z = (x_0, ..., x_N, u_0, ..., u_{N-1})`` for hard state bounds, and
+``z = (x_0, ..., x_N, u_0, ..., u_{N-1}, s_1, ..., s_N)`` with the slacks of soft state
+bounds (:class:`~convexmpc.problem.SoftConstraints`).  Rows of ``A``:
 
-=========================  ====================================  =====================
+=========================  ====================================  ==============================
 rows                       constraint                            bounds
-=========================  ====================================  =====================
+=========================  ====================================  ==============================
 ``nx``                     ``x_0``                                ``l = u = x_m``
 ``N nx``                   ``A_k x_k + B_k u_k - x_{k+1}``        ``l = u = -c_k``
-``(N+1) nx``               ``x_k``                                state bounds (none for k=0)
+``(N+1) nx``               ``x_k`` (hard) / ``x_k + s_k`` (soft)  ``[x_min, x_max]`` (hard),
+                                                                 ``[x_min, inf)`` (soft);
+                                                                 none for k = 0
 ``N nu``                   ``u_k``                                input bounds
-=========================  ====================================  =====================
+``N nx`` (soft only)       ``s_k``                                ``[0, inf)``
+``N nx`` (soft only)       ``x_k - s_k``                          ``(-inf, x_max]``
+=========================  ====================================  ==============================
+
+The slack penalty ``l1 1^T s + quadratic s^T s`` (of the cost ``J``; OSQP minimises
+``J / 2``) puts ``quadratic`` on the slack diagonal of ``P`` and ``l1 / 2`` in ``q``.
 
 The matrices are built once, with every entry of every ``A_k``, ``B_k`` block and every
 upper-triangular entry of the weight blocks stored (explicit zeros included), so later
@@ -70,6 +79,8 @@ class SparseLayout:
     Q_idx: IntArray
     P_idx: IntArray
     R_idx: IntArray
+    #: data positions in ``P`` of the slack diagonal ``(N nx,)`` (empty for hard bounds)
+    S_idx: IntArray
     #: row/column index pairs of the upper triangles of an ``nx x nx`` and an ``nu x nu`` block
     triu_x: tuple[IntArray, IntArray]
     triu_u: tuple[IntArray, IntArray]
@@ -94,13 +105,20 @@ class SparseLayout:
         """Number of state variables ``(N+1) nx`` at the front of ``z``."""
         return (self.horizon + 1) * self.nx
 
+    @property
+    def n_slack(self) -> int:
+        """Number of slack variables ``N nx`` at the end of ``z`` (0 for hard state bounds)."""
+        return self.problem.n_slack
+
     @classmethod
     def build(cls, problem: MPCProblem) -> SparseLayout:
         """Build the sparsity patterns and index maps for ``problem``."""
         nx, nu, N = problem.nx, problem.nu, problem.horizon
         nxs = (N + 1) * nx
-        n = nxs + N * nu
-        m = nx + N * nx + n
+        ns = problem.n_slack
+        nz = nxs + N * nu  # states and inputs; the slacks follow
+        n = nz + ns
+        m = nx + N * nx + n + ns
         ar = np.arange
 
         # ---- constraint matrix ----
@@ -124,11 +142,22 @@ class SparseLayout:
         box_start = sum(r.size for r in rows)
         rows.append(nx + N * nx + ar(n))  # box rows on all of z
         cols.append(ar(n))
+        if ns:
+            xrow = nx + N * nx + nx + ar(ns)  # box rows of x_1..x_N
+            rows.append(xrow)  # + s_k in the lower-bound row
+            cols.append(nz + ar(ns))
+            upper = nx + N * nx + n + ar(ns)  # x_k - s_k <= x_max
+            rows.append(upper)
+            cols.append(nx + ar(ns))
+            rows.append(upper)
+            cols.append(nz + ar(ns))
         a_pat, a_pos = _csc_with_map(rows, cols, (m, n))
         data = np.zeros(a_pat.nnz)
         data[a_pos[:a_start]] = 1.0
         data[a_pos[neg_start:box_start]] = -1.0
         data[a_pos[box_start:]] = 1.0
+        if ns:
+            data[a_pos[-ns:]] = -1.0  # the -s_k of the upper rows
         a_pat.data = data
         A_idx = a_pos[a_start:b_start].reshape(N, nx, nx)
         B_idx = a_pos[b_start:neg_start].reshape(N, nx, nu)
@@ -144,23 +173,28 @@ class SparseLayout:
         for k in range(N):
             prow.append(nxs + k * nu + tu[0])
             pcol.append(nxs + k * nu + tu[1])
+        prow.append(nz + ar(ns))  # slack diagonal
+        pcol.append(nz + ar(ns))
         p_pat, p_pos = _csc_with_map(prow, pcol, (n, n))
         ntx, ntu = tx[0].size, tu[0].size
         q_idx = p_pos[: N * ntx].reshape(N, ntx)
         pt_idx = p_pos[N * ntx : (N + 1) * ntx]
-        r_idx = p_pos[(N + 1) * ntx :].reshape(N, ntu)
+        r_idx = p_pos[(N + 1) * ntx : (N + 1) * ntx + N * ntu].reshape(N, ntu)
+        s_idx = p_pos[(N + 1) * ntx + N * ntu :]
         p_pat.data = np.zeros(p_pat.nnz)
 
         # ---- warm-start shifts: drop stage 0, repeat the last stage ----
         xs = np.minimum(ar(N + 1) + 1, N)
         us = np.minimum(ar(N) + 1, N - 1)
-        shift_z = np.concatenate([(xs[:, None] * nx + ar(nx)).ravel(), nxs + (us[:, None] * nu + ar(nu)).ravel()])
-        ds = np.minimum(ar(N) + 1, N - 1)
+        ds = np.minimum(ar(N) + 1, N - 1)  # stage shift of N blocks (inputs, dynamics, slacks)
+        shift_s = (ds[:, None] * nx + ar(nx)).ravel()[:ns]
+        shift_z = np.concatenate([(xs[:, None] * nx + ar(nx)).ravel(), nxs + (us[:, None] * nu + ar(nu)).ravel(), nz + shift_s])
         shift_y = np.concatenate(
             [
                 ar(nx),  # multiplier of x_0 = x_m: keep (it is re-estimated at once)
                 nx + (ds[:, None] * nx + ar(nx)).ravel(),
                 nx + N * nx + shift_z,
+                nx + N * nx + n + shift_s,
             ]
         )
         layout = cls(
@@ -174,6 +208,7 @@ class SparseLayout:
             Q_idx=q_idx,
             P_idx=pt_idx,
             R_idx=r_idx,
+            S_idx=s_idx.astype(np.intp),
             triu_x=(tx[0].astype(np.intp), tx[1].astype(np.intp)),
             triu_u=(tu[0].astype(np.intp), tu[1].astype(np.intp)),
             shift_z=shift_z.astype(np.intp),
@@ -189,6 +224,8 @@ class SparseLayout:
         data[self.Q_idx] = pr.Q[self.triu_x]
         data[self.R_idx] = pr.R[self.triu_u]
         data[self.P_idx] = P_terminal[self.triu_x]
+        if pr.soft is not None:
+            data[self.S_idx] = pr.soft.quadratic
         return data
 
     def write_dynamics(self, Ax: FloatArray, A: FloatArray, B: FloatArray) -> None:
@@ -212,8 +249,16 @@ class SparseLayout:
         hi[off : off + nx] = np.inf
         lo[off + nx : off + self.n_states] = np.tile(pr.x_min, N)
         hi[off + nx : off + self.n_states] = np.tile(pr.x_max, N)
-        lo[off + self.n_states :] = np.tile(pr.u_min, N)
-        hi[off + self.n_states :] = np.tile(pr.u_max, N)
+        nz = self.n_states + N * self.nu
+        lo[off + self.n_states : off + nz] = np.tile(pr.u_min, N)
+        hi[off + self.n_states : off + nz] = np.tile(pr.u_max, N)
+        ns = self.n_slack
+        if ns:
+            hi[off + nx : off + self.n_states] = np.inf  # x_k + s_k >= x_min
+            lo[off + nz : off + nz + ns] = 0.0  # s_k >= 0
+            hi[off + nz : off + nz + ns] = np.inf
+            lo[off + nz + ns :] = -np.inf  # x_k - s_k <= x_max
+            hi[off + nz + ns :] = np.tile(pr.x_max, N)
         return lo, hi
 
     def linear_cost(self, q: FloatArray, x_ref: FloatArray, u_ref: FloatArray, P_terminal: FloatArray) -> None:
@@ -222,9 +267,17 @@ class SparseLayout:
         nx, N = self.nx, self.horizon
         q[: N * nx] = -(x_ref[:N] @ pr.Q).ravel()
         q[N * nx : (N + 1) * nx] = -(P_terminal @ x_ref[N])
-        q[(N + 1) * nx :] = -(u_ref @ pr.R).ravel()
+        nxs = self.n_states
+        q[nxs : nxs + N * self.nu] = -(u_ref @ pr.R).ravel()
+        if pr.soft is not None:
+            q[nxs + N * self.nu :] = 0.5 * pr.soft.l1
 
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Return views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
         nxs = self.n_states
-        return z[:nxs].reshape(self.horizon + 1, self.nx), z[nxs:].reshape(self.horizon, self.nu)
+        nz = nxs + self.horizon * self.nu
+        return z[:nxs].reshape(self.horizon + 1, self.nx), z[nxs:nz].reshape(self.horizon, self.nu)
+
+    def slacks(self, z: FloatArray) -> FloatArray:
+        """View ``S`` (N, nx) of the slacks of a primal vector; shape ``(0, nx)`` for hard bounds."""
+        return z[self.n - self.n_slack :].reshape(-1, self.nx)

@@ -7,6 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
+from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import dlyap_terminal
 from convexmpc.validation import as_vector, check_model
@@ -33,7 +34,9 @@ class LMPC(SparseQPController):
         \quad\text{s.t.}\; x_{k+1} = A x_k + B u_k + c,\; x_0 = x_m,\;
         x_{\min} \le x_{1..N} \le x_{\max},\; u_{\min} \le u_k \le u_{\max}
 
-    in which only ``x_m`` (bounds ``l, u``) and the references (``q``) change.
+    with the state bounds softened by default (``soft``: slack variables with an exact
+    l1 + quadratic penalty, see :class:`~convexmpc.problem.SoftConstraints`), in which
+    only ``x_m`` (bounds ``l, u``) and the references (``q``) change.
 
     Parameters
     ----------
@@ -58,6 +61,10 @@ class LMPC(SparseQPController):
     warm_start
         ``"shift"`` (previous solution shifted one step, default), ``"previous"`` (as it
         was) or ``"none"``.
+    soft
+        Soft state bounds (default ``SoftConstraints()``: a state outside its bounds, at
+        start or after a disturbance, still gives a solution); None for hard state bounds,
+        with which such a QP is infeasible and the controller falls back.
     """
 
     def __init__(
@@ -73,6 +80,7 @@ class LMPC(SparseQPController):
         discretization: str | None = None,
         settings: OSQPSettings | None = None,
         warm_start: WarmStart = "shift",
+        soft: SoftConstraints | None = SoftConstraints(),  # noqa: B008 - frozen, immutable default
     ) -> None:
         check_model(model)
         nx, nu = int(model.nx), int(model.nu)  # type: ignore[attr-defined]
@@ -85,7 +93,7 @@ class LMPC(SparseQPController):
         self._discretization = choose_discretization(model, discretization)
         self._P_arg = P
         self.linear_model: AffineModel
-        super().__init__(model, horizon, Q, R, settings, warm_start)
+        super().__init__(model, horizon, Q, R, settings, warm_start, soft)
 
     def _initial_dynamics(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         model = self.model

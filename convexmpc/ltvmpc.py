@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
+from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import terminal_weight_for
 from plants.linearization import (
@@ -58,8 +59,8 @@ class LTVMPC(SparseQPController):
         ``"state"`` (default) or ``"trajectory"``.
     discretization
         ``"zoh"``, ``"step"`` or None to choose.
-    settings, warm_start
-        As :class:`~convexmpc.LMPC`.
+    settings, warm_start, soft
+        As :class:`~convexmpc.LMPC` (soft state bounds by default).
 
     Notes
     -----
@@ -79,6 +80,7 @@ class LTVMPC(SparseQPController):
         discretization: str | None = None,
         settings: OSQPSettings | None = None,
         warm_start: WarmStart = "shift",
+        soft: SoftConstraints | None = SoftConstraints(),  # noqa: B008 - frozen, immutable default
     ) -> None:
         if relinearize not in ("state", "trajectory"):
             raise ConfigurationError(f"relinearize: expected 'state' or 'trajectory', got {relinearize!r}")
@@ -88,7 +90,7 @@ class LTVMPC(SparseQPController):
         self._P_arg = P
         self._u_prev: FloatArray | None = None
         self.linear_model: AffineModel | None = None
-        super().__init__(model, horizon, Q, R, settings, warm_start)
+        super().__init__(model, horizon, Q, R, settings, warm_start, soft)
         self._P_fixed = None if P is None else self.problem.check_terminal(P)
 
     def _linearize(self, x: FloatArray, u: FloatArray) -> AffineModel:

@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings
+from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import WarmStart
 from convexmpc.solution import Solution
 from convexmpc.sqp import SQPSettings
@@ -33,7 +34,7 @@ class NNMPC(SQPController):
     ----------
     model
         The network as a model (``nn.NetworkModel``).
-    horizon, Q, R, P, sqp, settings, warm_start
+    horizon, Q, R, P, sqp, settings, warm_start, soft
         As :class:`~convexmpc.sqp_controller.SQPController`.
     target
         ``"given"`` (default, the paper): track the ``x_ref, u_ref`` passed to :meth:`step`
@@ -57,12 +58,13 @@ class NNMPC(SQPController):
         sqp: SQPSettings | None = None,
         settings: OSQPSettings | None = None,
         warm_start: WarmStart = "shift",
+        soft: SoftConstraints | None = SoftConstraints(),  # noqa: B008 - frozen, immutable default
     ) -> None:
         if target not in ("given", "model"):
             raise ConfigurationError(f"target: expected 'given' or 'model', got {target!r}")
         self.target = target
         self._targets: dict[bytes, tuple[FloatArray, FloatArray]] = {}
-        super().__init__(model, horizon, Q, R, P, sqp=sqp, settings=settings, warm_start=warm_start)
+        super().__init__(model, horizon, Q, R, P, sqp=sqp, settings=settings, warm_start=warm_start, soft=soft)
 
     def model_target(self, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """The network's equilibrium with h1, h2 = ``x_ref[0], x_ref[1]`` (cached per reference)."""

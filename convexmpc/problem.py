@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.errors import BoundsError, DimensionError
+from convexmpc.errors import BoundsError, DimensionError, WeightError
 from convexmpc.validation import check_positive_int, check_psd
 
-__all__ = ["MPCProblem"]
+__all__ = ["MPCProblem", "SoftConstraints"]
 
 FloatArray = NDArray[np.float64]
 
@@ -52,6 +52,49 @@ def _weight(name: str, value: ArrayLike, size: int, *, strict: bool) -> FloatArr
     return out
 
 
+@dataclass(frozen=True)
+class SoftConstraints:
+    r"""Exact-penalty softening of the state bounds (input bounds always stay hard).
+
+    Each predicted state ``x_k`` (``k = 1..N``) gets a slack ``s_k >= 0`` and the bounds
+    become ``x_min - s_k <= x_k <= x_max + s_k``; the cost gains
+
+    .. math::  \sum_{k=1}^{N} \ell_1\, \mathbf 1^T s_k + \ell_2\, s_k^T s_k .
+
+    The l1 part makes the penalty *exact*: whenever the hard-bounded problem is feasible
+    and ``l1`` exceeds the largest multiplier of its state bounds, both problems have the
+    same solution, with zero slack.  When it is infeasible (a tank below its lower bound
+    at start, after a disturbance or a fault) the soft problem still has a solution, the
+    one that violates the bounds least in the weighted sense.  The quadratic part keeps
+    the QP strictly convex in the slacks.
+
+    Attributes
+    ----------
+    l1 : float
+        Weight of the summed violation, in cost units per metre (the paper's cost has
+        Q = I on levels in metres).  The default 1e4 is far above the bound multipliers of
+        the benchmark (below 1e2 for errors up to a metre).
+    quadratic : float
+        Weight of the squared violation, cost units per m².
+    """
+
+    l1: float = 1.0e4
+    quadratic: float = 1.0e4
+
+    def __post_init__(self) -> None:
+        for name in ("l1", "quadratic"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise WeightError(f"soft.{name}: expected a non-negative number, got {value!r}")
+            if not np.isfinite(value) or value < 0:
+                raise WeightError(f"soft.{name}: expected a finite number >= 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if self.l1 == 0.0 and self.quadratic == 0.0:
+            raise WeightError(
+                "soft: expected l1 > 0 or quadratic > 0 (both zero leaves the bounds unenforced); pass soft=None for hard bounds"
+            )
+
+
 @dataclass(frozen=True, eq=False)
 class MPCProblem:
     r"""Structure of the tracking MPC problem (paper eqs. 2-8).
@@ -77,6 +120,10 @@ class MPCProblem:
         a vector is taken as a diagonal.
     x_min, x_max, u_min, u_max
         Box bounds (``±inf`` allowed for the states).
+    soft
+        None: hard state bounds (as above; the QP is infeasible from a state the
+        dynamics cannot bring back inside in one step).  A :class:`SoftConstraints`:
+        slack variables soften the state bounds with an exact penalty.
     """
 
     nx: int
@@ -88,6 +135,7 @@ class MPCProblem:
     x_max: FloatArray
     u_min: FloatArray
     u_max: FloatArray
+    soft: SoftConstraints | None = None
 
     def __post_init__(self) -> None:
         nx = check_positive_int("nx", self.nx)
@@ -103,6 +151,18 @@ class MPCProblem:
             raise BoundsError(f"u_min/u_max: expected u_min <= u_max, got {self.u_min} and {self.u_max}")
         if not (np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all()):
             raise BoundsError("u_min/u_max: expected finite input bounds (a controller must return a bounded input)")
+        if self.soft is not None and not isinstance(self.soft, SoftConstraints):
+            raise WeightError(f"soft: expected a SoftConstraints instance or None, got {type(self.soft).__name__}")
+
+    @property
+    def n_slack(self) -> int:
+        """Number of slack variables: ``N nx`` with soft state bounds, else 0."""
+        return 0 if self.soft is None else self.horizon * self.nx
+
+    def violation(self, X: FloatArray) -> FloatArray:
+        """State-bound violation ``max(0, x_min - x_k, x_k - x_max)`` of ``X[1:]`` (shape ``(N, nx)``)."""
+        X = np.asarray(X, dtype=np.float64)
+        return np.maximum(0.0, np.maximum(self.x_min - X[1:], X[1:] - self.x_max))
 
     def check_terminal(self, P: ArrayLike) -> FloatArray:
         """Validate a terminal weight: shape ``(nx, nx)``, symmetric PSD; returns it symmetrised."""

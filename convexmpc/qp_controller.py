@@ -19,7 +19,7 @@ from convexmpc.clarabel_backend import polish_active_set, solve_clarabel
 from convexmpc.errors import BoundsError, ConfigurationError
 from convexmpc.layout import SparseLayout
 from convexmpc.osqp_backend import OSQPBackend, OSQPSettings, QPResult
-from convexmpc.problem import MPCProblem
+from convexmpc.problem import MPCProblem, SoftConstraints
 from convexmpc.solution import Solution, SolveStatus
 from convexmpc.terminal import dlyap_terminal, is_definite
 from convexmpc.validation import as_trajectory, as_vector, check_in_box, check_model
@@ -51,6 +51,7 @@ class SparseQPController:
         R: ArrayLike | None,
         settings: OSQPSettings | None,
         warm_start: WarmStart,
+        soft: SoftConstraints | None = None,
     ) -> None:
         check_model(model)
         if warm_start not in ("shift", "previous", "none"):
@@ -68,6 +69,7 @@ class SparseQPController:
             x_max=model.x_max,  # type: ignore[attr-defined]
             u_min=model.u_min,  # type: ignore[attr-defined]
             u_max=model.u_max,  # type: ignore[attr-defined]
+            soft=soft,
         )
         self.layout = SparseLayout.build(self.problem)
         self._q_definite = is_definite(self.problem.Q)
@@ -222,8 +224,13 @@ class SparseQPController:
         self._Ax_dirty = True
         self._write_offsets(c)
 
-    def _cost(self, X: FloatArray, U: FloatArray, xr: FloatArray, ur: FloatArray) -> tuple[float, FloatArray, FloatArray]:
-        """Cost J and the weighted deviations (for the directional derivative)."""
+    def _cost(
+        self, X: FloatArray, U: FloatArray, xr: FloatArray, ur: FloatArray, S: FloatArray | None = None
+    ) -> tuple[float, FloatArray, FloatArray, FloatArray]:
+        """Cost J (with the slack penalty of soft bounds) and half its gradients in X, U and S.
+
+        ``S`` are the slacks (N, nx); None takes the plan's own bound violation.
+        """
         pr = self.problem
         N = self.horizon
         dx = X - xr
@@ -231,7 +238,14 @@ class SparseQPController:
         gx = dx @ pr.Q
         gx[N] = self._P_terminal @ dx[N]
         gu = du @ pr.R
-        return float((gx * dx).sum() + (gu * du).sum()), gx, gu
+        J = float((gx * dx).sum() + (gu * du).sum())
+        soft = pr.soft
+        if soft is None:
+            return J, gx, gu, np.zeros((0, pr.nx))
+        if S is None:
+            S = pr.violation(X)
+        J += soft.l1 * float(S.sum()) + soft.quadratic * float((S * S).sum())
+        return J, gx, gu, 0.5 * soft.l1 + soft.quadratic * S
 
     def _setup_point(self) -> FloatArray:
         """State of the setup linearisation: ``model.nominal_state``, else the middle of the (finite) state bounds."""
@@ -305,11 +319,13 @@ class SparseQPController:
             status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
             self._last = res
             self._last_U, self._last_X = U, X
+            slack = float(np.maximum(self.layout.slacks(res.x), 0.0).max(initial=0.0))
         else:
             X, U = self._fallback_plan(x, ur)
             status = SolveStatus.FALLBACK
             self._last = None
             self._backend.cold_start()
+            slack = float(pr.violation(X).max(initial=0.0))
         if status is SolveStatus.FALLBACK:
             obj = self._cost(X, U, xr, ur)[0]
         else:
@@ -324,6 +340,7 @@ class SparseQPController:
             solve_time=res.solve_time,
             qp_status=res.description,
             objective=obj,
+            max_slack=slack,
         )
 
     def _fallback_plan(self, x: FloatArray, ur: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from convexmpc.compare import PAPER_TABLE5, ControllerResult
+from convexmpc.errors import ConfigurationError
 from convexmpc.io import atomic_write_bytes, atomic_write_text
 from convexmpc.schedule import Schedule
 
-__all__ = ["FIGURES", "plot_levels", "plot_phase", "write_report", "write_trajectory_csv"]
+__all__ = ["FIGURES", "existing_report_files", "plot_levels", "plot_phase", "write_report", "write_trajectory_csv"]
 
 #: file name -> (caption, kind, tank indices)
 FIGURES: dict[str, tuple[str, str, tuple[int, int]]] = {
@@ -76,8 +77,14 @@ def _figure():  # type: ignore[no-untyped-def]
     return plt
 
 
-def plot_levels(results: Sequence[ControllerResult], tanks: tuple[int, int], path: str | os.PathLike[str]) -> Path:
-    """Two stacked panels: level of each tank over time for every controller, with the reference."""
+def plot_levels(
+    results: Sequence[ControllerResult], tanks: tuple[int, int], path: str | os.PathLike[str], *, overwrite: bool = True
+) -> Path:
+    """Two stacked panels: level of each tank over time for every controller, with the reference.
+
+    The PNG is written atomically; with ``overwrite=False`` an existing file raises
+    :class:`ConfigurationError` (figures replace their file by default).
+    """
     plt = _figure()
     fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
     for ax, i in zip(axes, tanks, strict=True):
@@ -91,13 +98,18 @@ def plot_levels(results: Sequence[ControllerResult], tanks: tuple[int, int], pat
     axes[-1].set_xlabel("time (s)")
     fig.suptitle(f"Water levels h{tanks[0] + 1} and h{tanks[1] + 1}")
     fig.tight_layout()
-    return _save(fig, plt, path)
+    return _save(fig, plt, path, overwrite)
 
 
 def plot_phase(
-    results: Sequence[ControllerResult], tanks: tuple[int, int], schedule: Schedule, path: str | os.PathLike[str]
+    results: Sequence[ControllerResult],
+    tanks: tuple[int, int],
+    schedule: Schedule,
+    path: str | os.PathLike[str],
+    *,
+    overwrite: bool = True,
 ) -> Path:
-    """State trajectory ``h_j`` over ``h_i`` for every controller, set-points marked."""
+    """State trajectory ``h_j`` over ``h_i`` for every controller, set-points marked (written as :func:`plot_levels`)."""
     plt = _figure()
     i, j = tanks
     fig, ax = plt.subplots(figsize=(6.5, 6))
@@ -113,14 +125,37 @@ def plot_phase(
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    return _save(fig, plt, path)
+    return _save(fig, plt, path, overwrite)
 
 
-def _save(fig, plt, path: str | os.PathLike[str]) -> Path:  # type: ignore[no-untyped-def]
+def _save(fig, plt, path: str | os.PathLike[str], overwrite: bool) -> Path:  # type: ignore[no-untyped-def]
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue(), overwrite=True)
+    try:
+        fig.savefig(buf, format="png", dpi=110)
+    finally:
+        plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+
+
+def existing_report_files(out: str | os.PathLike[str]) -> list[Path]:
+    """Files of a comparison report already in the folder ``out``.
+
+    Parameters
+    ----------
+    out
+        The report folder (it need not exist).
+
+    Returns
+    -------
+    list of Path
+        ``report.md``, ``results.json``, the figures of :data:`FIGURES` and any
+        ``trajectory_*.csv`` present in ``out``, sorted; empty when there are none.
+    """
+    folder = Path(out)
+    if not folder.is_dir():
+        return []
+    named = [folder / n for n in ("report.md", "results.json", *FIGURES)]
+    return sorted({*(p for p in named if p.exists()), *folder.glob("trajectory_*.csv")})
 
 
 def write_report(
@@ -132,21 +167,48 @@ def write_report(
     table: str,
     overwrite: bool = False,
 ) -> Path:
-    """Write the CSVs, Figures 2-5 and ``report.md`` into the folder ``out``; return the report path."""
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    report = folder / "report.md"
-    if report.exists() and not overwrite:
-        from convexmpc.errors import ConfigurationError
+    """Write the CSVs, Figures 2-5 and ``report.md`` into the folder ``out``; return the report path.
 
-        raise ConfigurationError(f"out: {folder} already holds a report; pass --force to replace it")
+    Every file is written atomically; ``report.md`` comes last.
+
+    Parameters
+    ----------
+    results, schedule
+        The comparison run.
+    out
+        The folder (created if missing).
+    plant_name, table
+        What the report says about the plant, and the printed results table.
+    overwrite
+        Replace the files of an earlier report; otherwise a folder holding any report file
+        (see :func:`existing_report_files`, ``results.json`` excepted since the caller
+        writes it) raises before anything is written.
+
+    Returns
+    -------
+    Path
+        ``out/report.md``.
+
+    Raises
+    ------
+    ConfigurationError
+        If report files exist and ``overwrite`` is false.
+    """
+    folder = Path(out)
+    report = folder / "report.md"
+    existing = [p for p in existing_report_files(folder) if p.name != "results.json"]
+    if existing and not overwrite:
+        raise ConfigurationError(
+            f"out: {folder} already holds a report ({', '.join(p.name for p in existing[:3])}); pass --force to replace it"
+        )
+    folder.mkdir(parents=True, exist_ok=True)
     for r in results:
-        write_trajectory_csv(r, folder / f"trajectory_{_slug(r.name)}.csv", overwrite=True)
+        write_trajectory_csv(r, folder / f"trajectory_{_slug(r.name)}.csv", overwrite=overwrite)
     for name, (_, kind, tanks) in FIGURES.items():
         if kind == "time":
-            plot_levels(results, tanks, folder / name)
+            plot_levels(results, tanks, folder / name, overwrite=overwrite)
         else:
-            plot_phase(results, tanks, schedule, folder / name)
+            plot_phase(results, tanks, schedule, folder / name, overwrite=overwrite)
     lines = [
         "# Four MPCs on the quadruple tank: comparison report",
         "",
@@ -166,4 +228,4 @@ def write_report(
     for name, (caption, _, _) in FIGURES.items():
         lines += [f"![{caption}]({name})", "", f"*{caption}*", ""]
     lines += ["Trajectories: " + ", ".join(f"[{r.name}](trajectory_{_slug(r.name)}.csv)" for r in results), ""]
-    return atomic_write_text(report, "\n".join(lines), overwrite=True)
+    return atomic_write_text(report, "\n".join(lines), overwrite=overwrite)

@@ -61,9 +61,14 @@ class Solution:
     qp_status : str
         Raw status string of the last QP solve.
     objective : float
-        Value of the MPC cost (paper eq. 2) at the returned plan.
+        Value of the MPC cost (paper eq. 2) at the returned plan, plus the slack penalty
+        when the state bounds are soft.
     sqp_iterations : int
         Number of QP subproblems solved (1 for the linear MPCs).
+    max_slack : float
+        Largest state-bound violation of the plan ``X[1:]`` (m): 0 when the plan keeps
+        the bounds; positive when soft bounds (:class:`~convexmpc.problem.SoftConstraints`)
+        had to give way, or in a fallback plan.
     """
 
     u: FloatArray
@@ -75,6 +80,7 @@ class Solution:
     qp_status: str
     objective: float
     sqp_iterations: int = 1
+    max_slack: float = 0.0
 
     @property
     def success(self) -> bool:

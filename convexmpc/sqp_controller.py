@@ -7,6 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.osqp_backend import OSQPSettings, QPResult
+from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.solution import Solution, SolveStatus
 from convexmpc.sqp import Multipliers, SQPSettings
@@ -41,6 +42,11 @@ class SQPController(SparseQPController):
     warm_start
         Warm start of the first QP of a step: ``"shift"`` (default), ``"previous"``,
         ``"none"``; later QPs of the same step start from the previous QP's solution.
+    soft
+        Soft state bounds (default :class:`~convexmpc.problem.SoftConstraints`: exact
+        l1 + quadratic penalty on slack variables); None for hard state bounds.  The
+        slacks are iterated with the states and inputs and their penalty is part of the
+        merit function.
     """
 
     def __init__(
@@ -54,12 +60,13 @@ class SQPController(SparseQPController):
         sqp: SQPSettings | None = None,
         settings: OSQPSettings | None = None,
         warm_start: WarmStart = "shift",
+        soft: SoftConstraints | None = SoftConstraints(),  # noqa: B008 - frozen, immutable default
     ) -> None:
         if sqp is not None and not isinstance(sqp, SQPSettings):
             raise ConfigurationError(f"sqp: expected an SQPSettings instance or None, got {type(sqp).__name__}")
         self.sqp_settings = sqp or SQPSettings()
         self._P_arg = P
-        super().__init__(model, horizon, Q, R, settings, warm_start)
+        super().__init__(model, horizon, Q, R, settings, warm_start, soft)
         self._P_fixed = None if P is None else self.problem.check_terminal(P)
         pat = self.layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
@@ -82,11 +89,15 @@ class SQPController(SparseQPController):
         nx, nu, N = self.problem.nx, self.problem.nu, self.horizon
         y = 2.0 * self._last.y  # OSQP minimises J / 2
         off = nx + N * nx
+        states = y[off : off + (N + 1) * nx].reshape(N + 1, nx).copy()
+        ns = self.layout.n_slack
+        if ns:  # soft bounds: the upper bound is a row of its own
+            states[1:] += y[y.size - ns :].reshape(N, nx)
         return Multipliers(
             initial=y[:nx].copy(),
             dynamics=y[nx:off].reshape(N, nx).copy(),
-            states=y[off : off + (N + 1) * nx].reshape(N + 1, nx).copy(),
-            inputs=y[off + (N + 1) * nx :].reshape(N, nu).copy(),
+            states=states,
+            inputs=y[off + (N + 1) * nx : off + (N + 1) * nx + N * nu].reshape(N, nu).copy(),
         )
 
     # ---- the step ----------------------------------------------------------------------
@@ -109,6 +120,8 @@ class SQPController(SparseQPController):
             Xg = np.tile(xv, (N + 1, 1))
             Ug = np.clip(ur, pr.u_min, pr.u_max).copy()
         Xg[0] = xv
+        # slacks of soft bounds, feasible for the guess (none for hard bounds)
+        Sg = pr.violation(Xg) if pr.soft is not None else np.zeros((0, pr.nx))
         self._write_state(xv)
 
         total_iter = 0
@@ -118,7 +131,7 @@ class SQPController(SparseQPController):
         mu = 0.0
         n_qp = 0
         nx = pr.nx
-        cost_here: tuple[float, FloatArray, FloatArray] | None = None  # cost, gradients at the iterate
+        cost_here: tuple[float, FloatArray, FloatArray, FloatArray] | None = None  # cost, gradients at the iterate
         damping = 0.0  # Levenberg-Marquardt weight of the proximal term (0: plain Gauss-Newton QP)
         damped = False  # the QP in OSQP holds the proximal term
         # linearisation at the current iterate (recomputed only when a backtracked step was taken)
@@ -141,7 +154,7 @@ class SQPController(SparseQPController):
             if damping > 0.0:
                 # proximal term damping/2 |z - z_bar|^2 (OSQP units): shorter steps where the
                 # Gauss-Newton model over-reaches; it vanishes at a fixed point
-                z_bar = np.concatenate([Xg.ravel(), Ug.ravel()])
+                z_bar = np.concatenate([Xg.ravel(), Ug.ravel(), Sg.ravel()])
                 Px = self._Px.copy()
                 Px[self._diag_pos] += damping
                 self._backend.update(Px=Px, q=self._q - damping * z_bar)
@@ -168,13 +181,14 @@ class SQPController(SparseQPController):
             dX = Xq - Xg
             dX[0] = 0.0
             dU = Uq - Ug
+            dS = self.layout.slacks(res.x) - Sg
             last = it == s.max_iter - 1
             if s.max_iter == 1 and not s.line_search:  # real-time iteration: one full step
-                Xg, Ug = Xg + dX, Ug + dU
+                Xg, Ug, Sg = Xg + dX, Ug + dU, Sg + dS
                 status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
                 break
             # the full step, linearised there: needed by the merit function and by the next QP
-            Xt, Ut = Xg + dX, Ug + dU
+            Xt, Ut, St = Xg + dX, Ug + dU, Sg + dS
             lin_t = lin_at(Xt[:-1], Ut)
             alpha = 1.0
             if s.line_search:
@@ -182,21 +196,21 @@ class SQPController(SparseQPController):
                 mu = max(mu, 1.5 * lam + 1e-6)
                 defect0 = np.abs(Xg[1:] - fk).sum()
                 if cost_here is None:
-                    cost_here = self._cost(Xg, Ug, xr, ur)
-                j0, gx, gu = cost_here
+                    cost_here = self._cost(Xg, Ug, xr, ur, Sg)
+                j0, gx, gu, gs = cost_here
                 phi0 = j0 + mu * defect0
-                dphi = 2.0 * ((gx * dX).sum() + (gu * dU).sum()) - mu * defect0
+                dphi = 2.0 * ((gx * dX).sum() + (gu * dU).sum() + (gs * dS).sum()) - mu * defect0
                 ft = lin_t[0]
                 while True:
-                    cost_t = self._cost(Xt, Ut, xr, ur)
+                    cost_t = self._cost(Xt, Ut, xr, ur, St)
                     phit = cost_t[0] + mu * np.abs(Xt[1:] - ft).sum()
                     if dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha:
                         break
                     alpha *= 0.5
-                    Xt, Ut = Xg + alpha * dX, Ug + alpha * dU
+                    Xt, Ut, St = Xg + alpha * dX, Ug + alpha * dU, Sg + alpha * dS
                     ft = model.step(Xt[:-1], Ut) + d  # type: ignore[attr-defined]
                 cost_here = cost_t  # the cost and its gradient at the accepted point
-            Xg, Ug = Xt, Ut
+            Xg, Ug, Sg = Xt, Ut, St
             used = damping
             damping = damping / 4.0 if alpha == 1.0 else max(4.0 * damping, s.damping)
             if damping < 1e-3 * s.damping:
@@ -232,7 +246,8 @@ class SQPController(SparseQPController):
         U = np.clip(Ug, pr.u_min, pr.u_max)
         X = Xg
         self._last_X, self._last_U = X, U
-        obj = self._cost(X, U, xr, ur)[0]
+        Sg = np.maximum(Sg, 0.0)
+        obj = self._cost(X, U, xr, ur, Sg)[0]
         return Solution(
             u=U[0].copy(),
             X=X,
@@ -243,6 +258,7 @@ class SQPController(SparseQPController):
             qp_status=res.description,
             objective=obj,
             sqp_iterations=n_qp,
+            max_slack=float(Sg.max(initial=0.0)),
         )
 
 

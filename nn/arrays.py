@@ -32,8 +32,26 @@ class ArrayData(Protocol):
     def targets(self) -> NDArray[Any]: ...
 
 
+_DAMAGED = (zipfile.BadZipFile, OSError, ValueError, EOFError, SyntaxError)
+
+
 def _npz_member(path: Path, key: str) -> NDArray[Any]:
-    """Memory-map an uncompressed ``.npz`` member; load it when it is compressed."""
+    """Memory-map an uncompressed ``.npz`` member; load it when it is compressed.
+
+    A truncated or damaged archive raises :class:`ConfigurationError` naming the file.
+    The member's size is checked against the file, so a truncated member is refused; a
+    member whose bytes were changed in place is not detected here (data sets carry a hash
+    in their card for that, see :func:`nn.dataset.load_dataset`).
+    """
+    try:
+        return _npz_member_unchecked(path, key)
+    except ConfigurationError:
+        raise
+    except _DAMAGED as exc:
+        raise ConfigurationError(f"path: {path} is truncated or corrupt ({type(exc).__name__}: {exc})") from exc
+
+
+def _npz_member_unchecked(path: Path, key: str) -> NDArray[Any]:
     name = f"{key}.npy"
     with zipfile.ZipFile(path) as zf:
         try:
@@ -52,6 +70,11 @@ def _npz_member(path: Path, key: str) -> NDArray[Any]:
             read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, fortran, dtype = read_header(raw)
             offset = raw.tell()
+            need = offset + int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+            if need > path.stat().st_size:
+                raise ConfigurationError(
+                    f"path: {path} is truncated: member {name} needs {need} bytes, the file has {path.stat().st_size}"
+                )
     return np.memmap(path, dtype=dtype, mode="r", shape=shape, order="F" if fortran else "C", offset=offset)
 
 
@@ -66,10 +89,16 @@ def open_arrays(
     """
     p = Path(path)
     if p.is_dir():
-        try:
-            return np.load(p / f"{inputs_key}.npy", mmap_mode="r"), np.load(p / f"{targets_key}.npy", mmap_mode="r")
-        except FileNotFoundError as exc:
-            raise ConfigurationError(f"path: {p} must hold {inputs_key}.npy and {targets_key}.npy") from exc
+        out = []
+        for key in (inputs_key, targets_key):
+            f = p / f"{key}.npy"
+            try:
+                out.append(np.load(f, mmap_mode="r"))
+            except FileNotFoundError as exc:
+                raise ConfigurationError(f"path: {p} must hold {inputs_key}.npy and {targets_key}.npy") from exc
+            except _DAMAGED as exc:
+                raise ConfigurationError(f"path: {f} is truncated or corrupt ({type(exc).__name__}: {exc})") from exc
+        return out[0], out[1]
     if not p.is_file():
         raise ConfigurationError(f"path: {p} does not exist")
     return _npz_member(p, inputs_key), _npz_member(p, targets_key)

@@ -7,8 +7,9 @@ with ``torch.load(weights_only=True)`` when ``safetensors`` is not installed) an
 data hash given by the caller, metrics and training settings, library versions, the
 creation time and the sha256 of the weights file.
 
-Both files are written atomically (temporary file in the same folder, then
-``os.replace``), weights first, and nothing is overwritten unless ``overwrite=True``.
+Both files are written atomically and together (:func:`convexmpc.io.atomic_write_files`:
+both staged in the same folder, then renamed, weights first, the previous pair restored if
+the second rename fails), and nothing is overwritten unless ``overwrite=True``.
 :func:`load_network` refuses, with :class:`ArtifactError` saying what mismatched and how
 to fix it, a card or weights file that is truncated or corrupt, weights whose sha256 or
 tensor shapes differ from the card's, and a card whose plant fingerprint, ``dt`` or
@@ -32,7 +33,7 @@ import numpy as np
 import torch
 
 from convexmpc.errors import ConfigurationError
-from convexmpc.io import atomic_write_bytes
+from convexmpc.io import atomic_write_files
 from nn.arrays import hash_arrays
 from nn.network import FNN, Architecture, Normalization
 from nn.train import TrainResult
@@ -42,6 +43,7 @@ __all__ = [
     "ArtifactError",
     "ArtifactPaths",
     "ModelCard",
+    "artifact_paths",
     "hash_arrays",
     "load_network",
     "read_card",
@@ -110,23 +112,67 @@ class ModelCard:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelCard:
-        """Inverse of :meth:`to_dict` (raises KeyError/TypeError/ValueError on a bad card)."""
+        """Inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        ValueError
+            (or ``KeyError``/``TypeError``/:class:`ConfigurationError`) on a card that is not a
+            JSON object, lacks a key or holds a value of the wrong type; the message names the key.
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+        dt = _field(d, "dt", (int, float))
+        if not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt: expected a finite positive number of seconds, got {dt!r}")
+        weights_file = _field(d, "weights_file", str)
+        if not weights_file or Path(weights_file).name != weights_file or weights_file in (".", ".."):
+            raise ValueError(f"weights_file: expected a file name beside the card, got {weights_file!r}")
+        shapes = _field(d, "tensor_shapes", dict)
+        for name, shape in shapes.items():
+            if not (isinstance(shape, list) and all(isinstance(n, int) and not isinstance(n, bool) for n in shape)):
+                raise ValueError(f"tensor_shapes: expected a list of integers for {name!r}, got {shape!r}")
         return cls(
-            format=int(d["format"]),
-            architecture=Architecture.from_dict(d["architecture"]),
-            normalization=Normalization.from_dict(d["normalization"]),
-            dt=float(d["dt"]),
-            plant_fingerprint=str(d["plant_fingerprint"]),
-            data_hash=str(d["data_hash"]),
-            metrics=dict(d["metrics"]),
-            training=dict(d["training"]),
-            versions=dict(d["versions"]),
-            created=str(d["created"]),
-            weights_file=str(d["weights_file"]),
-            weights_sha256=str(d["weights_sha256"]),
-            weights_format=str(d["weights_format"]),
-            tensor_shapes={k: [int(n) for n in v] for k, v in d["tensor_shapes"].items()},
+            format=_field(d, "format", int),
+            architecture=Architecture.from_dict(_field(d, "architecture", dict)),
+            normalization=Normalization.from_dict(_field(d, "normalization", dict)),
+            dt=float(dt),
+            plant_fingerprint=_field(d, "plant_fingerprint", str),
+            data_hash=_field(d, "data_hash", str),
+            metrics=_field(d, "metrics", dict),
+            training=_field(d, "training", dict),
+            versions=_field(d, "versions", dict),
+            created=_field(d, "created", str),
+            weights_file=weights_file,
+            weights_sha256=_field(d, "weights_sha256", str),
+            weights_format=_field(d, "weights_format", str),
+            tensor_shapes={k: list(v) for k, v in shapes.items()},
         )
+
+
+def _field(d: dict[str, Any], key: str, kind: type | tuple[type, ...]) -> Any:
+    """``d[key]``, checked to be of ``kind`` (booleans are not numbers here); ValueError naming the key."""
+    if key not in d:
+        raise ValueError(f"missing key {key!r}")
+    value = d[key]
+    if isinstance(value, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
+        raise ValueError(f"{key}: expected {_kind_name(kind)}, got {value!r}")
+    if not isinstance(value, kind):
+        raise ValueError(f"{key}: expected {_kind_name(kind)}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if set(kinds) == {int, float}:
+        return "a number"
+    names = {int: "an integer", float: "a number", str: "a string", dict: "a JSON object", list: "a list"}
+    return " or ".join(names.get(k, k.__name__) for k in kinds)
+
+
+def artifact_paths(path: str | os.PathLike[str]) -> ArtifactPaths:
+    """The card and weights paths of the artifact with stem (or either file name) ``path``."""
+    return _paths(path)
 
 
 def _paths(path: str | os.PathLike[str]) -> ArtifactPaths:
@@ -197,6 +243,8 @@ def save_network(
     for p in (paths.weights, paths.card):
         if p.exists() and not overwrite:
             raise ConfigurationError(f"path: {p} exists; pass overwrite=True to replace it")
+        if p.is_dir():
+            raise ConfigurationError(f"path: {p} is a folder; expected a file path for the network's {p.suffix} file")
     tensors = {k: v.detach().cpu().to(torch.float32).contiguous() for k, v in network.state_dict().items()}
     if _st is not None:
         blob: bytes = _st.save(tensors, metadata={"format": f"convexmpc-fnn-{CARD_FORMAT}"})
@@ -220,18 +268,25 @@ def save_network(
         weights_format=fmt,
         tensor_shapes={k: list(v.shape) for k, v in tensors.items()},
     )
-    atomic_write_bytes(paths.weights, blob, overwrite=True)  # existence was checked above
-    atomic_write_bytes(paths.card, (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8"), overwrite=True)
+    card_bytes = (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8")  # before any file is touched
+    # weights, then the card that names them: both staged first, rolled back together on failure
+    atomic_write_files({paths.weights: blob, paths.card: card_bytes}, overwrite=overwrite)
     return paths
 
 
 def read_card(path: str | os.PathLike[str]) -> ModelCard:
     """Parse the card of an artifact (stem or file name); :class:`ArtifactError` if unreadable."""
     card_path = _paths(path).card
+    if not card_path.exists():
+        raise ArtifactError(f"path: no model card at {card_path}; save the network with nn.artifact.save_network")
+    if not card_path.is_file():
+        raise ArtifactError(f"path: the model card {card_path} is not a regular file (a folder?)")
     try:
         text = card_path.read_text(encoding="utf-8")
-    except FileNotFoundError as exc:
-        raise ArtifactError(f"path: no model card at {card_path}; save the network with nn.artifact.save_network") from exc
+    except UnicodeDecodeError as exc:
+        raise ArtifactError(f"path: the model card {card_path} is not UTF-8 text (corrupt: {exc}); re-save the network") from exc
+    except OSError as exc:
+        raise ArtifactError(f"path: the model card {card_path} cannot be read ({exc})") from exc
     try:
         card = ModelCard.from_dict(json.loads(text))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -246,6 +301,8 @@ def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
         blob = path.read_bytes()
     except FileNotFoundError as exc:
         raise ArtifactError(f"path: weights file {path} named by the card is missing") from exc
+    except OSError as exc:  # a folder in its place, no permission, ...
+        raise ArtifactError(f"path: weights file {path} named by the card cannot be read ({exc})") from exc
     digest = hashlib.sha256(blob).hexdigest()
     if digest != card.weights_sha256:
         raise ArtifactError(

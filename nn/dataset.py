@@ -9,12 +9,19 @@ Generation runs the excitation through :class:`plants.fine_tank.BatchSimulator` 
 simulator with its ``reset``/``run``/``measure``/``fingerprint`` methods) in time chunks,
 writing rows into memory-mapped files, so the paper-size set (~8.3 M rows) never sits in
 memory.  The folder is built under a temporary name and renamed when complete; an
-existing data set is not replaced unless asked.
+existing data set is not replaced unless asked, is moved aside (not deleted) until the
+new one is in place, and a folder that is not a data set is never replaced.
+
+:func:`load_dataset` refuses, with :class:`~convexmpc.errors.ConfigurationError` naming
+the file and what is wrong, a missing, empty, truncated or corrupt ``card.json`` or
+array file, a card with missing keys or values of the wrong type, arrays whose shape or
+dtype disagree with the card, and (``verify``) arrays whose sha256 differs from the card's.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -27,12 +34,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.io import atomic_write_text
 from nn.arrays import hash_arrays
 from nn.excitation import ExcitationSettings, excitation
 
 __all__ = ["CARD_VERSION", "DataSet", "generate_dataset", "load_dataset"]
 
 CARD_VERSION = 1
+
+#: The files of a data-set folder; a folder holding anything else is never replaced.
+FILES: tuple[str, ...] = ("inputs.npy", "targets.npy", "card.json")
+#: Columns of ``inputs.npy`` (nu + nx) and ``targets.npy`` (nx).
+_WIDTHS = {"inputs.npy": 6, "targets.npy": 4}
 
 
 @dataclass(frozen=True, eq=False)
@@ -86,14 +99,25 @@ def generate_dataset(
     chunk_steps
         Time steps simulated and written per chunk (bounds the memory use).
     overwrite
-        Replace an existing data set at ``out``.
+        Replace an existing data set at ``out`` (a folder holding other files than a
+        data set's, or a file, is never replaced).
     progress
         Show a progress bar.
+
+    Returns
+    -------
+    DataSet
+        The new data set, opened from ``out``.
+
+    Raises
+    ------
+    ConfigurationError
+        If ``out`` exists and ``overwrite`` is false, or ``out`` is not a data-set folder,
+        or the settings do not fit the simulator.  On any error ``out`` is left as it was.
     """
     settings = settings or ExcitationSettings()
     target = Path(out)
-    if target.exists() and not overwrite:
-        raise ConfigurationError(f"out: {target} exists; pass overwrite=True (--force) to replace it")
+    _check_target(target, overwrite)
     if abs(float(simulator.dt) - settings.dt) > 1e-12:
         raise ConfigurationError(f"settings.dt: {settings.dt} s differs from the simulator's dt = {simulator.dt} s")
     tank = simulator.params.tank
@@ -154,50 +178,151 @@ def generate_dataset(
             "seconds": time.perf_counter() - t_start,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
-        (tmp / "card.json").write_text(json.dumps(card, indent=2) + "\n")
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
+        atomic_write_text(tmp / "card.json", json.dumps(card, indent=2) + "\n")
+        _check_target(target, overwrite)  # again: the folder may have appeared while we simulated
+        _replace_folder(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return load_dataset(target, verify=False)
 
 
+def _check_target(target: Path, overwrite: bool) -> None:
+    """Refuse an existing ``target`` unless ``overwrite``, and always one that is not a data-set folder."""
+    if not target.exists():
+        return
+    if not overwrite:
+        raise ConfigurationError(f"out: {target} exists; pass overwrite=True (--force) to replace it")
+    if not target.is_dir():
+        raise ConfigurationError(f"out: {target} is a file, not a data-set folder; refusing to replace it")
+    foreign = sorted(p.name for p in target.iterdir() if p.name not in FILES)
+    if foreign:
+        raise ConfigurationError(
+            f"out: {target} is not a data-set folder (it holds {foreign[:5]}); refusing to replace it, "
+            "even with overwrite (--force): choose a new folder"
+        )
+
+
+def _replace_folder(new: Path, target: Path) -> None:
+    """Rename the complete folder ``new`` to ``target``; an old ``target`` is moved aside, then deleted."""
+    if not target.exists():
+        os.replace(new, target)
+        return
+    aside_root = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
+    aside = aside_root / target.name
+    os.replace(target, aside)
+    try:
+        os.replace(new, target)
+    except BaseException:
+        os.replace(aside, target)  # put the previous data set back
+        shutil.rmtree(aside_root, ignore_errors=True)
+        raise
+    shutil.rmtree(aside_root, ignore_errors=True)
+
+
 def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None = None, verify: bool = True) -> DataSet:
     """Open a data set (memory-mapped) and check it.
+
+    Parameters
+    ----------
+    path
+        The data-set folder written by :func:`generate_dataset`.
+    plant_fingerprint
+        Expected plant fingerprint (None: not checked).
+    verify
+        Recompute the sha256 of the arrays and compare it with the card's (reads every row).
+
+    Returns
+    -------
+    DataSet
+        Memory-mapped arrays and the card.
 
     Raises
     ------
     ConfigurationError
-        Missing or corrupt files, shapes that disagree with the card, a hash mismatch
-        (``verify``), or a plant fingerprint other than ``plant_fingerprint``.
+        Missing, empty, truncated or corrupt files, a card with missing keys or wrong
+        types, shapes or dtypes that disagree with the card, a hash mismatch (``verify``),
+        or a plant fingerprint other than ``plant_fingerprint``.  The message names the file.
     """
     folder = Path(path)
+    if not folder.is_dir():
+        what = "does not exist" if not folder.exists() else "is a file"
+        raise ConfigurationError(f"path: {folder} {what}; expected a data-set folder (inputs.npy, targets.npy, card.json)")
     card_path = folder / "card.json"
+    card = _read_card(card_path)
+    rows = card["rows"]
+    inputs = _open_array(folder / "inputs.npy", rows)
+    targets = _open_array(folder / "targets.npy", rows)
+    if plant_fingerprint is not None and card["plant_fingerprint"] != plant_fingerprint:
+        raise ConfigurationError(
+            f"plant_fingerprint: the data set {folder} was generated from plant {card['plant_fingerprint']}, "
+            f"expected {plant_fingerprint}"
+        )
+    if verify and hash_arrays(inputs, targets) != card["data_hash"]:
+        raise ConfigurationError(
+            f"path: the arrays in {folder} (inputs.npy, targets.npy) do not match the data_hash of {card_path} "
+            "(modified or corrupt); regenerate the data set"
+        )
+    return DataSet(path=folder, inputs=inputs, targets=targets, card=card)
+
+
+def _read_card(card_path: Path) -> dict[str, Any]:
+    """Parse and type-check ``card.json``."""
+    if not card_path.exists():
+        raise ConfigurationError(f"path: {card_path.parent} is not a data set (no card.json)")
     if not card_path.is_file():
-        raise ConfigurationError(f"path: {folder} is not a data set (no card.json)")
+        raise ConfigurationError(f"path: {card_path} is not a regular file (a folder?)")
     try:
-        card = json.loads(card_path.read_text())
+        card = json.loads(card_path.read_bytes().decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigurationError(f"path: {card_path} is not valid JSON (truncated or corrupt): {exc}") from exc
+        raise ConfigurationError(f"path: {card_path} is not valid JSON (empty, truncated or corrupt): {exc}") from exc
+    except OSError as exc:
+        raise ConfigurationError(f"path: {card_path} cannot be read ({exc})") from exc
+    if not isinstance(card, dict):
+        raise ConfigurationError(f"path: {card_path} holds a JSON {type(card).__name__}, expected an object (corrupt card)")
     for key in ("plant_fingerprint", "dt", "rows", "data_hash"):
         if key not in card:
             raise ConfigurationError(f"path: {card_path} lacks '{key}'; not a convexmpc data set card")
+    checks = {
+        "plant_fingerprint": isinstance(card["plant_fingerprint"], str),
+        "data_hash": isinstance(card["data_hash"], str),
+        "rows": isinstance(card["rows"], int) and not isinstance(card["rows"], bool) and card["rows"] >= 0,
+        "dt": isinstance(card["dt"], (int, float))
+        and not isinstance(card["dt"], bool)
+        and math.isfinite(card["dt"])
+        and card["dt"] > 0,
+    }
+    expected = {
+        "plant_fingerprint": "a string",
+        "data_hash": "a string",
+        "rows": "an integer >= 0",
+        "dt": "a finite positive number",
+    }
+    for key, ok in checks.items():
+        if not ok:
+            raise ConfigurationError(f"path: {card_path} has '{key}' = {card[key]!r}; expected {expected[key]} (corrupt card)")
+    return card
+
+
+def _open_array(file: Path, rows: int) -> NDArray[np.float32]:
+    """Memory-map one ``.npy`` file and check it is float32 with the card's rows and the format's columns."""
+    if not file.exists():
+        raise ConfigurationError(f"path: {file} is missing; a data set holds {', '.join(FILES)}")
+    if not file.is_file():
+        raise ConfigurationError(f"path: {file} is not a regular file (a folder?)")
+    if file.stat().st_size == 0:
+        raise ConfigurationError(f"path: {file} is empty (0 bytes); regenerate the data set")
     try:
-        inputs = np.load(folder / "inputs.npy", mmap_mode="r")
-        targets = np.load(folder / "targets.npy", mmap_mode="r")
-    except (OSError, ValueError) as exc:
-        raise ConfigurationError(f"path: {folder} has missing or corrupt arrays ({exc})") from exc
-    rows = int(card["rows"])
-    if inputs.shape != (rows, 6) or targets.shape != (rows, 4):
+        arr = np.load(file, mmap_mode="r", allow_pickle=False)
+    except Exception as exc:  # numpy raises assorted types (ValueError, EOFError, SyntaxError, ...) on damaged headers
+        raise ConfigurationError(f"path: {file} is truncated or corrupt, not a readable .npy array ({exc})") from exc
+    if not isinstance(arr, np.ndarray):  # e.g. an .npz archive under the .npy name
+        raise ConfigurationError(f"path: {file} is not a single .npy array")
+    shape = (rows, _WIDTHS[file.name])
+    if arr.shape != shape:
         raise ConfigurationError(
-            f"path: arrays of shapes {inputs.shape}, {targets.shape} do not match the card's {rows} rows (truncated?)"
+            f"path: {file} holds an array of shape {arr.shape}, the card's {rows} rows need {shape} (truncated?)"
         )
-    if plant_fingerprint is not None and card["plant_fingerprint"] != plant_fingerprint:
-        raise ConfigurationError(
-            f"plant_fingerprint: the data set was generated from plant {card['plant_fingerprint']}, expected {plant_fingerprint}"
-        )
-    if verify and hash_arrays(inputs, targets) != card["data_hash"]:
-        raise ConfigurationError(f"path: the arrays in {folder} do not match the card's data_hash (modified or corrupt)")
-    return DataSet(path=folder, inputs=inputs, targets=targets, card=card)
+    if arr.dtype != np.float32:
+        raise ConfigurationError(f"path: {file} holds {arr.dtype} values, expected float32")
+    return arr

@@ -132,21 +132,24 @@ def run_identify(
     Writes ``<out>.safetensors``, ``<out>.json`` (the card, with the profile and the sweep
     table) and ``<out>.sweep.json``.  Returns the sweep result and the card path.
     """
-    from nn.artifact import save_network
+    from nn.artifact import artifact_paths, save_network
     from nn.dataset import load_dataset
     from nn.sweep import sweep
 
     prof = _profile(profile)
+    stem = Path(out)
+    paths = artifact_paths(stem)
+    sweep_path = paths.card.with_name(paths.card.stem + ".sweep.json")
+    # before the (long) data check and sweep: every file this run would write
+    existing = [p for p in (paths.weights, paths.card, sweep_path) if p.exists()]
+    if existing and not overwrite:
+        raise ConfigurationError(f"out: {existing[0]} exists ({stem} already holds a model); pass --force to replace it")
     sim = data_simulator()
     ds = load_dataset(data, plant_fingerprint=sim.fingerprint())
     settings = replace(prof.train, seed=seed, epochs=epochs or prof.train.epochs)
-    stem = Path(out)
-    sweep_path = stem.with_name(stem.name + ".sweep.json")
-    if not overwrite and (stem.with_suffix(".json").exists() or sweep_path.exists()):
-        raise ConfigurationError(f"out: {stem} already holds a model; pass --force to replace it")
     result = sweep(ds, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress)
     best = result.selected
-    paths = save_network(
+    saved = save_network(
         stem,
         best.network(),
         dt=float(sim.dt),
@@ -161,5 +164,5 @@ def run_identify(
         "train_settings": {k: v for k, v in vars(settings).items()},
         "sweep": json.loads(result.to_json()),
     }
-    atomic_write_text(sweep_path, json.dumps(record, indent=2, default=str) + "\n", overwrite=True)
-    return result, paths.card
+    atomic_write_text(sweep_path, json.dumps(record, indent=2, default=str) + "\n", overwrite=overwrite)
+    return result, saved.card

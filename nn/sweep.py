@@ -187,14 +187,20 @@ class _ArrayRef:
             return self.array
         if self.filename is None:
             raise ConfigurationError("data: an array reference holds neither an array nor a file name")
-        return np.memmap(
-            Path(self.filename),
-            dtype=np.dtype(self.dtype),
-            mode="r",
-            shape=self.shape,
-            offset=self.offset,
-            order="F" if self.fortran else "C",
-        )
+        try:
+            return np.memmap(
+                Path(self.filename),
+                dtype=np.dtype(self.dtype),
+                mode="r",
+                shape=self.shape,
+                offset=self.offset,
+                order="F" if self.fortran else "C",
+            )
+        except (OSError, ValueError) as exc:  # removed, or truncated since the sweep started
+            raise ConfigurationError(
+                f"data: {self.filename} can no longer be mapped as {self.shape} {self.dtype} at offset {self.offset} "
+                f"(moved, truncated or replaced during the sweep?): {exc}"
+            ) from exc
 
 
 @dataclass(frozen=True)

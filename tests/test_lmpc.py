@@ -13,7 +13,7 @@ Oracles used here, none of them the code under test:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -23,6 +23,7 @@ import scipy.sparse as sp
 from convexmpc import LMPC, BoundsError, ConfigurationError, MPCProblem, SolverError, SolveStatus
 from convexmpc.cvxpy_formulation import CvxpyMPC, CvxpySolution
 from convexmpc.layout import SparseLayout
+from convexmpc.problem import SoftConstraints
 from convexmpc.metrics import steady_state_error
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import simulate
@@ -208,13 +209,22 @@ SCENARIOS = {
 }
 
 
+@pytest.mark.parametrize("bounds", ["hard", "soft"])
 @pytest.mark.parametrize("scenario", sorted(SCENARIOS))
-def test_fast_path_matches_cvxpy(scenario: str) -> None:
+def test_fast_path_matches_cvxpy(scenario: str, bounds: str) -> None:
+    """The OSQP layout equals the CVXPY formulation of the same problem, hard or soft bounds.
+
+    With soft bounds the states the hard problem cannot handle (infeasible) get a solution
+    with positive slack, equal to CVXPY's; wherever the hard problem is feasible the soft
+    one has the hard one's solution (the penalty is exact).
+    """
     params, (lo, hi), outside = SCENARIOS[scenario]
     model = QuadrupleTank(params=params)
     rng = np.random.default_rng(20240611)
-    ctrl = LMPC(model)  # one controller, warm started across the cases, as in use
+    soft = SoftConstraints() if bounds == "soft" else None
+    ctrl = LMPC(model, soft=soft)  # one controller, warm started across the cases, as in use
     ocp = CvxpyMPC(ctrl.problem)
+    ocp_hard = CvxpyMPC(replace(ctrl.problem, soft=None)) if soft is not None else ocp
     N = ctrl.horizon
     refs = random_refs(model, rng, 5, lo, hi)
     # preview references: a ramp between two steady states
@@ -224,15 +234,18 @@ def test_fast_path_matches_cvxpy(scenario: str) -> None:
 
     mismatches: list[str] = []
     n_cmp = n_outside = n_infeasible = n_u_active = n_x_active = ref_u_active = ref_x_active = 0
+    n_softened = n_exact = 0
     for x in states:
         outside_box = bool((x < model.x_min).any() or (x > model.x_max).any())
         for x_ref, u_ref in refs:
             sol = ctrl.step(x, x_ref, u_ref)
             ref = cvxpy_oracle(ocp, ctrl, x, x_ref, u_ref)
+            hard = ref if soft is None else cvxpy_oracle(ocp_hard, ctrl, x, x_ref, u_ref)
             preview = "preview " if np.ndim(x_ref) == 2 else ""
             where = f"x={x.tolist()}, {preview}(h1, h2)_ref={np.atleast_2d(x_ref)[0, :2].tolist()}"
-            if ref is None:
+            if hard is None:
                 n_infeasible += 1
+            if ref is None:
                 if sol.status is not SolveStatus.FALLBACK:
                     mismatches.append(f"{where}: CVXPY infeasible, fast path status {sol.status}")
                 continue
@@ -246,15 +259,32 @@ def test_fast_path_matches_cvxpy(scenario: str) -> None:
                     f"max|plan diff|={err:.2e}, objective {sol.objective:.10g} vs {ref.objective:.10g}, "
                     f"u={sol.u.tolist()} vs {ref.U[0].tolist()}"
                 )
+            if soft is not None:
+                assert ref.S is not None
+                if abs(sol.max_slack - ref.S.max()) > PLAN_TOL:
+                    mismatches.append(f"{where}: max slack {sol.max_slack:.3e} vs CVXPY {ref.S.max():.3e}")
+                if hard is None:
+                    n_softened += sol.max_slack > 1e-4
+                else:  # exact penalty: the hard problem's solution, no slack
+                    n_exact += 1
+                    if plan_error(sol.X, sol.U, hard.X, hard.U) > PLAN_TOL or sol.max_slack > PLAN_TOL:
+                        mismatches.append(f"{where}: soft plan differs from the feasible hard plan (slack {sol.max_slack:.2e})")
             # coverage of the case set, on the oracle's plan and on the fast path's
             ref_u_active += at_bound(ref.U, model.u_min, model.u_max)
             ref_x_active += at_bound(ref.X[1:], model.x_min, model.x_max)
             n_u_active += at_bound(sol.U, model.u_min, model.u_max)
             n_x_active += at_bound(sol.X[1:], model.x_min, model.x_max)
-    summary = f"{n_cmp} compared, {n_outside} from outside the bounds, {n_infeasible} infeasible"
+    summary = (
+        f"{n_cmp} compared, {n_outside} from outside the bounds, {n_infeasible} infeasible with hard bounds, "
+        f"{n_softened} softened, {n_exact} soft = hard"
+    )
     assert n_cmp >= 50, summary
     assert n_outside >= 5, summary
     assert n_infeasible >= 5, summary
+    if soft is not None:
+        assert n_cmp == len(states) * len(refs), summary  # the soft QP always has a solution
+        assert n_softened == n_infeasible, summary
+        assert n_exact >= 50, summary
     assert ref_u_active >= 5, f"input bounds active in only {ref_u_active} oracle plans"
     assert ref_x_active >= 3, f"state bounds active in only {ref_x_active} oracle plans"
     assert not mismatches, f"{scenario}: {len(mismatches)} mismatches ({summary}):\n" + "\n".join(mismatches)
@@ -271,7 +301,7 @@ def test_fast_path_matches_qpsolvers(params: TankParameters) -> None:
     model = QuadrupleTank(params=params)
     hi = float(min(params.h_max)) - 0.05
     rng = np.random.default_rng(7)
-    ctrl = LMPC(model)
+    ctrl = LMPC(model, soft=None)  # the hand-written QP has hard state bounds
     lin = ctrl.linear_model
     refs = random_refs(model, rng, 4, 0.2, hi)
     states = [*rng.uniform(0.2, hi, (6, 4)), np.array([0.19, 0.6, 0.6, 0.6])]
@@ -308,7 +338,7 @@ def test_layout_qp_data_is_the_written_out_qp(plant: QuadrupleTank) -> None:
     private arrays; it compares them, after the variable permutation, with the dense QP
     written above.
     """
-    ctrl = LMPC(plant)
+    ctrl = LMPC(plant, soft=None)  # the written-out QP has hard state bounds
     lin = ctrl.linear_model
     N, nx, nu = ctrl.horizon, plant.nx, plant.nu
     x = np.array([0.45, 0.9, 0.3, 1.1])
@@ -581,7 +611,7 @@ def _cannot_enter_bounds(ctrl: LMPC, x: np.ndarray) -> bool:
 
 def test_infeasible_qp_falls_back_and_recovers() -> None:
     model = NarrowTank()
-    ctrl = LMPC(model)
+    ctrl = LMPC(model, soft=None)  # hard state bounds: the QP from x_bad is infeasible
     x_ref, u_ref = QuadrupleTank().steady_state(0.6, 0.6)  # levels (0.6, 0.6, 0.601, 0.613): inside [0.4, 0.8]
     x_bad = np.array([1.2, 1.2, 1.2, 1.2])
     x_good = np.array([0.6, 0.6, 0.6, 0.6])
@@ -608,8 +638,31 @@ def test_infeasible_qp_falls_back_and_recovers() -> None:
     x_next = model.step(x_good, good.u)
     again = ctrl.step(x_next, x_ref, u_ref)
     assert again.status is SolveStatus.SOLVED
-    fresh = LMPC(model).step(x_next, x_ref, u_ref)
+    fresh = LMPC(model, soft=None).step(x_next, x_ref, u_ref)
     assert plan_error(again.X, again.U, fresh.X, fresh.U) < 1e-6
+
+
+def test_soft_bounds_solve_where_hard_bounds_are_infeasible() -> None:
+    """From a state the hard QP cannot handle, soft bounds give a real plan that heads back inside."""
+    model = NarrowTank()
+    hard = LMPC(model, soft=None)
+    ctrl = LMPC(model)  # soft state bounds by default
+    x_ref, u_ref = QuadrupleTank().steady_state(0.6, 0.6)
+    x_bad = np.array([1.2, 1.2, 1.2, 1.2])
+    assert _cannot_enter_bounds(ctrl, x_bad)
+    assert hard.step(x_bad, x_ref, u_ref).status is SolveStatus.FALLBACK
+    sol = ctrl.step(x_bad, x_ref, u_ref)
+    assert sol.status is SolveStatus.SOLVED and sol.success
+    assert (sol.U >= model.u_min - 1e-12).all() and (sol.U <= model.u_max + 1e-12).all()
+    viol = ctrl.problem.violation(sol.X)
+    assert sol.max_slack == pytest.approx(viol.max(), abs=1e-6) and sol.max_slack > 0.3
+    # the least violation: every level falls as fast as it can, so both pumps are off
+    np.testing.assert_allclose(sol.U, 0.0, atol=1e-6)
+    assert (np.diff(viol.max(axis=1)) < 0).all()  # the violation shrinks along the plan
+    # back inside the bounds, the solution is the hard one (exact penalty)
+    x_good = np.array([0.6, 0.6, 0.6, 0.6])
+    a, b = ctrl.step(x_good, x_ref, u_ref), hard.step(x_good, x_ref, u_ref)
+    assert a.max_slack < 1e-8 and plan_error(a.X, a.U, b.X, b.U) < 1e-6
 
 
 # ---------------------------------------------------------------------------------------

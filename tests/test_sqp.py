@@ -340,6 +340,73 @@ def test_nlmpc_matches_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur: np.ndarra
         np.testing.assert_allclose(sol.u, u0, rtol=0, atol=1e-4)
 
 
+SOFT_CASES = [
+    case((0.1, 0.6, 0.6, 0.6), (0.65, 0.65)),  # tank 1 cannot rise 0.1 m in 5 s
+    case((0.6, 0.6, 1.35, 1.35), (0.3, 0.3)),  # tanks 3, 4 cannot drain 5 cm in 5 s
+    case((1.45, 1.45, 0.5, 0.5), (0.9, 0.75)),
+    case((0.25, 0.25, 0.25, 0.25), (0.5, 0.75)),  # inside: the soft NLP equals the hard one
+]
+
+
+def _casadi_soft_solver(P: np.ndarray, l1: float, quad: float):
+    """The NLP with soft state bounds written out in CasADi: slacks s_k >= 0, x_min - s <= x <= x_max + s."""
+    ca = pytest.importorskip("casadi")
+    solver_hard, F, _, _ = _casadi_solver(P)
+    del solver_hard
+    x0p, xrp, urp = ca.MX.sym("x0", 4), ca.MX.sym("xr", 4), ca.MX.sym("ur", 2)
+    Xv = [ca.MX.sym(f"x{k}", 4) for k in range(1, N + 1)]
+    Uv = [ca.MX.sym(f"u{k}", 2) for k in range(N)]
+    Sv = [ca.MX.sym(f"s{k}", 4) for k in range(1, N + 1)]
+    Xall = [x0p, *Xv]
+    J = 0
+    g = []
+    for k in range(N):
+        J += ca.sumsqr(Xall[k] - xrp) + 0.01 * ca.sumsqr(Uv[k] - urp) + l1 * ca.sum1(Sv[k]) + quad * ca.sumsqr(Sv[k])
+        g.append(Xall[k + 1] - F(Xall[k], Uv[k]))
+    for k in range(N):
+        g.append(Xv[k] + Sv[k])  # >= x_min
+        g.append(Xv[k] - Sv[k])  # <= x_max
+    dN = Xall[N] - xrp
+    J += ca.mtimes([dN.T, ca.DM(P), dN])
+    w = ca.vertcat(*Xv, *Uv, *Sv)
+    opts = {"ipopt.tol": 1e-12, "ipopt.max_iter": 3000, "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False}
+    solver = ca.nlpsol("qtp_soft", "ipopt", {"x": w, "p": ca.vertcat(x0p, xrp, urp), "f": J, "g": ca.vertcat(*g)}, opts)
+    inf = np.inf
+    lbw = np.concatenate([np.full(N * NX, -inf), np.tile(U_MIN, N), np.zeros(N * NX)])
+    ubw = np.concatenate([np.full(N * NX, inf), np.tile(U_MAX, N), np.full(N * NX, inf)])
+    lbg = np.concatenate([np.zeros(N * NX), *[np.concatenate([X_MIN, np.full(NX, -inf)]) for _ in range(N)]])
+    ubg = np.concatenate([np.zeros(N * NX), *[np.concatenate([np.full(NX, inf), X_MAX]) for _ in range(N)]])
+    return solver, lbw, ubw, lbg, ubg
+
+
+@pytest.mark.parametrize("x, xr, ur", SOFT_CASES)
+def test_nlmpc_soft_bounds_match_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> None:
+    """NLMPC's default soft state bounds equal the soft NLP solved by Ipopt, also from states the hard NLP cannot handle."""
+    pytest.importorskip("casadi")
+    from convexmpc.problem import SoftConstraints
+
+    soft = SoftConstraints()
+    ctrl = NLMPC(PLANT)  # soft by default
+    assert ctrl.problem.soft == soft
+    sol = ctrl.step(x, xr, ur)
+    assert sol.status is SolveStatus.SOLVED
+    assert (sol.U >= U_MIN - 1e-9).all() and (sol.U <= U_MAX + 1e-9).all()
+    solver, lbw, ubw, lbg, ubg = _casadi_soft_solver(ctrl.terminal_weight, soft.l1, soft.quadratic)
+    viol = np.maximum(0.0, np.maximum(X_MIN - sol.X[1:], sol.X[1:] - X_MAX))
+    w0 = np.concatenate([sol.X[1:].ravel(), sol.U.ravel(), viol.ravel()])
+    res = solver(x0=w0 + 1e-3, p=np.concatenate([x, xr, ur]), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
+    assert solver.stats()["success"], solver.stats()["return_status"]
+    wopt = np.asarray(res["x"]).ravel()
+    u0 = wopt[N * NX : N * NX + NU]
+    s_opt = wopt[N * NX + N * NU :]
+    np.testing.assert_allclose(sol.u, u0, rtol=0, atol=1e-4)
+    assert sol.max_slack == pytest.approx(s_opt.max(), abs=1e-5)
+    inside = bool(((x >= X_MIN) & (x <= X_MAX)).all())
+    assert (sol.max_slack < 1e-7) if inside else (sol.max_slack > 1e-3)
+    if not inside:  # the hard NLP has no solution here: the hard controller falls back
+        assert NLMPC(PLANT, soft=None).step(x, xr, ur).status is SolveStatus.FALLBACK
+
+
 # --------------------------------------------------------------------------------------
 # 3. convergence from cold starts and far away; RTI
 # --------------------------------------------------------------------------------------

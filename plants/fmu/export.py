@@ -8,6 +8,7 @@ import tempfile
 from pathlib import Path
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.io import atomic_write_bytes
 
 __all__ = ["export_fmu"]
 
@@ -20,7 +21,24 @@ def export_fmu(dest: str | os.PathLike[str], *, overwrite: bool = False) -> Path
     The FMU contains the slave script and the ``plants`` and ``convexmpc`` packages; it
     runs on any FMI 2.0 co-simulation master that can load pythonfmu FMUs, with numpy and
     scipy available to its Python.  The file is written atomically; an existing file is
-    replaced only with ``overwrite``.
+    replaced only with ``overwrite``; a failed build leaves it as it was.
+
+    Parameters
+    ----------
+    dest
+        The ``.fmu`` file to write (missing folders are created).
+    overwrite
+        Replace an existing file.
+
+    Returns
+    -------
+    Path
+        ``dest``.
+
+    Raises
+    ------
+    ConfigurationError
+        If ``dest`` does not end in ``.fmu``, or exists and ``overwrite`` is false.
     """
     from pythonfmu.builder import FmuBuilder
 
@@ -29,7 +47,6 @@ def export_fmu(dest: str | os.PathLike[str], *, overwrite: bool = False) -> Path
         raise ConfigurationError(f"dest: expected a path ending in .fmu, got {target}")
     if target.exists() and not overwrite:
         raise ConfigurationError(f"dest: {target} exists; pass overwrite=True to replace it")
-    target.parent.mkdir(parents=True, exist_ok=True)
     pkg_root = _HERE.parent.parent  # the folder holding plants/ and convexmpc/
     with tempfile.TemporaryDirectory(prefix="convexmpc_fmu_") as tmp:
         tmpd = Path(tmp)
@@ -41,7 +58,5 @@ def export_fmu(dest: str | os.PathLike[str], *, overwrite: bool = False) -> Path
             dest=tmpd / "QuadrupleTankFMU.fmu",
             project_files=[tmpd / "pkgs" / "plants", tmpd / "pkgs" / "convexmpc"],
         )
-        staged = target.parent / f".{target.name}.tmp"
-        shutil.copyfile(built, staged)
-        os.replace(staged, target)
-    return target
+        # the built archive is moved in atomically; overwrite again, in case the file appeared meanwhile
+        return atomic_write_bytes(target, Path(built).read_bytes(), overwrite=overwrite)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -117,8 +118,15 @@ class FMUPlant:
         self._vr_in = [self._vars[n].valueReference for n in self._inputs]
         self._vr_out = [self._vars[n].valueReference for n in self._outputs]
         self._vr_meas = [self._vars[n].valueReference for n in self._measured]
-        self._unzipdir = extract(str(self.path))
         self._fmu = None
+        self._unzipdir = ""
+        unzipdir = tempfile.mkdtemp(prefix="convexmpc_fmu_")
+        try:
+            extract(str(self.path), unzipdir=unzipdir)
+        except Exception as exc:  # zipfile.BadZipFile (bad CRC: flipped bytes), OSError, fmpy's path checks
+            shutil.rmtree(unzipdir, ignore_errors=True)
+            raise ConfigurationError(f"path: {self.path} cannot be extracted, the archive is corrupt ({exc})") from exc
+        self._unzipdir = unzipdir
         self._t = 0.0
 
     # ---- protocol ---------------------------------------------------------------------
