@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC
 from nn.identify import load_shipped_model
@@ -45,10 +46,11 @@ def main(n: int) -> int:
                 bad += 1
                 counts["bad input"] = counts.get("bad input", 0) + 1
             counts[str(sol.status)] = counts.get(str(sol.status), 0) + 1
-        print(f"{name:<8} {n} steps in {time.perf_counter() - t0:.1f} s: {dict(sorted(counts.items()))}")
+        print(f"{name:<8} {n} steps in {time.perf_counter() - t0:.1f} s: {dict(sorted(counts.items()))}", flush=True)
     print(f"total {n * len(ctrls)} steps, {bad} exceptions or out-of-bounds inputs")
     return 0 if bad == 0 else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main(int(sys.argv[1]) if len(sys.argv) > 1 else 2500))
+    with threadpool_limits(1):  # as the benchmarks and the CLI: small solves, one BLAS thread
+        sys.exit(main(int(sys.argv[1]) if len(sys.argv) > 1 else 2500))

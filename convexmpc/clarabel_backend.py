@@ -15,6 +15,7 @@ import time
 import clarabel
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from convexmpc.osqp_backend import QPResult
@@ -124,12 +125,13 @@ def polish_active_set(
 
     Rows with ``l == u``, or whose multiplier or slack says they are active, are held as
     equalities and the KKT system ``[[P, A_act'], [A_act, 0]] [x; y] = [-q; b_act]`` is
-    solved densely.  The result is returned only if it is primal feasible and its
+    solved by a sparse LU (SuperLU: no BLAS thread pool, which on a busy machine made the
+    dense solve of this small system take up to 0.1 s).  The result is returned only if it is primal feasible and its
     multipliers have the right signs (to 1e-9), i.e. if it is the QP's solution; else None.
     """
     n = P.shape[0]
-    full = (P + sp.triu(P, 1).T).toarray()
-    Ad = A.toarray()
+    full = sp.csc_matrix(P + sp.triu(P, 1).T)
+    Ad = sp.csr_matrix(A)
     r = Ad @ x
     scale = max(1.0, float(np.abs(y).max(initial=0.0)))
     eq = np.isclose(l, u, rtol=0.0, atol=1e-14)
@@ -138,15 +140,11 @@ def polish_active_set(
     act = np.flatnonzero(eq | upper | lower)
     b = np.where(lower, l, u)[act]
     Aa = Ad[act]
-    k = act.size
-    kkt = np.zeros((n + k, n + k))
-    kkt[:n, :n] = full
-    kkt[:n, n:] = Aa.T
-    kkt[n:, :n] = Aa
+    kkt = sp.bmat([[full, Aa.T], [Aa, None]], format="csc")
     rhs = np.concatenate([-np.asarray(q, dtype=np.float64), b])
     try:
-        sol = np.linalg.solve(kkt, rhs)
-    except np.linalg.LinAlgError:
+        sol = spla.splu(kkt).solve(rhs)
+    except RuntimeError:  # exactly singular: redundant active rows
         return None
     xp = sol[:n]
     yp = np.zeros_like(y)

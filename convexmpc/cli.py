@@ -16,6 +16,7 @@ __all__ = ["build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``convexmpc`` (one sub-command per job)."""
     from convexmpc.compare import CONTROLLERS, DEFAULT_CONTROLLERS, PLANTS
+    from convexmpc.faults import FAULT_PLANTS, FAULT_SCENARIOS
 
     parser = argparse.ArgumentParser(
         prog="convexmpc",
@@ -56,8 +57,50 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument("--horizon", type=int, default=5, help="prediction horizon N in samples of 5 s (default: 5)")
     cmp_.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH")
-    cmp_.add_argument("--force", action="store_true", help="allow --json to replace an existing file")
+    cmp_.add_argument("--force", action="store_true", help="allow --json and --out to replace existing files")
     cmp_.add_argument("--progress", action="store_true", help="show a progress bar per controller")
+
+    flt = sub.add_parser(
+        "faults",
+        help="run the controllers through the fault scenarios and print the fault table",
+        description=(
+            "Run each controller in closed loop over the paper's 12,000 s schedule once per fault scenario (pump "
+            "degradation and failure, a stuck three-way valve, a leak, a sensor noise burst, a sensor dropout) and "
+            "print, per (scenario, controller): sse_mm, the mean |h - h_ref| over the run, seconds with a true level "
+            "outside the state bounds, fallbacks taken, missing readings (held at their last value), the largest "
+            "input-bound violation and non-finite inputs (both must be 0), and the median and largest controller.step "
+            "time."
+        ),
+    )
+    flt.add_argument(
+        "--controllers",
+        default=",".join(DEFAULT_CONTROLLERS),
+        help=f"comma-separated controllers, from {', '.join(CONTROLLERS)} (default: {','.join(DEFAULT_CONTROLLERS)})",
+    )
+    flt.add_argument(
+        "--scenarios",
+        default=",".join(FAULT_SCENARIOS),
+        help=f"comma-separated scenarios, from {', '.join(FAULT_SCENARIOS)} (default: all; see docs/faults.md)",
+    )
+    flt.add_argument(
+        "--plant",
+        default="fine",
+        choices=FAULT_PLANTS,
+        help="simulated plant: fine (the noise-free fine-scale tank, default) or torricelli",
+    )
+    flt.add_argument("--horizon", type=int, default=5, help="prediction horizon N in samples of 5 s (default: 5)")
+    flt.add_argument("--seed", type=int, default=0, help="seed of the noise bursts (default 0)")
+    flt.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH")
+    flt.add_argument(
+        "--markdown",
+        metavar="PATH",
+        help=(
+            "also write the table as markdown to PATH; in an existing file that holds the markers "
+            "'<!-- faults-table:start -->' and '<!-- faults-table:end -->' only the text between them is replaced"
+        ),
+    )
+    flt.add_argument("--force", action="store_true", help="allow --json and --markdown to replace existing files")
+    flt.add_argument("--progress", action="store_true", help="show a progress bar per run")
 
     gen = sub.add_parser(
         "generate-data",
@@ -122,8 +165,13 @@ def _compare(args: argparse.Namespace) -> int:
         raise ConfigurationError(f"controllers: expected at least one controller name, got {args.controllers!r}")
     if args.json and Path(args.json).exists() and not args.force:
         raise ConfigurationError(f"--json: {args.json} exists; pass --force to replace it")
-    if args.out and (Path(args.out) / "report.md").exists() and not args.force:
-        raise ConfigurationError(f"--out: {args.out} already holds a report; pass --force to replace it")
+    if args.out and not args.force:
+        from convexmpc.report import existing_report_files
+
+        existing = existing_report_files(args.out)
+        if existing:
+            names = ", ".join(p.name for p in existing[:3])
+            raise ConfigurationError(f"--out: {args.out} already holds a report ({names}); pass --force to replace it")
     _plant, schedule, results = run_comparison(
         keys, args.plant, horizon=args.horizon, noise=args.noise, seed=args.seed, progress=args.progress
     )
@@ -146,9 +194,55 @@ def _compare(args: argparse.Namespace) -> int:
     if args.out:
         from convexmpc.report import write_report
 
-        write_json(Path(args.out) / "results.json", data, overwrite=True)
-        report = write_report(results, schedule, args.out, plant_name=plant_desc, table=table, overwrite=True)
+        write_json(Path(args.out) / "results.json", data, overwrite=args.force)
+        report = write_report(results, schedule, args.out, plant_name=plant_desc, table=table, overwrite=args.force)
         print(f"wrote {report} (with results.json, trajectory CSVs and Figures 2-5)")
+    return 0
+
+
+def _names(option: str, value: str) -> list[str]:
+    keys = [k.strip().lower() for k in value.split(",") if k.strip()]
+    if not keys:
+        raise ConfigurationError(f"{option}: expected at least one name, got {value!r}")
+    return keys
+
+
+def _faults(args: argparse.Namespace) -> int:
+    from convexmpc.compare import DEFAULT_CONTROLLERS
+    from convexmpc.faults import FAULT_SCENARIOS, format_table, render_markdown, results_to_json, run_faults, write_markdown
+    from convexmpc.io import write_json
+
+    controllers = _names("controllers", args.controllers)
+    scenarios = _names("scenarios", args.scenarios)
+    for option, path in (("--json", args.json), ("--markdown", args.markdown)):
+        if path and Path(path).exists() and not args.force:
+            raise ConfigurationError(f"{option}: {path} exists; pass --force to replace it")
+    results = run_faults(controllers, scenarios, args.plant, horizon=args.horizon, seed=args.seed, progress=args.progress)
+    duration = float(results[0].trajectory.t[-1])
+    print(f"plant: {args.plant}   schedule: paper Table 3, {duration:.0f} s, dt = 5 s, N = {args.horizon}")
+    print(format_table(results))
+    if args.json:
+        data = {
+            "plant": args.plant,
+            "horizon": args.horizon,
+            "seed": args.seed,
+            "python": platform.python_version(),
+            "results": results_to_json(results),
+        }
+        print(f"wrote {write_json(args.json, data, overwrite=args.force)}")
+    if args.markdown:
+        options = {
+            "--controllers": ",".join(controllers) if controllers != list(DEFAULT_CONTROLLERS) else None,
+            "--scenarios": ",".join(scenarios) if scenarios != list(FAULT_SCENARIOS) else None,
+            "--plant": args.plant if args.plant != "fine" else None,
+            "--horizon": str(args.horizon) if args.horizon != 5 else None,
+            "--seed": str(args.seed) if args.seed != 0 else None,
+            "--markdown": args.markdown,
+            "--json": args.json,
+        }
+        command = " ".join(["convexmpc faults", *(f"{k} {v}" for k, v in options.items() if v), "--force"])
+        block = render_markdown(results, command=command, plant_key=args.plant, horizon=args.horizon)
+        print(f"wrote {write_markdown(args.markdown, block, overwrite=args.force)}")
     return 0
 
 
@@ -199,6 +293,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "compare":
             return _compare(args)
+        if args.command == "faults":
+            return _faults(args)
         if args.command == "generate-data":
             return _generate(args)
         if args.command == "identify":
@@ -209,6 +305,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {export_fmu(args.out, overwrite=args.force)}")
             return 0
     except ConvexMPCError as exc:
+        print(f"convexmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # disk full, permission denied, a folder where a file is expected, ...
         print(f"convexmpc: error: {exc}", file=sys.stderr)
         return 2
     parser.error(f"unknown command {args.command}")  # pragma: no cover

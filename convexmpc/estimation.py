@@ -11,7 +11,10 @@ NLMPC, the network of NN-MPC).  With the levels measured (``y = x``) the augment
 observable — the disturbance is ``y_{k+1} - f(y_k, u_k)`` up to noise — and with as many
 disturbances as measurements the steady state is offset free (Pannocchia & Rawlings 2003;
 Muske & Badgwell 2002).  :class:`DisturbanceEKF` estimates ``(x, d)`` by an extended Kalman
-filter on the augmented model (a Kalman filter when ``f`` is affine).
+filter on the augmented model; when ``f`` is affine (a model with ``affine = True``, such
+as LMPC's :class:`~convexmpc.offset_free.AffinePredictor`) the covariance recursion does
+not depend on the data, and the filter uses its limit: the steady-state Kalman filter,
+whose gain comes from the discrete algebraic Riccati equation.
 """
 
 from __future__ import annotations
@@ -19,9 +22,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, NotFiniteError
 from convexmpc.validation import as_vector
 from plants.protocol import step_and_jacobians
 
@@ -90,6 +94,36 @@ class DisturbanceEKF:
         self._R = np.eye(nx) * s.measurement_noise
         self._z: FloatArray | None = None
         self._P = np.zeros((2 * nx, 2 * nx))
+        self._K: FloatArray | None = None  # steady-state gain (affine models)
+        self._F: FloatArray | None = None
+        self._tv = False  # steady-state filter temporarily time-varying (after a missing reading)
+        if getattr(model, "affine", False):
+            self._steady_state_gain()
+
+    def _steady_state_gain(self) -> None:
+        """Constant gain and covariances of the Kalman filter on the affine model's augmented pair."""
+        nx = self.nx
+        x0 = np.zeros(nx)
+        _, A, _ = step_and_jacobians(self.model, x0, np.zeros(int(self.model.nu)))  # type: ignore[arg-type, attr-defined]
+        F = np.eye(2 * nx)
+        F[:nx, :nx] = A
+        F[:nx, nx:] = np.eye(nx)
+        C = np.hstack([np.eye(nx), np.zeros((nx, nx))])
+        try:
+            Pp = scipy.linalg.solve_discrete_are(F.T, C.T, self._Qw, self._R)  # predicted covariance
+        except (np.linalg.LinAlgError, ValueError):
+            return  # keep the time-varying filter
+        S = C @ Pp @ C.T + self._R
+        K = np.linalg.solve(S, C @ Pp).T
+        self._F = F
+        self._K = K
+        self._P_pred = Pp
+        self._P_corr = Pp - K @ C @ Pp
+
+    @property
+    def steady_state(self) -> bool:
+        """True when the filter runs with the constant steady-state gain (affine model)."""
+        return self._K is not None
 
     @property
     def initialised(self) -> bool:
@@ -108,7 +142,7 @@ class DisturbanceEKF:
 
     @property
     def covariance(self) -> FloatArray:
-        """Covariance of ``(x, d)`` (a copy)."""
+        """Covariance of ``(x, d)`` after the last update (corrected or predicted; a copy)."""
         return self._P.copy()
 
     def _require(self) -> FloatArray:
@@ -119,31 +153,61 @@ class DisturbanceEKF:
     def reset(self) -> None:
         """Forget the estimate; the next :meth:`correct` starts from its measurement."""
         self._z = None
+        self._tv = False
 
     def correct(self, y: ArrayLike) -> None:
-        """Measurement update with the levels ``y``; the first call initialises ``x = y``, ``d = 0``."""
+        """Measurement update with the levels ``y``; the first call initialises ``x = y``, ``d = 0``.
+
+        NaN entries are missing readings (a sensor dropout): the update uses only the
+        rows that are there, and with none it leaves the prediction as it is.  The
+        first measurement must be complete.
+        """
         nx = self.nx
-        yv = as_vector("y", y, nx)
+        yv = as_vector("y", y, nx, finite=False)
+        if np.isinf(yv).any():
+            raise NotFiniteError(f"y: expected finite readings or NaN for a missing one, got {yv}")
+        seen = ~np.isnan(yv)
         if self._z is None:
-            self._z = np.r_[yv, np.zeros(nx)]
-            self._P = np.diag(np.r_[np.full(nx, self.settings.measurement_noise), np.full(nx, self.settings.initial_disturbance)])
+            if not seen.all():
+                raise NotFiniteError(f"y: the first measurement initialises the estimate and must be complete, got {yv}")
+            self._z = np.concatenate([yv, np.zeros(nx)])
+            if self._K is not None:
+                self._P = self._P_corr.copy()
+            else:
+                P0 = np.r_[np.full(nx, self.settings.measurement_noise), np.full(nx, self.settings.initial_disturbance)]
+                self._P = np.diag(P0)
+            return
+        if self._K is not None and not self._tv:
+            if seen.all():
+                self._z = self._z + self._K @ (yv - self._z[:nx])
+                self._P = self._P_corr
+                return
+            self._tv = True  # a missing reading: exact time-varying updates until the gain settles again
+        rows = np.flatnonzero(seen)
+        if rows.size == 0:
             return
         P = self._P
-        S = P[:nx, :nx] + self._R  # C = [I 0]
-        K = np.linalg.solve(S, P[:nx, :]).T  # P C' S^-1
-        self._z = self._z + K @ (yv - self._z[:nx])
-        P = P - K @ P[:nx, :]
+        S = P[np.ix_(rows, rows)] + self._R[np.ix_(rows, rows)]  # C = rows of [I 0]
+        K = np.linalg.solve(S, P[rows, :]).T
+        self._z = self._z + K @ (yv[rows] - self._z[rows])
+        P = P - K @ P[rows, :]
         self._P = 0.5 * (P + P.T)
+        if self._tv and rows.size == nx and np.abs(P - self._P_corr).max() <= 1e-6 * np.abs(self._P_corr).max():
+            self._tv = False  # back at the steady state: constant gain again
 
     def predict(self, u: ArrayLike) -> None:
         """Time update through ``x+ = f(x, u) + d``, ``d+ = d`` with the applied input ``u``."""
         z = self._require()
         nx = self.nx
         x, d = z[:nx], z[nx:]
+        if self._K is not None and not self._tv:
+            self._z = np.concatenate([np.asarray(self.model.step(x, np.asarray(u, dtype=np.float64))) + d, d])  # type: ignore[attr-defined]
+            self._P = self._P_pred
+            return
         f, A, _ = step_and_jacobians(self.model, x, np.asarray(u, dtype=np.float64))  # type: ignore[arg-type]
         F = np.eye(2 * nx)
         F[:nx, :nx] = A
         F[:nx, nx:] = np.eye(nx)
-        self._z = np.r_[f + d, d]
+        self._z = np.concatenate([f + d, d])
         P = F @ self._P @ F.T + self._Qw
         self._P = 0.5 * (P + P.T)

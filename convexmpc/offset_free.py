@@ -49,11 +49,31 @@ class _Bounds:
 
 
 class AffinePredictor(_Bounds):
-    """The affine model ``x+ = A x + B u + c`` of LMPC as a model (step, Jacobians)."""
+    """The affine model ``x+ = A x + B u + c`` of LMPC as a model (step, Jacobians).
+
+    Its steady-state targets have a closed form (:meth:`target`), and its Jacobians are
+    constant, so the disturbance filter on it has a constant gain
+    (:class:`~convexmpc.estimation.DisturbanceEKF` uses the steady-state Kalman filter).
+    """
+
+    #: the Jacobians do not depend on the point (read by DisturbanceEKF)
+    affine = True
 
     def __init__(self, lin: AffineModel, bounds_of: Any) -> None:
         super().__init__(bounds_of)
         self.lin = lin
+        nx = self.nx
+        # x_s = A x_s + B u_s + c + d with x_s[:2] = r:  (A - I)[:, 2:] x_s[2:] + B u_s = -(c + d) - (A - I)[:, :2] r
+        J = np.hstack([(lin.A - np.eye(nx))[:, 2:], lin.B])
+        self._Jinv = np.linalg.inv(J) if J.shape[0] == J.shape[1] and np.linalg.cond(J) < 1e12 else None
+        self._Ar = (lin.A - np.eye(nx))[:, :2]
+
+    def target(self, setpoints: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """The exact steady state with ``x_s[:2] = setpoints`` (one matrix-vector product); None if singular."""
+        if self._Jinv is None:
+            return None
+        sol = self._Jinv @ (-(self.lin.c + d) - self._Ar @ setpoints)
+        return np.concatenate([setpoints, sol[: self.nx - 2]]), sol[self.nx - 2 :]
 
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         return np.asarray(x) @ self.lin.A.T + np.asarray(u) @ self.lin.B.T + self.lin.c
@@ -85,6 +105,10 @@ class ZOHPredictor(_Bounds):
         return a, b
 
 
+def _inside(model: Any, x: FloatArray, u: FloatArray) -> bool:
+    return bool((x >= model.x_min).all() and (x <= model.x_max).all() and (u >= model.u_min).all() and (u <= model.u_max).all())
+
+
 def predictor_of(controller: Any) -> Any:
     """The one-step predictor a controller uses (see the module docstring)."""
     if isinstance(controller, LMPC):
@@ -107,11 +131,16 @@ class OffsetFreeMPC:
 
     Notes
     -----
-    ``step(y, x_ref, u_ref)`` takes the *measurement* ``y``; ``x_ref[0:2]`` are the
+    ``step(y, x_ref, u_ref)`` takes the *measurement* ``y``, in which NaN marks a missing
+    reading (a sensor dropout: the estimator then predicts that level instead of
+    correcting it, see :meth:`DisturbanceEKF.correct`); ``x_ref[0:2]`` are the
     set-points, the rest of ``x_ref`` and ``u_ref`` only seed the first target.  The
     returned :class:`~convexmpc.Solution` is the wrapped controller's; :attr:`target`,
     :attr:`x_hat`, :attr:`d_hat` expose the rest.
     """
+
+    #: :func:`convexmpc.simulate` passes missing readings (NaN) through instead of holding the last one
+    handles_missing_measurements = True
 
     def __init__(self, controller: Any, estimator: EstimatorSettings | None = None) -> None:
         if not hasattr(controller, "set_disturbance"):
@@ -149,13 +178,17 @@ class OffsetFreeMPC:
     def step(self, y: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
         """Estimate, compute the target, control, predict (see the class docstring)."""
         nx = self.estimator.nx
-        yv = as_vector("y", y, nx)
+        yv = as_vector("y", y, nx, finite=False)  # NaN: missing reading (checked by the estimator)
         xr = as_vector("x_ref", x_ref, nx)
         ur = as_vector("u_ref", u_ref, int(self.predictor.nu))
         self.estimator.correct(yv)
         d = self.estimator.d_hat
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
-        xs, us, exact = steady_target(self.predictor, xr[:2], d, guess)
+        closed = self.predictor.target(xr[:2], d) if isinstance(self.predictor, AffinePredictor) else None
+        if closed is not None and _inside(self.predictor, *closed):
+            xs, us, exact = closed[0], closed[1], True
+        else:
+            xs, us, exact = steady_target(self.predictor, xr[:2], d, guess)
         self._target = (xs, us)
         self.target_exact = exact
         self.controller.set_disturbance(d)

@@ -31,17 +31,22 @@ class OSQPSettings:
     """OSQP settings used by the controllers (OSQP's names; see the OSQP documentation).
 
     The defaults are tighter than OSQP's own (1e-3), and ``polishing`` recovers the exact
-    active-set solution.  ``refine`` (not an OSQP setting) re-solves the QP with Clarabel
-    when OSQP does not end with a polished solution (iteration limit, numerical trouble,
-    failed polishing), so the plan is exact to ~1e-9 whatever ADMM did; OSQP is then
-    warm-started from that solution.  Set it False to measure OSQP alone.
+    active-set solution; its iterative refinement runs 10 times (OSQP: 3), because the
+    polished KKT system is regularised and, with the slack weights of soft state bounds
+    (l1 = 2e3 next to R = 0.01), 3 refinements left up to 1e-5 in the inputs of a
+    "polished" solution (10 leave 1e-13; measured against CVXPY/Clarabel).
+
+    ``refine`` (not an OSQP setting) re-solves the QP with Clarabel when OSQP does not
+    end with a polished solution (iteration limit, numerical trouble, failed polishing),
+    so the plan is exact to ~1e-9 whatever ADMM did; OSQP is then warm-started from that
+    solution.  Set it False to measure OSQP alone.
     """
 
     eps_abs: float = 1e-6
     eps_rel: float = 1e-6
     max_iter: int = 4000
     polishing: bool = True
-    polish_refine_iter: int = 3
+    polish_refine_iter: int = 10
     adaptive_rho: bool = True
     check_termination: int = 10
     scaling: int = 10

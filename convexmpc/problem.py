@@ -72,14 +72,19 @@ class SoftConstraints:
     ----------
     l1 : float
         Weight of the summed violation, in cost units per metre (the paper's cost has
-        Q = I on levels in metres).  The default 1e4 is far above the bound multipliers of
-        the benchmark (below 1e2 for errors up to a metre).
+        Q = I on levels in metres).  The default 2e3 is above the largest state-bound
+        multiplier we measured on the benchmark's hard-bounded QPs (8e2, from states at
+        the edge of feasibility; typically below 30), so the penalty is exact there.
     quadratic : float
-        Weight of the squared violation, cost units per m².
+        Weight of the squared violation, cost units per m².  Small by default (1): it
+        keeps the slack block of the QP Hessian positive definite; large values (and
+        l1 far above the multipliers) make the QP badly scaled for OSQP's ADMM (1e4 for
+        both took OSQP to its iteration cap on a quarter of the states far outside the
+        bounds).
     """
 
-    l1: float = 1.0e4
-    quadratic: float = 1.0e4
+    l1: float = 2.0e3
+    quadratic: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("l1", "quadratic"):

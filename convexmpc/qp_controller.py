@@ -97,6 +97,7 @@ class SparseQPController:
         self._last_U: FloatArray | None = None
         self._last_X: FloatArray | None = None
         self._ref_key: tuple[object, ...] | None = None
+        self._ref_const = True
         self._xr = np.zeros((self.horizon + 1, nx))
         self._ur = np.zeros((self.horizon, nu))
         self._cost_const = 0.0
@@ -203,11 +204,13 @@ class SparseQPController:
         ur_in = np.asarray(u_ref, dtype=np.float64)
         key = (xr_in.shape, xr_in.tobytes(), ur_in.shape, ur_in.tobytes())
         if key != self._ref_key:
+            # bounds are checked on the given arrays (a constant reference is one vector)
             xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
             ur = as_trajectory("u_ref", ur_in, N, pr.nu)
-            check_in_box("x_ref", xr, pr.x_min, pr.x_max)
-            check_in_box("u_ref", ur, pr.u_min, pr.u_max)
+            check_in_box("x_ref", xr_in, pr.x_min, pr.x_max)
+            check_in_box("u_ref", ur_in, pr.u_min, pr.u_max)
             self._xr, self._ur = xr, ur
+            self._ref_const = xr_in.ndim == 1 and ur_in.ndim == 1
             self._ref_key = key
             self._q_dirty = True
         return xv, self._xr, self._ur
@@ -290,7 +293,11 @@ class SparseQPController:
             xr, ur = self._xr, self._ur
             self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
             # constant of the cost (stage part), to report the paper's objective from OSQP's
-            self._cost_const_stages = float(np.einsum("ki,ij,kj->", xr[:N], pr.Q, xr[:N]) + np.einsum("ki,ij,kj->", ur, pr.R, ur))
+            if self._ref_const:  # one vector each, held over the horizon
+                x0r, u0r = xr[0], ur[0]
+                self._cost_const_stages = N * float(x0r @ pr.Q @ x0r + u0r @ pr.R @ u0r)
+            else:
+                self._cost_const_stages = float(((xr[:N] @ pr.Q) * xr[:N]).sum() + ((ur @ pr.R) * ur).sum())
             self._qN_dirty = True
         if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only
             xN = self._xr[N]

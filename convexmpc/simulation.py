@@ -2,6 +2,20 @@
 
 The plant may differ from the controller's model (that is the point of the benchmark).
 Only ``controller.step`` is timed, never the plant.
+
+Missing measurements
+--------------------
+A reading that is NaN or infinite (a sensor dropout, :class:`plants.faults.SensorDropout`)
+never reaches the controller: :func:`simulate` replaces each non-finite entry by the last
+finite reading of that sensor (before the first one: the entry of ``x0``, the known initial
+state), keeps running, and records which entries it replaced in
+:attr:`Trajectory.dropped` (count: :attr:`Trajectory.dropouts`).  Holding the last value
+is what a PLC does with a bad-quality input; the controller sees a frozen level.
+
+A controller with an estimator that can do better says so with the class attribute
+``handles_missing_measurements = True`` (:class:`~convexmpc.OffsetFreeMPC`): it is given
+the reading with NaN in the missing entries (from the second sample on) and its filter
+predicts those levels instead of correcting them.
 """
 
 from __future__ import annotations
@@ -53,7 +67,8 @@ class Trajectory:
         True plant states (levels) at the sample times.
     y : ndarray, shape (K+1, nx)
         What the sensors read at the sample times (equal to ``x`` for an exact plant);
-        the controller was given ``y``.
+        the controller was given ``y``, its non-finite entries (``dropped``) held at the
+        sensor's last finite reading.
     u : ndarray, shape (K, nu)
         Applied inputs (held over ``[t_k, t_{k+1})``).
     x_ref, u_ref : ndarray, shapes (K, nx), (K, nu)
@@ -64,6 +79,9 @@ class Trajectory:
         Solver iterations per step.
     status : tuple of SolveStatus
         Outcome of each step.
+    dropped : ndarray of bool, shape (K+1, nx), or None
+        Entries of ``y`` that were not finite and were replaced by the sensor's last finite
+        reading before the controller saw them (see the module docstring); None: not recorded.
     """
 
     t: FloatArray
@@ -75,6 +93,7 @@ class Trajectory:
     step_time: FloatArray
     iterations: NDArray[np.int64]
     status: tuple[SolveStatus, ...]
+    dropped: NDArray[np.bool_] | None = None
 
     @property
     def dt(self) -> float:
@@ -85,6 +104,11 @@ class Trajectory:
     def fallbacks(self) -> int:
         """Number of steps on which the controller fell back."""
         return sum(s is SolveStatus.FALLBACK for s in self.status)
+
+    @property
+    def dropouts(self) -> int:
+        """Number of sensor readings (sample, sensor) that were missing and held at their last value."""
+        return 0 if self.dropped is None else int(self.dropped.sum())
 
 
 def simulate(
@@ -105,6 +129,9 @@ def simulate(
         sol = controller.step(plant.measure(), x_ref, u_ref)
         plant.advance(sol.u)
         # record plant.true_state()
+
+    A non-finite reading is replaced by that sensor's last finite one before the controller
+    sees it (see the module docstring); no NaN is ever passed to ``controller.step``.
 
     Parameters
     ----------
@@ -146,6 +173,7 @@ def simulate(
             raise ConfigurationError(f"x0: required for a plant with nx={nx} (the default is for the 4-tank benchmark)")
         x0 = PAPER_X0
     x = as_vector("x0", x0, nx)
+    last = x.copy()  # last finite reading of each sensor (x0 before the first)
     t_end = schedule.duration if duration is None else float(duration)
     if not (np.isfinite(t_end) and t_end >= dt):
         raise ConfigurationError(f"duration: expected at least one sampling period ({dt} s), got {t_end}")
@@ -164,9 +192,12 @@ def simulate(
     times = np.empty(steps)
     iters = np.empty(steps, dtype=np.int64)
     status: list[SolveStatus] = []
+    dropped = np.zeros((steps + 1, nx), dtype=bool)
     sim.reset(x, seed=seed)
     xs[0] = sim.true_state()
     ys[0] = sim.measure()
+    y_k = _hold_last(ys[0], last, dropped[0])
+    pass_missing = bool(getattr(controller, "handles_missing_measurements", False))
     controller.reset()
     rng = range(steps)
     if progress:
@@ -178,11 +209,14 @@ def simulate(
         for k in rng:
             x_ref, u_ref = schedule.at(k * dt)
             t0 = time.perf_counter()
-            sol = controller.step(ys[k], x_ref, u_ref)
+            sol = controller.step(y_k, x_ref, u_ref)
             times[k] = time.perf_counter() - t0
             sim.advance(sol.u)
             xs[k + 1] = sim.true_state()
             ys[k + 1] = sim.measure()
+            y_k = _hold_last(ys[k + 1], last, dropped[k + 1])
+            if pass_missing and dropped[k + 1].any():
+                y_k = np.where(dropped[k + 1], np.nan, y_k)
             us[k] = sol.u
             xr[k] = x_ref
             ur[k] = u_ref
@@ -198,4 +232,15 @@ def simulate(
         step_time=times,
         iterations=iters,
         status=tuple(status),
+        dropped=dropped,
     )
+
+
+def _hold_last(y: FloatArray, last: FloatArray, dropped: NDArray[np.bool_]) -> FloatArray:
+    """``y`` with non-finite entries replaced by ``last`` (marked in ``dropped``); ``last`` updated in place."""
+    bad = ~np.isfinite(y)
+    if bad.any():
+        dropped[:] = bad
+        y = np.where(bad, last, y)
+    last[:] = y
+    return y

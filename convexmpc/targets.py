@@ -27,11 +27,15 @@ def steady_target(
     *,
     tol: float = 1e-11,
     max_iter: int = 20,
+    step_tol: float = 1e-10,
 ) -> tuple[FloatArray, FloatArray, bool]:
     """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``x_s[:2] = setpoints``, within bounds.
 
-    Newton's method on the free states ``x_s[2:]`` and the inputs, from ``guess``.  If it
-    fails or the result leaves the bounds, the bounded least-squares problem
+    Newton's method on the free states ``x_s[2:]`` and the inputs, from ``guess``; it stops
+    when the residual is below ``tol`` or a Newton step is below ``step_tol`` (the residual
+    after it is then of the order of the step squared, so no further evaluation of ``f``
+    is spent to confirm it: from the previous step's target, one evaluation usually
+    suffices).  If it fails or the result leaves the bounds, the bounded least-squares problem
     ``min |f(x, u) + d - x|^2 + 1e4 |x[:2] - setpoints|^2`` over the box is solved instead
     (the set-points are then met as closely as the bounds allow).
 
@@ -64,6 +68,9 @@ def steady_target(
         x[2:] += step[: nx - 2]
         u += step[nx - 2 :]
         if not np.isfinite(x).all() or not np.isfinite(u).all():
+            break
+        if np.abs(step).max() < step_tol:
+            ok = True
             break
     inside = bool((x >= x_lo).all() and (x <= x_hi).all() and (u >= u_lo).all() and (u <= u_hi).all())
     if ok and inside:

@@ -6,6 +6,7 @@ integration); split out to keep each module to one responsibility.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
@@ -121,7 +122,6 @@ class _Core:
             (lambda v: _ro(np.broadcast_to(np.asarray(v, dtype=np.float64), (1, 4)))),
             (lambda v: _ro(np.broadcast_to(np.asarray(v, dtype=np.float64), (1, 2)))),
         )
-        self.bq = _ro(np.array([[ga, 0.0, 0.0, 1.0 - ga], [0.0, gb, 1.0 - gb, 0.0]]) / (3600.0 * s))
         routing = np.array([[-1.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0], [0.0, 0.0, -1.0, 0.0], [0.0, 0.0, 0.0, -1.0]])
         self.mo = _ro(routing.T / s)  # outlet flows (m³/s) -> level rates, as QuadrupleTank._mt
         self.k = row4(np.array(t.a) * math.sqrt(2.0 * t.g))
@@ -129,9 +129,9 @@ class _Core:
         # pumps: the target flow is sqrt(max(w - c H, 0)), w = u² + c H_c with the drive on, else 0
         c = p.pump_free_flow**2 / p.pump_shutoff_head
         gamma = (ga, gb)
-        self.c_hcal = row2(c * np.array(p.calibration_head(gamma)))
-        self.c_w = _ro(c * np.array(p.pump_head_weights(gamma)).T)  # (4, 2)
-        self.c_z = row2(c * np.array(p.pump_head_offsets(gamma)))
+        self.c_hcal = row2(c * np.array(p.calibration_head(gamma)))  # the drive's command map: fixed at build
+        self._set_splits(gamma)
+        self.leak: FloatArray | None = None  # per-tank leak rate coefficients (set_faults), m^0.5/s
         self.dz = row2(p.pump_dead_zone if e.pump_dead_zone else (0.0, 0.0))
         self.u_lo, self.u_hi = _ro(t.q_min), _ro(t.q_max)
         self.inv_tau = row2(1.0 / p.pump_time_constant)
@@ -153,6 +153,30 @@ class _Core:
         nominal = np.array([[t.gamma_a, 0.0], [0.0, t.gamma_b], [0.0, 1.0 - t.gamma_b], [1.0 - t.gamma_a, 0.0]]) / (3600.0 * s)
         self.pinv = _ro(np.linalg.pinv(nominal).T)
         self.sigma = p.noise_std
+
+    # -- run-time faults (plants.fine_tank.BatchSimulator.set_faults) ------------------------
+    def _set_splits(self, gamma: tuple[float, float]) -> None:
+        """Coefficients that depend on the actual valve splits: flow routing and the pumps' head weights."""
+        p, (ga, gb) = self.params, gamma
+        c = p.pump_free_flow**2 / p.pump_shutoff_head
+        self.gamma = gamma
+        self.bq = _ro(np.array([[ga, 0.0, 0.0, 1.0 - ga], [0.0, gb, 1.0 - gb, 0.0]]) / (3600.0 * self.params.tank.S))
+        self.c_w = _ro(c * np.array(p.pump_head_weights(gamma)).T)  # (4, 2)
+        self.c_z = _ro(np.broadcast_to(c * np.array(p.pump_head_offsets(gamma)), (1, 2)))
+
+    def with_faults(self, gamma: tuple[float, float], leak_areas: tuple[float, float, float, float]) -> _Core:
+        """A copy of this core with valve splits ``gamma`` and leak orifices ``leak_areas`` (m²) to the sump.
+
+        The drive's command map (``c_hcal``, calibrated at build) and every other coefficient
+        are shared; only the flow routing, the pumps' head weights and the leak term change.
+        A leak drains ``a_leak sqrt(2 g h)`` (the regularised root of the outlets) from its tank.
+        """
+        core = copy.copy(self)
+        core._set_splits(gamma)
+        t = self.params.tank
+        areas = np.asarray(leak_areas, dtype=np.float64)
+        core.leak = _ro(areas[None, :] * math.sqrt(2.0 * t.g) / t.S) if areas.any() else None
+        return core
 
     # -- outlets -----------------------------------------------------------------------
     def phi(self, h: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -230,6 +254,8 @@ class _Core:
         if e.overflow and h.max() > self.crest_min:  # below every crest the weir term is exactly 0
             over = np.maximum(h - self.crest, 0.0)
             dh = dh - self.kw * over * np.sqrt(over)
+        if self.leak is not None:  # a fault: orifices at the tank bottoms draining to the sump
+            dh = dh - self.leak * self.phi(h)[0]
         return dh
 
     def rhs(

@@ -182,6 +182,8 @@ class BatchSimulator:
         if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise ConfigurationError(f"substeps: expected an integer >= 1, got {substeps!r}")
         self._core = _Core(params, effects, float(dt), int(substeps))
+        self._nominal = self._core  # the plant as built; set_faults derives the faulty cores from it
+        self._leaks: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
         self._h: FloatArray | None = None
         self._q: FloatArray | None = None  # delivered pump flows (pump_lag)
         self._e: FloatArray | None = None  # outlet-flow deviations from quasi-steady (outlet_inertia)
@@ -205,8 +207,50 @@ class BatchSimulator:
         """Steps taken since the reset."""
         return self._k
 
+    @property
+    def valve_splits(self) -> tuple[float, float]:
+        """Actual valve splits ``(gamma_a, gamma_b)`` now (the valve error applied; a stuck valve's position)."""
+        ga, gb = self._core.gamma
+        return (float(ga), float(gb))
+
+    @property
+    def leak_areas(self) -> tuple[float, float, float, float]:
+        """Areas of the leak orifices at the bottoms of tanks 1-4 now, m² (zeros: no leak)."""
+        return self._leaks
+
+    def set_faults(
+        self, *, valve_splits: Sequence[float | None] | None = None, leak_areas: Sequence[float] | None = None
+    ) -> None:
+        """Change the plant's physical condition mid-run; levels, flows and the noise counter carry over.
+
+        Each call sets the whole condition relative to the plant as built (``set_faults()``
+        removes every fault); it applies to every run and survives :meth:`reset`.
+        ``valve_splits``: ``(gamma_a, gamma_b)``, the valves' actual splits in [0, 1], None
+        for a valve's built value (the pumps' head follows the split; the drives' command map
+        stays as calibrated).  ``leak_areas``: four areas >= 0 (m²) of orifices at the bottoms
+        of tanks 1-4 draining ``a_leak sqrt(2 g h)`` to the sump.  Raises
+        :class:`DimensionError` (wrong count) or :class:`BoundsError` (out of range).
+        """
+        built = self._nominal.gamma
+        vals = [None, None] if valve_splits is None else list(valve_splits)
+        if len(vals) != 2:
+            raise DimensionError(f"valve_splits: expected 2 entries (gamma_a, gamma_b or None), got {len(vals)}")
+        for i, v in enumerate(vals):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0):
+                raise BoundsError(f"valve_splits: entry {i} expected a split in [0, 1] or None, got {v!r}")
+        gamma = tuple(b if v is None else float(v) for b, v in zip(built, vals, strict=True))
+        arr = np.zeros(4) if leak_areas is None else _as_vector("leak_areas", leak_areas, 4, "leak areas in m²")
+        if not (np.isfinite(arr).all() and (arr >= 0.0).all()):
+            raise BoundsError(f"leak_areas: expected 4 finite areas >= 0 m², got {arr.tolist()}")
+        self._leaks = (float(arr[0]), float(arr[1]), float(arr[2]), float(arr[3]))
+        nominal = gamma == tuple(built) and not arr.any()
+        self._core = self._nominal if nominal else self._nominal.with_faults((gamma[0], gamma[1]), self._leaks)
+
     def fingerprint(self) -> str:
-        """Short stable hash (16 hex digits) of all parameters, effects and numerical settings."""
+        """Short stable hash (16 hex digits) of all parameters, effects and numerical settings.
+
+        It describes the plant as built; run-time faults (:meth:`set_faults`) do not change it.
+        """
         material = fingerprint_material(self.params, self.effects, dt=self.dt, substeps=self.substeps)
         return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -371,8 +415,17 @@ class FinePlant:
         return self.torricelli.steady_state(h1, h2, check_bounds=check_bounds)
 
     def fingerprint(self) -> str:
-        """Short stable hash of all parameters, effects and numerical settings."""
+        """Short stable hash of all parameters, effects and numerical settings (faults excluded)."""
         return self._sim.fingerprint()
+
+    valve_splits = property(lambda self: self._sim.valve_splits, doc="Actual valve splits (gamma_a, gamma_b) now.")
+    leak_areas = property(lambda self: self._sim.leak_areas, doc="Leak orifice areas of tanks 1-4 now, m².")
+
+    def set_faults(
+        self, *, valve_splits: Sequence[float | None] | None = None, leak_areas: Sequence[float] | None = None
+    ) -> None:
+        """Change the physical condition mid-run, keeping the state (see :meth:`BatchSimulator.set_faults`)."""
+        self._sim.set_faults(valve_splits=valve_splits, leak_areas=leak_areas)
 
     def reset(self, x0: ArrayLike, *, seed: int | None = None) -> None:
         """Start from levels ``x0`` (4,) m with pipe and pump states steady; seed the sensor noise."""

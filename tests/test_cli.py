@@ -253,3 +253,12 @@ def test_write_json_round_trip(tmp_path: Path) -> None:
     write_json(target, {"a": [1, 2.5], "b": None})
     assert json.loads(target.read_text(encoding="utf-8")) == {"a": [1, 2.5], "b": None}
     assert os.listdir(tmp_path) == ["d.json"]
+
+
+def test_compare_out_refuses_a_folder_with_results_but_no_report(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """--out without --force refuses any report file, not only report.md; the file is left as it was."""
+    from convexmpc.cli import main
+
+    (tmp_path / "results.json").write_text("{}\n")
+    assert main(["compare", "--controllers", "lmpc", "--plant", "torricelli", "--out", str(tmp_path)]) == 2
+    assert (tmp_path / "results.json").read_text() == "{}\n"

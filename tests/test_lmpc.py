@@ -23,8 +23,8 @@ import scipy.sparse as sp
 from convexmpc import LMPC, BoundsError, ConfigurationError, MPCProblem, SolverError, SolveStatus
 from convexmpc.cvxpy_formulation import CvxpyMPC, CvxpySolution
 from convexmpc.layout import SparseLayout
-from convexmpc.problem import SoftConstraints
 from convexmpc.metrics import steady_state_error
+from convexmpc.problem import SoftConstraints
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import simulate
 from plants import QuadrupleTank

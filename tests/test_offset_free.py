@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from convexmpc import LMPC, LTVMPC, NLMPC, Schedule, simulate
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, NotFiniteError
 from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.metrics import steady_state_error
 from convexmpc.offset_free import AffinePredictor, OffsetFreeMPC, ZOHPredictor, predictor_of, steady_target
@@ -117,3 +117,110 @@ def test_estimator_settings_and_errors() -> None:
     assert ekf.d_hat == pytest.approx(np.zeros(4))
     with pytest.raises(ConfigurationError, match="set_disturbance"):
         OffsetFreeMPC(object())
+
+
+class _NotMarkedAffine:
+    """An affine predictor without the ``affine`` flag: the filter runs the time-varying recursion."""
+
+    def __init__(self, inner: AffinePredictor) -> None:
+        self.inner = inner
+        self.nx, self.nu, self.dt = inner.nx, inner.nu, inner.dt
+
+    def step(self, x, u):  # type: ignore[no-untyped-def]
+        return self.inner.step(x, u)
+
+    def jacobians(self, x, u):  # type: ignore[no-untyped-def]
+        return self.inner.jacobians(x, u)
+
+
+def test_affine_filter_is_the_limit_of_the_time_varying_kalman_filter() -> None:
+    """LMPC's filter uses the DARE gain; the time-varying Kalman filter on the same model converges to it."""
+    pred = predictor_of(LMPC(MODEL))
+    assert isinstance(pred, AffinePredictor)
+    fast = DisturbanceEKF(pred)
+    slow = DisturbanceEKF(_NotMarkedAffine(pred))
+    assert fast.steady_state and not slow.steady_state
+    plant = BiasedPumps()
+    rng = np.random.default_rng(5)
+    x = np.full(4, 0.6)
+    u = np.array([1.6, 1.9])
+    for k in range(3000):
+        y = x + rng.normal(0.0, 1e-3, 4)
+        fast.correct(y)
+        slow.correct(y)
+        if k % 200 == 0:
+            u = rng.uniform([0.5, 0.5], [3.0, 3.5])
+        fast.predict(u)
+        slow.predict(u)
+        x = plant.step(x, u)
+    # the covariance recursion reached the Riccati solution; the estimates coincide
+    np.testing.assert_allclose(slow.covariance, fast.covariance, rtol=1e-6, atol=1e-14)
+    np.testing.assert_allclose(slow.x_hat, fast.x_hat, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(slow.d_hat, fast.d_hat, rtol=0, atol=1e-9)
+
+
+def test_affine_closed_form_target_equals_newton() -> None:
+    pred = predictor_of(LMPC(MODEL))
+    assert isinstance(pred, AffinePredictor)
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        h = rng.uniform(0.4, 0.8)
+        r = np.array([h, h + rng.uniform(-0.1, 0.1)])
+        d = rng.normal(0.0, 1e-3, 4)
+        closed = pred.target(r, d)
+        assert closed is not None
+        xs, us = closed
+        np.testing.assert_allclose(pred.step(xs, us) + d, xs, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(xs[:2], r)
+        xn, un, exact = steady_target(pred, r, d, MODEL.steady_state(*r))
+        if exact:
+            np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------
+# missing readings (sensor dropout): the filter predicts instead of correcting
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("affine", [True, False], ids=["steady-state KF", "EKF"])
+def test_filter_skips_missing_readings(affine: bool) -> None:
+    pred = predictor_of(LMPC(MODEL)) if affine else MODEL
+    ekf = DisturbanceEKF(pred)
+    with pytest.raises(NotFiniteError, match="first measurement"):
+        ekf.correct([np.nan, 0.6, 0.6, 0.6])
+    ekf.correct(np.full(4, 0.6))
+    ekf.predict([1.6, 1.9])
+    z0 = np.r_[ekf.x_hat, ekf.d_hat]
+    ekf.correct(np.full(4, np.nan))  # nothing read: the prediction stands
+    np.testing.assert_array_equal(np.r_[ekf.x_hat, ekf.d_hat], z0)
+    y = ekf.x_hat + np.array([0.0, 0.01, 0.0, 0.0])
+    y[0] = np.nan
+    ekf.correct(y)  # tank 2 read 1 cm above the prediction: its estimate moves towards it
+    assert ekf.x_hat[1] > z0[1] + 1e-4
+    with pytest.raises(NotFiniteError, match="y"):
+        ekf.correct([np.inf, 0.6, 0.6, 0.6])
+
+
+def test_offset_free_rides_through_a_sensor_dropout() -> None:
+    """Tank 1's reading is missing for 600 s: predicting it keeps the loop inside the bounds; holding it does not."""
+    from plants.faults import FaultyPlant, SensorDropout
+
+    class HoldLast:  # the same controller without the missing-reading capability: simulate holds the last value
+        def __init__(self) -> None:
+            self.inner = OffsetFreeMPC(LMPC(MODEL))
+
+        def step(self, y, x_ref, u_ref):  # type: ignore[no-untyped-def]
+            return self.inner.step(y, x_ref, u_ref)
+
+        def reset(self) -> None:
+            self.inner.reset()
+
+    sched = Schedule.paper(MODEL)
+    fault = SensorDropout(sensors=(1,), start=3000.0, stop=3600.0)
+    runs = {}
+    for name, ctrl in (("predict", OffsetFreeMPC(LMPC(MODEL))), ("hold", HoldLast())):
+        plant = FaultyPlant(FinePlant(effects=FineEffects.noise_free()), (fault,))
+        runs[name] = simulate(plant, ctrl, sched, np.full(4, 0.6))
+    for traj in runs.values():
+        assert traj.dropouts == 120 and np.isfinite(traj.u).all()
+    below = {k: float((MODEL.x_min - t.x).max()) for k, t in runs.items()}
+    assert below["predict"] <= 0.0, below  # never below the 0.2 m bound
+    assert below["hold"] > 1e-3, below  # the frozen reading is read as a disturbance
