@@ -28,6 +28,10 @@ RATIOS = [
 ]
 
 
+#: (plain, offset-free, maximum slow-down) pairs measured in the same run (issue #9: 1.5x).
+SLOWDOWNS = [(f"test_plain_step[{n}]", f"test_offset_free_step[{n}]", 1.5) for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")]
+
+
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
     """Read a pytest-benchmark JSON file.
 
@@ -94,6 +98,12 @@ def main(path: str) -> int:
             good = ratio >= need
             ok &= good
             print(f"ratio {peer} / {ours}: {ratio:.1f}x (target >= {need:.0f}x){'' if good else '  MISSED'}")
+    for plain, wrapped, limit in SLOWDOWNS:
+        if plain in rows and wrapped in rows:
+            ratio = rows[wrapped][0] / rows[plain][0]
+            good = ratio <= limit
+            ok &= good
+            print(f"ratio {wrapped} / {plain}: {ratio:.2f}x (target <= {limit:.1f}x){'' if good else '  MISSED'}")
     return 0 if ok else 1
 
 

@@ -148,6 +148,19 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--out", required=True, metavar="STEM", help="path stem of the model files")
     idf.add_argument("--profile", default="quick", choices=("quick", "paper"), help="quick: 30 epochs; paper: 100 epochs")
     idf.add_argument("--epochs", type=int, default=None, help="override the profile's epochs")
+    idf.add_argument(
+        "--hidden",
+        action="append",
+        default=None,
+        metavar="SIZES",
+        help="train only these hidden layers, e.g. --hidden 15,15,15 (repeatable; default: the paper's 9 networks)",
+    )
+    idf.add_argument(
+        "--lr-schedule",
+        default=None,
+        choices=("constant", "cosine", "step"),
+        help="learning-rate schedule (default: the profile's, constant as in the paper)",
+    )
     idf.add_argument("--seed", type=int, default=0, help="training seed (splits, initial weights, batches)")
     idf.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     idf.add_argument("--dask", metavar="ADDRESS", default=None, help="run the sweep on the Dask cluster at ADDRESS")
@@ -275,6 +288,8 @@ def _identify(args: argparse.Namespace) -> int:
         args.out,
         profile=args.profile,
         epochs=args.epochs,
+        grid=None if args.hidden is None else [_hidden(h) for h in args.hidden],
+        lr_schedule=args.lr_schedule,
         seed=args.seed,
         workers=args.workers,
         address=args.dask,
@@ -284,6 +299,16 @@ def _identify(args: argparse.Namespace) -> int:
     print(result.format_table(compare_paper=True))
     print(f"wrote {card}")
     return 0
+
+
+def _hidden(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(v) for v in text.split(","))
+    except ValueError as exc:
+        raise ConfigurationError(f"--hidden: expected comma-separated neuron counts such as 15,15,15, got {text!r}") from exc
+    if not sizes or min(sizes) < 1:
+        raise ConfigurationError(f"--hidden: expected positive neuron counts, got {text!r}")
+    return sizes
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
@@ -68,7 +69,9 @@ class AffinePredictor(_Bounds):
         self._Jinv = np.linalg.inv(J) if J.shape[0] == J.shape[1] and np.linalg.cond(J) < 1e12 else None
         self._Ar = (lin.A - np.eye(nx))[:, :2]
 
-    def target(self, setpoints: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    def target(
+        self, setpoints: FloatArray, d: FloatArray, guess: tuple[FloatArray, FloatArray] | None = None
+    ) -> tuple[FloatArray, FloatArray] | None:
         """The exact steady state with ``x_s[:2] = setpoints`` (one matrix-vector product); None if singular."""
         if self._Jinv is None:
             return None
@@ -89,9 +92,65 @@ class ZOHPredictor(_Bounds):
     those of the ZOH model at ``(x, u)`` (``A_d, B_d``), as LTV-MPC uses them.
     """
 
+    #: move of the target (m) after which :meth:`target` re-evaluates ``E``
+    E_REFRESH = 1e-5
+
     def __init__(self, model: Any) -> None:
         super().__init__(model)
         self.model = model
+        self._E: FloatArray | None = None
+        self._E_at = np.full(self.nx + self.nu, np.nan)
+
+    def _E_matrix(self, x: FloatArray, u: FloatArray) -> FloatArray:
+        """``E = int_0^dt e^{A_c s} ds`` at ``(x, u)`` (one matrix exponential)."""
+        _, ac, _ = self.model.derivatives_and_jacobians(x, u)
+        nx = self.nx
+        m = np.zeros((2 * nx, 2 * nx))
+        m[:nx, :nx] = ac
+        m[:nx, nx:] = np.eye(nx)
+        return np.asarray(scipy.linalg.expm(m * self.dt)[:nx, nx:])
+
+    def target(
+        self, setpoints: FloatArray, d: FloatArray, guess: tuple[FloatArray, FloatArray], *, tol: float = 1e-13
+    ) -> tuple[FloatArray, FloatArray] | None:
+        """Steady state ``E(x, u) f(x, u) + d = 0`` with ``x[:2] = setpoints``; None if Newton fails.
+
+        ``step(x, u) = x + E f`` is at rest with the disturbance ``d`` where
+        ``f(x, u) = -E^{-1} d``: Newton on the continuous dynamics ``f`` (analytic
+        Jacobians, no matrix exponential) with ``E`` held at a nearby point; ``E`` is
+        re-evaluated only when the target has moved by more than :attr:`E_REFRESH` from
+        where it was computed, which leaves an error of order ``E_REFRESH |dE/dx| |f|``
+        (below 1e-10 m here).
+        """
+        nx = self.nx
+        x = np.array(guess[0], dtype=np.float64)
+        u = np.array(guess[1], dtype=np.float64)
+        x[:2] = setpoints
+        for _ in range(3):  # E refreshes
+            if self._E is None or np.abs(np.concatenate([x, u]) - self._E_at).max() > self.E_REFRESH:
+                self._E = self._E_matrix(x, u)
+                self._E_at = np.concatenate([x, u])
+            g = -np.linalg.solve(self._E, d)
+            for _ in range(20):
+                f, ac, bc = self.model.derivatives_and_jacobians(x, u)
+                res = f - g
+                if np.abs(res).max() < tol * max(1.0, np.abs(g).max()):
+                    break
+                try:
+                    step = np.linalg.solve(np.hstack([ac[:, 2:], bc]), -res)
+                except np.linalg.LinAlgError:
+                    return None
+                x[2:] += step[: nx - 2]
+                u += step[nx - 2 :]
+                if not (np.isfinite(x).all() and np.isfinite(u).all()):
+                    return None
+                if np.abs(step).max() < 1e-12:
+                    break
+            else:
+                return None
+            if np.abs(np.concatenate([x, u]) - self._E_at).max() <= self.E_REFRESH:
+                return x, u
+        return None
 
     def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         lin = linearize_zoh(self.model, np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64))
@@ -184,7 +243,8 @@ class OffsetFreeMPC:
         self.estimator.correct(yv)
         d = self.estimator.d_hat
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
-        closed = self.predictor.target(xr[:2], d) if isinstance(self.predictor, AffinePredictor) else None
+        own = getattr(self.predictor, "target", None)  # affine: closed form; ZOH: Newton on f with E held
+        closed = own(xr[:2], d, guess) if own is not None else None
         if closed is not None and _inside(self.predictor, *closed):
             xs, us, exact = closed[0], closed[1], True
         else:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
@@ -121,13 +121,17 @@ def run_identify(
     *,
     profile: str = "quick",
     epochs: int | None = None,
+    grid: Sequence[Sequence[int]] | None = None,
+    lr_schedule: str | None = None,
     seed: int = 0,
     workers: int = 2,
     address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> tuple[Any, Path]:
-    """Sweep the 9 architectures on the data set ``data``; save the selected network at ``out``.
+    """Sweep the 9 architectures (or ``grid``) on the data set ``data``; save the selected network at ``out``.
+
+    ``epochs`` and ``lr_schedule`` override the profile's training settings.
 
     Writes ``<out>.safetensors``, ``<out>.json`` (the card, with the profile and the sweep
     table) and ``<out>.sweep.json``.  Returns the sweep result and the card path.
@@ -147,7 +151,11 @@ def run_identify(
     sim = data_simulator()
     ds = load_dataset(data, plant_fingerprint=sim.fingerprint())
     settings = replace(prof.train, seed=seed, epochs=epochs or prof.train.epochs)
-    result = sweep(ds, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress)
+    if lr_schedule is not None:
+        settings = replace(settings, lr_schedule=lr_schedule)  # type: ignore[arg-type]
+    result = sweep(
+        ds, grid=grid, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress
+    )
     best = result.selected
     saved = save_network(
         stem,

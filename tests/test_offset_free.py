@@ -224,3 +224,23 @@ def test_offset_free_rides_through_a_sensor_dropout() -> None:
     below = {k: float((MODEL.x_min - t.x).max()) for k, t in runs.items()}
     assert below["predict"] <= 0.0, below  # never below the 0.2 m bound
     assert below["hold"] > 1e-3, below  # the frozen reading is read as a disturbance
+
+
+def test_zoh_target_equals_the_exact_steady_state_of_the_zoh_predictor() -> None:
+    """LTV-MPC's target (Newton on f with E held within E_REFRESH) meets x = step(x, u) + d to 1e-9."""
+    pred = ZOHPredictor(MODEL)
+    rng = np.random.default_rng(4)
+    guess = MODEL.steady_state(0.5, 0.75)
+    for _ in range(10):
+        h = rng.uniform(0.4, 0.8)
+        r = np.array([h, h + rng.uniform(-0.1, 0.1)])
+        d = rng.normal(0.0, 5e-4, 4)
+        got = pred.target(r, d, guess)
+        assert got is not None
+        xs, us = got
+        np.testing.assert_array_equal(xs[:2], r)
+        assert np.abs(pred.step(xs, us) + d - xs).max() < 1e-9
+        xn, un, exact = steady_target(pred, r, d, guess)
+        assert exact
+        np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-7)
+        guess = (xs, us)
