@@ -170,3 +170,21 @@ def test_cli_generate_and_identify(tmp_path: Path, capsys: pytest.CaptureFixture
     for suffix in (".json", ".safetensors", ".sweep.json"):
         assert (model.parent / f"net{suffix}").is_file()
     assert main(argv) == 2  # no silent overwrite
+
+
+def test_cli_identify_one_architecture(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--hidden restricts the sweep; --lr-schedule reaches the training settings recorded in the card."""
+    data = tmp_path / "d"
+    short = ["--prbs-days", "0.05", "--constant-days", "0.1", "--runs", "4", "--no-progress"]
+    assert main(["generate-data", "--out", str(data), *short]) == 0
+    stem = tmp_path / "net"
+    argv = ["identify", "--data", str(data), "--out", str(stem), "--epochs", "1", "--workers", "1", "--no-progress"]
+    assert main([*argv, "--hidden", "5,5", "--lr-schedule", "cosine"]) == 0
+    capsys.readouterr()
+    card = json.loads(stem.with_suffix(".json").read_text())
+    assert card["architecture"]["hidden"] == [5, 5]
+    sweep = json.loads((tmp_path / "net.sweep.json").read_text())
+    assert sweep["train_settings"]["lr_schedule"] == "cosine"
+    assert len(sweep["sweep"]["rows"]) == 1
+    assert main([*argv, "--hidden", "5,x", "--force"]) == 2
+    assert "--hidden" in capsys.readouterr().err
