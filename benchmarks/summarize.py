@@ -29,7 +29,11 @@ RATIOS = [
 
 
 #: (plain, offset-free, maximum slow-down) pairs measured in the same run (issue #9: 1.5x).
-SLOWDOWNS = [(f"test_plain_step[{n}]", f"test_offset_free_step[{n}]", 1.5) for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")]
+SLOWDOWNS = [
+    (f"test_plain_step[{n}]", f"test_offset_free{kind}_step[{n}]", 1.5)
+    for kind in ("", "_references")
+    for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
+]
 
 
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:

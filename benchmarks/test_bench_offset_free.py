@@ -57,3 +57,11 @@ def test_plain_step(benchmark, plant: QuadrupleTank, measured: Recorded, name: s
 def test_offset_free_step(benchmark, plant: QuadrupleTank, measured: Recorded, name: str) -> None:  # type: ignore[no-untyped-def]
     ctrl = OffsetFreeMPC(FACTORIES[name](plant))
     run_cyclic(benchmark, ctrl.step, measured)
+
+
+@pytest.mark.parametrize("name", list(FACTORIES))
+@pytest.mark.benchmark(group="offset-free")
+def test_offset_free_references_step(benchmark, plant: QuadrupleTank, measured: Recorded, name: str) -> None:  # type: ignore[no-untyped-def]
+    """``target="references"``: the steady state closest to all four references."""
+    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target="references")
+    run_cyclic(benchmark, ctrl.step, measured)

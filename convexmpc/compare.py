@@ -65,11 +65,11 @@ def _nnmpc(model: object, horizon: int) -> Controller:
     return NNMPC(load_shipped_model(), horizon=horizon)
 
 
-def _offset_free(factory: Callable[[object, int], Controller]) -> Callable[[object, int], Controller]:
+def _offset_free(factory: Callable[[object, int], Controller], target: str = "setpoints") -> Callable[[object, int], Controller]:
     def make(model: object, horizon: int) -> Controller:
         from convexmpc.offset_free import OffsetFreeMPC
 
-        return OffsetFreeMPC(factory(model, horizon))
+        return OffsetFreeMPC(factory(model, horizon), target=target)
 
     return make
 
@@ -86,6 +86,11 @@ CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = Map
         "ltv+of": ("LTV-MPC+OF", _offset_free(_ltvmpc)),
         "nlmpc+of": ("NLMPC+OF", _offset_free(_nlmpc)),
         "nnmpc+of": ("NN-MPC+OF", _offset_free(_nnmpc)),
+        # offset-free with the steady state closest to all four references (two pumps, four levels)
+        "lmpc+of4": ("LMPC+OF4", _offset_free(_lmpc, "references")),
+        "ltv+of4": ("LTV-MPC+OF4", _offset_free(_ltvmpc, "references")),
+        "nlmpc+of4": ("NLMPC+OF4", _offset_free(_nlmpc, "references")),
+        "nnmpc+of4": ("NN-MPC+OF4", _offset_free(_nnmpc, "references")),
     }
 )
 

@@ -31,7 +31,7 @@ from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.solution import Solution
-from convexmpc.targets import steady_target
+from convexmpc.targets import least_squares_target, steady_target
 from convexmpc.validation import as_vector
 from plants.linearization import AffineModel, linearize_zoh
 
@@ -68,6 +68,32 @@ class AffinePredictor(_Bounds):
         J = np.hstack([(lin.A - np.eye(nx))[:, 2:], lin.B])
         self._Jinv = np.linalg.inv(J) if J.shape[0] == J.shape[1] and np.linalg.cond(J) < 1e12 else None
         self._Ar = (lin.A - np.eye(nx))[:, :2]
+        try:
+            self._Minv: FloatArray | None = np.asarray(np.linalg.inv(np.eye(nx) - lin.A), dtype=np.float64)
+        except np.linalg.LinAlgError:
+            self._Minv = None
+        self._gain_W: FloatArray | None = None
+        self._gain: FloatArray = np.zeros((self.nu, nx))
+
+    def references_target(self, x_ref: FloatArray, d: FloatArray, W: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """The steady state closest to ``x_ref`` (``W``-weighted), inputs in bounds, in closed form.
+
+        ``x = M u + m`` with ``M = (I - A)^{-1} B``, ``m = (I - A)^{-1} (c + d)``; the
+        unconstrained optimum ``u = (M^T W M)^{-1} M^T W (x_ref - m)`` (gain cached per
+        ``W``); None when it leaves the input bounds (then the general method is used).
+        """
+        Minv = self._Minv
+        if Minv is None:
+            return None
+        M = Minv @ self.lin.B
+        if self._gain_W is None or not np.array_equal(self._gain_W, W):
+            self._gain = np.asarray(np.linalg.solve(M.T @ W @ M, M.T @ W), dtype=np.float64)
+            self._gain_W = np.array(W)
+        m = Minv @ (self.lin.c + d)
+        u = self._gain @ (x_ref - m)
+        if (u < self.u_min).any() or (u > self.u_max).any():
+            return None
+        return M @ u + m, u
 
     def target(
         self, setpoints: FloatArray, d: FloatArray, guess: tuple[FloatArray, FloatArray] | None = None
@@ -187,6 +213,13 @@ class OffsetFreeMPC:
         or :class:`~convexmpc.NNMPC` (anything with ``set_disturbance``).
     estimator
         Noise covariances of the disturbance EKF.
+    target
+        ``"setpoints"`` (default): the steady state with ``h1, h2`` exactly at
+        ``x_ref[0:2]`` (offset free on the two levels two pumps can set; the other levels
+        go where the plant puts them).  ``"references"``: the steady state closest to all
+        of ``x_ref`` in the ``Q``-weighted least-squares sense
+        (:func:`convexmpc.targets.least_squares_target`), the best compromise when there
+        are more references than inputs, as in the paper's 4-tank metric.
 
     Notes
     -----
@@ -201,7 +234,10 @@ class OffsetFreeMPC:
     #: :func:`convexmpc.simulate` passes missing readings (NaN) through instead of holding the last one
     handles_missing_measurements = True
 
-    def __init__(self, controller: Any, estimator: EstimatorSettings | None = None) -> None:
+    def __init__(self, controller: Any, estimator: EstimatorSettings | None = None, *, target: str = "setpoints") -> None:
+        if target not in ("setpoints", "references"):
+            raise ConfigurationError(f"target: expected 'setpoints' or 'references', got {target!r}")
+        self.target_mode = target
         if not hasattr(controller, "set_disturbance"):
             raise ConfigurationError(
                 f"controller: expected a convexmpc controller with set_disturbance, got {type(controller).__name__}"
@@ -210,6 +246,7 @@ class OffsetFreeMPC:
         self.predictor = predictor_of(controller)
         self.estimator = DisturbanceEKF(self.predictor, estimator)
         self._target: tuple[FloatArray, FloatArray] | None = None
+        self._target_ref: FloatArray | None = None
         self.target_exact = True
 
     @property
@@ -242,6 +279,25 @@ class OffsetFreeMPC:
         ur = as_vector("u_ref", u_ref, int(self.predictor.nu))
         self.estimator.correct(yv)
         d = self.estimator.d_hat
+        if self.target_mode == "references":
+            guess = (
+                self._target
+                if self._target is not None and self._target_ref is not None and np.array_equal(self._target_ref, xr)
+                else (xr, ur)
+            )
+            Q = self.controller.problem.Q
+            fast = self.predictor.references_target(xr, d, Q) if isinstance(self.predictor, AffinePredictor) else None
+            if fast is not None and _inside(self.predictor, *fast):
+                xs, us, exact = fast[0], fast[1], True
+            else:
+                xs, us, exact = least_squares_target(self.predictor, xr, d, guess, Q)
+            self._target_ref = xr
+            self._target = (xs, us)
+            self.target_exact = exact
+            self.controller.set_disturbance(d)
+            sol = self.controller.step(self.estimator.x_hat, xs, us)
+            self.estimator.predict(sol.u)
+            return sol
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
         own = getattr(self.predictor, "target", None)  # affine: closed form; ZOH: Newton on f with E held
         closed = own(xr[:2], d, guess) if own is not None else None

@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = ["steady_target"]
+__all__ = ["least_squares_target", "steady_target"]
 
 FloatArray = NDArray[np.float64]
 
@@ -84,3 +84,97 @@ def steady_target(
 
     sol = scipy.optimize.least_squares(residual, z0, bounds=(np.r_[x_lo, u_lo], np.r_[x_hi, u_hi]), xtol=1e-12, ftol=1e-12)
     return sol.x[:nx], sol.x[nx:], False
+
+
+def least_squares_target(
+    model: Any,
+    x_ref: ArrayLike,
+    d: ArrayLike,
+    guess: tuple[FloatArray, FloatArray],
+    weight: ArrayLike,
+    *,
+    iterations: int = 3,
+    tol: float = 1e-10,
+) -> tuple[FloatArray, FloatArray, bool]:
+    r"""Steady state closest to *all* references: ``min (x - x_ref)^T W (x - x_ref)`` s.t. ``x = f(x, u) + d``.
+
+    For a plant with fewer inputs than references (two pumps, four levels) the references
+    cannot all be met; this is the best compromise at steady state in the weighted
+    least-squares sense (``W`` the MPC's state weight ``Q``), inside the input bounds.
+
+    Gauss-Newton on ``u``: at the current point the steady-state condition is linearised,
+    ``x = M u + m`` with ``M = (I - A)^{-1} B``, the weighted problem in ``u`` is solved
+    over the input box (closed form when the unconstrained optimum is inside, else
+    :func:`scipy.optimize.lsq_linear`), and ``x`` is brought back to the exact steady
+    state of ``u`` by Newton.  A fixed point satisfies the first-order conditions of the
+    problem, so warm-started from the previous step's target one or two iterations
+    suffice.  Where it fails (or the state leaves its bounds) the bounded least-squares
+    fallback of :func:`steady_target` for the first two references is used.
+
+    Returns
+    -------
+    x_s, u_s, ok
+        The target and whether the iteration converged inside the bounds.
+    """
+    xr = np.asarray(x_ref, dtype=np.float64)
+    dv = np.asarray(d, dtype=np.float64)
+    W = np.asarray(weight, dtype=np.float64)
+    nx = int(model.nx)
+    eye = np.eye(nx)
+    x = np.array(guess[0], dtype=np.float64)
+    u = np.array(guess[1], dtype=np.float64)
+    u_lo, u_hi = np.asarray(model.u_min), np.asarray(model.u_max)
+    x_lo, x_hi = np.asarray(model.x_min), np.asarray(model.x_max)
+    affine = bool(getattr(model, "affine", False))
+    ok = False
+    for _ in range(iterations):
+        f, A, B = step_and_jacobians(model, x, u)
+        try:
+            inv = np.linalg.inv(eye - A)
+        except np.linalg.LinAlgError:
+            break
+        M = inv @ B
+        m = inv @ (f - A @ x - B @ u + dv)
+        u_new = _box_lsq(M, xr - m, W, u_lo, u_hi)
+        if u_new is None:
+            break
+        x_new = M @ u_new + m
+        if affine:  # the linearisation is the model: exact in one iteration
+            x, u, ok = x_new, u_new, True
+            break
+        for _ in range(20):  # exact steady state of u_new: x = f(x, u) + d
+            f, A, _ = step_and_jacobians(model, x_new, u_new)
+            res = f + dv - x_new
+            if np.abs(res).max() < tol:
+                break
+            try:
+                x_new = x_new - np.linalg.solve(A - eye, res)
+            except np.linalg.LinAlgError:
+                break
+        if not np.isfinite(x_new).all():
+            break
+        moved = max(np.abs(u_new - u).max(), np.abs(x_new - x).max())
+        x, u = x_new, u_new
+        if moved < 1e-9:
+            ok = True
+            break
+    inside = bool((x >= x_lo).all() and (x <= x_hi).all())
+    if inside and np.isfinite(x).all():
+        return x, u, ok
+    xs, us, _ = steady_target(model, xr[:2], dv, guess)
+    return xs, us, False
+
+
+def _box_lsq(M: FloatArray, r: FloatArray, W: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray | None:
+    """``argmin_u (M u - r)^T W (M u - r)`` over ``lo <= u <= hi`` (None if ``M^T W M`` is singular)."""
+    H = M.T @ W @ M
+    g = M.T @ W @ r
+    try:
+        u = np.linalg.solve(H, g)
+    except np.linalg.LinAlgError:
+        return None
+    if (u >= lo).all() and (u <= hi).all():
+        return np.asarray(u)
+    L = np.linalg.cholesky(0.5 * (W + W.T) + 1e-15 * np.eye(W.shape[0])).T  # W = L^T L
+    sol = scipy.optimize.lsq_linear(L @ M, L @ r, bounds=(lo, hi), method="bvls", tol=1e-14)
+    return np.asarray(sol.x)

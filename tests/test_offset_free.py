@@ -244,3 +244,73 @@ def test_zoh_target_equals_the_exact_steady_state_of_the_zoh_predictor() -> None
         assert exact
         np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-7)
         guess = (xs, us)
+
+
+# --------------------------------------------------------------------------------------
+# target="references": the steady state closest to all four references
+# --------------------------------------------------------------------------------------
+def _slsqp_target(model, xr, d, guess, W):  # type: ignore[no-untyped-def]
+    """Oracle: min (x - xr)' W (x - xr) s.t. x = f(x, u) + d, input and state bounds, by SLSQP."""
+    from scipy.optimize import minimize
+
+    nx = 4
+
+    def cost(z):  # type: ignore[no-untyped-def]
+        e = z[:nx] - xr
+        return float(e @ W @ e)
+
+    def eq(z):  # type: ignore[no-untyped-def]
+        return model.step(z[:nx], z[nx:]) + d - z[:nx]
+
+    bounds = list(zip(np.r_[model.x_min, model.u_min], np.r_[model.x_max, model.u_max], strict=True))
+    res = minimize(
+        cost,
+        np.r_[guess[0], guess[1]],
+        method="SLSQP",
+        bounds=bounds,
+        constraints=[{"type": "eq", "fun": eq}],
+        options={"ftol": 1e-14, "maxiter": 500},
+    )
+    assert res.success, res.message
+    return res.x[:nx], res.x[nx:], res.fun
+
+
+@pytest.mark.parametrize("which", ["affine", "rk4"])
+def test_least_squares_target_matches_nlp_oracle(which: str) -> None:
+    from convexmpc.targets import least_squares_target
+
+    model = predictor_of(LMPC(MODEL)) if which == "affine" else MODEL
+    W = np.eye(4)
+    rng = np.random.default_rng(11)
+    for xr_pair in [(0.65, 0.65), (0.3, 0.3), (0.5, 0.75), (0.9, 0.75)]:
+        xr, ur = MODEL.steady_state(*xr_pair)
+        xr = xr + rng.normal(0.0, 0.03, 4)  # references no steady state meets (as the fine plant's)
+        xr[:2] = xr_pair
+        d = rng.normal(0.0, 5e-4, 4)
+        xs, us, ok = least_squares_target(model, xr, d, (np.array(xr), ur), W, iterations=20)
+        assert ok
+        np.testing.assert_allclose(model.step(xs, us) + d, xs, rtol=0, atol=1e-9)  # a steady state
+        assert (us >= MODEL.u_min).all() and (us <= MODEL.u_max).all()
+        start = (np.clip(xr, MODEL.x_min, MODEL.x_max), np.clip(ur + 0.3, MODEL.u_min, MODEL.u_max))  # not our answer
+        _xo, uo, jo = _slsqp_target(model, xr, d, start, W)
+        j = float((xs - xr) @ W @ (xs - xr))
+        assert j <= jo * (1 + 1e-6) + 1e-12, (j, jo)
+        np.testing.assert_allclose(us, uo, rtol=0, atol=1e-4)
+        # and it is closer to the references than the set-point target (h1, h2 exact)
+        xe, _ue, _ = steady_target(model, xr[:2], d, (xr, ur))
+        assert j <= float((xe - xr) @ W @ (xe - xr)) + 1e-15
+
+
+def test_offset_free_references_target_beats_the_plain_controller_on_the_four_tank_metric() -> None:
+    plant = FinePlant(effects=FineEffects.noise_free())
+    sched = Schedule.paper(MODEL)
+    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched), sched).sse_mm
+    of4 = steady_state_error(
+        simulate(FinePlant(effects=FineEffects.noise_free()), OffsetFreeMPC(LMPC(MODEL), target="references"), sched), sched
+    ).sse_mm
+    assert of4 < 0.8 * plain, (of4, plain)  # 7.5 vs 11.7 mm when written
+
+
+def test_offset_free_target_option_is_validated() -> None:
+    with pytest.raises(ConfigurationError, match="target"):
+        OffsetFreeMPC(LMPC(MODEL), target="all")
