@@ -7,7 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, SolveStatus
+from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, OffsetFreeMPC, SolveStatus
 from nn.identify import load_shipped_model
 from plants import QuadrupleTank
 
@@ -55,3 +55,35 @@ def test_random_weights_keep_inputs_in_bounds(q: list[float], r: list[float], x:
         sol = make(MODEL, Q=np.diag(q), R=np.diag(r)).step(np.array(x), x_ref, u_ref)
         assert np.isfinite(sol.u).all()
         assert (sol.u >= MODEL.u_min).all() and (sol.u <= MODEL.u_max).all()
+
+
+OFFSET_FREE = {
+    "LMPC+OF": lambda: OffsetFreeMPC(LMPC(MODEL)),
+    "LTV-MPC+OF": lambda: OffsetFreeMPC(LTVMPC(MODEL)),
+    "NLMPC+OF4": lambda: OffsetFreeMPC(NLMPC(MODEL), target="references"),
+}
+reading = st.one_of(levels, st.just(float("nan")))  # a level, or a missing reading
+
+
+@pytest.mark.parametrize("name", list(OFFSET_FREE))
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    ys=st.lists(st.tuples(levels, levels, levels, levels), min_size=1, max_size=1).flatmap(
+        lambda first: st.lists(st.tuples(reading, reading, reading, reading), min_size=0, max_size=6).map(
+            lambda rest: first + rest
+        )
+    ),
+    sp=setpoints,
+)
+def test_offset_free_input_is_finite_and_in_bounds(name: str, ys: list[tuple[float, ...]], sp: tuple[float, float]) -> None:
+    """Random measurement sequences (jumps, levels outside the bounds, missing readings after the first)."""
+    try:
+        x_ref, u_ref = MODEL.steady_state(*sp)
+    except ValueError:
+        return
+    ctrl = OFFSET_FREE[name]()
+    for y in ys:
+        sol = ctrl.step(np.array(y), x_ref, u_ref)
+        assert np.isfinite(sol.u).all() and np.isfinite(sol.U).all() and np.isfinite(sol.X).all()
+        assert (sol.U >= MODEL.u_min).all() and (sol.U <= MODEL.u_max).all()
+        assert np.isfinite(ctrl.x_hat).all() and np.isfinite(ctrl.d_hat).all()
