@@ -95,7 +95,6 @@ class DisturbanceEKF:
         self._z: FloatArray | None = None
         self._P = np.zeros((2 * nx, 2 * nx))
         self._K: FloatArray | None = None  # steady-state gain (affine models)
-        self._F: FloatArray | None = None
         self._tv = False  # steady-state filter temporarily time-varying (after a missing reading)
         if getattr(model, "affine", False):
             self._steady_state_gain()
@@ -115,7 +114,6 @@ class DisturbanceEKF:
             return  # keep the time-varying filter
         S = C @ Pp @ C.T + self._R
         K = np.linalg.solve(S, C @ Pp).T
-        self._F = F
         self._K = K
         self._P_pred = Pp
         self._P_corr = Pp - K @ C @ Pp
@@ -171,11 +169,10 @@ class DisturbanceEKF:
             if not seen.all():
                 raise NotFiniteError(f"y: the first measurement initialises the estimate and must be complete, got {yv}")
             self._z = np.concatenate([yv, np.zeros(nx)])
-            if self._K is not None:
-                self._P = self._P_corr.copy()
-            else:
-                P0 = np.r_[np.full(nx, self.settings.measurement_noise), np.full(nx, self.settings.initial_disturbance)]
-                self._P = np.diag(P0)
+            P0 = np.r_[np.full(nx, self.settings.measurement_noise), np.full(nx, self.settings.initial_disturbance)]
+            self._P = np.diag(P0)
+            # the prior matters at start-up: time-varying updates until the gain reaches its limit
+            self._tv = self._K is not None
             return
         if self._K is not None and not self._tv:
             if seen.all():

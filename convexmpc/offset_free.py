@@ -87,7 +87,10 @@ class AffinePredictor(_Bounds):
             return None
         M = Minv @ self.lin.B
         if self._gain_W is None or not np.array_equal(self._gain_W, W):
-            self._gain = np.asarray(np.linalg.solve(M.T @ W @ M, M.T @ W), dtype=np.float64)
+            H = M.T @ W @ M
+            if np.linalg.cond(H) > 1e12:  # Q too weak in the directions the inputs move: no unique optimum
+                return None
+            self._gain = np.asarray(np.linalg.solve(H, M.T @ W), dtype=np.float64)
             self._gain_W = np.array(W)
         m = Minv @ (self.lin.c + d)
         u = self._gain @ (x_ref - m)
@@ -146,7 +149,7 @@ class ZOHPredictor(_Bounds):
         Jacobians, no matrix exponential) with ``E`` held at a nearby point; ``E`` is
         re-evaluated only when the target has moved by more than :attr:`E_REFRESH` from
         where it was computed, which leaves an error of order ``E_REFRESH |dE/dx| |f|``
-        (below 1e-10 m here).
+        (about 3e-10 m for a disturbance of 2e-4 m per step).
         """
         nx = self.nx
         x = np.array(guess[0], dtype=np.float64)
@@ -270,6 +273,8 @@ class OffsetFreeMPC:
         self.controller.set_disturbance(np.zeros(self.estimator.nx))
         self.estimator.reset()
         self._target = None
+        self._target_ref = None
+        self.target_exact = True
 
     def step(self, y: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
         """Estimate, compute the target, control, predict (see the class docstring)."""
@@ -299,8 +304,9 @@ class OffsetFreeMPC:
             self.estimator.predict(sol.u)
             return sol
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
-        own = getattr(self.predictor, "target", None)  # affine: closed form; ZOH: Newton on f with E held
-        closed = own(xr[:2], d, guess) if own is not None else None
+        closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
+        if isinstance(self.predictor, (AffinePredictor, ZOHPredictor)):
+            closed = self.predictor.target(xr[:2], d, guess)
         if closed is not None and _inside(self.predictor, *closed):
             xs, us, exact = closed[0], closed[1], True
         else:

@@ -76,8 +76,9 @@ class SoftConstraints:
         multiplier we measured on the benchmark's hard-bounded QPs (8e2, from states at
         the edge of feasibility; typically below 30), so the penalty is exact there.
     quadratic : float
-        Weight of the squared violation, cost units per m².  Small by default (1): it
-        keeps the slack block of the QP Hessian positive definite; large values (and
+        Weight of the squared violation, cost units per m².  Small by default (1): when
+        positive it keeps the slack block of the QP Hessian positive definite (0 is
+        allowed: an l1-only penalty, a linear cost in the slacks); large values (and
         l1 far above the multipliers) make the QP badly scaled for OSQP's ADMM (1e4 for
         both took OSQP to its iteration cap on a quarter of the states far outside the
         bounds).

@@ -80,8 +80,9 @@ class Trajectory:
     status : tuple of SolveStatus
         Outcome of each step.
     dropped : ndarray of bool, shape (K+1, nx), or None
-        Entries of ``y`` that were not finite and were replaced by the sensor's last finite
-        reading before the controller saw them (see the module docstring); None: not recorded.
+        Entries of ``y`` that were not finite: replaced by the sensor's last finite reading
+        before the controller saw them, or passed on as NaN to a controller that handles
+        missing readings (see the module docstring); None: not recorded.
     """
 
     t: FloatArray
@@ -131,7 +132,8 @@ def simulate(
         # record plant.true_state()
 
     A non-finite reading is replaced by that sensor's last finite one before the controller
-    sees it (see the module docstring); no NaN is ever passed to ``controller.step``.
+    sees it (see the module docstring); no NaN is passed to ``controller.step`` unless the
+    controller declares ``handles_missing_measurements = True``.
 
     Parameters
     ----------

@@ -258,7 +258,7 @@ class SQPController(SparseQPController):
             qp_status=res.description,
             objective=obj,
             sqp_iterations=n_qp,
-            max_slack=float(Sg.max(initial=0.0)),
+            max_slack=float(pr.violation(X).max(initial=0.0)),
         )
 
 

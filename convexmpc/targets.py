@@ -106,10 +106,13 @@ def least_squares_target(
     ``x = M u + m`` with ``M = (I - A)^{-1} B``, the weighted problem in ``u`` is solved
     over the input box (closed form when the unconstrained optimum is inside, else
     :func:`scipy.optimize.lsq_linear`), and ``x`` is brought back to the exact steady
-    state of ``u`` by Newton.  A fixed point satisfies the first-order conditions of the
-    problem, so warm-started from the previous step's target one or two iterations
-    suffice.  Where it fails (or the state leaves its bounds) the bounded least-squares
-    fallback of :func:`steady_target` for the first two references is used.
+    state of ``u`` by Newton.  With exact Jacobians a fixed point satisfies the first-order
+    conditions of the problem (LTV-MPC's ZOH predictor leaves out ``dE/dx f``, which
+    moves its fixed point by ~1e-4 m³/h in ``u`` for a 2 mm disturbance); warm-started
+    from the previous step's target one or two iterations suffice.  Where it fails (a
+    singular system, a Newton solve that does not converge) or the state leaves its
+    bounds, :func:`steady_target` for the first two references is used instead, so the
+    result is always a steady state of the model.
 
     Returns
     -------
@@ -127,6 +130,7 @@ def least_squares_target(
     x_lo, x_hi = np.asarray(model.x_min), np.asarray(model.x_max)
     affine = bool(getattr(model, "affine", False))
     ok = False
+    steady = False  # (x, u) is an exact steady state (not just the guess)
     for _ in range(iterations):
         f, A, B = step_and_jacobians(model, x, u)
         try:
@@ -140,26 +144,30 @@ def least_squares_target(
             break
         x_new = M @ u_new + m
         if affine:  # the linearisation is the model: exact in one iteration
-            x, u, ok = x_new, u_new, True
+            x, u, ok, steady = x_new, u_new, True, True
             break
+        converged = False
         for _ in range(20):  # exact steady state of u_new: x = f(x, u) + d
             f, A, _ = step_and_jacobians(model, x_new, u_new)
             res = f + dv - x_new
             if np.abs(res).max() < tol:
+                converged = True
                 break
             try:
                 x_new = x_new - np.linalg.solve(A - eye, res)
             except np.linalg.LinAlgError:
                 break
-        if not np.isfinite(x_new).all():
+            if not np.isfinite(x_new).all():
+                break
+        if not converged:
             break
         moved = max(np.abs(u_new - u).max(), np.abs(x_new - x).max())
-        x, u = x_new, u_new
+        x, u, steady = x_new, u_new, True
         if moved < 1e-9:
             ok = True
             break
     inside = bool((x >= x_lo).all() and (x <= x_hi).all())
-    if inside and np.isfinite(x).all():
+    if steady and inside:
         return x, u, ok
     xs, us, _ = steady_target(model, xr[:2], dv, guess)
     return xs, us, False
