@@ -314,3 +314,20 @@ def test_offset_free_references_target_beats_the_plain_controller_on_the_four_ta
 def test_offset_free_target_option_is_validated() -> None:
     with pytest.raises(ConfigurationError, match="target"):
         OffsetFreeMPC(LMPC(MODEL), target="all")
+
+
+def test_least_squares_target_is_always_a_steady_state() -> None:
+    """A weight too weak to fix the inputs (rank 1 < 2 inputs) falls back to the set-point target, never to the guess."""
+    from convexmpc.targets import least_squares_target
+
+    xr, ur = MODEL.steady_state(0.5, 0.75)
+    xr = xr + np.array([0.0, 0.0, 0.1, -0.3])
+    d = np.array([1e-3, 0.0, 0.0, 0.0])
+    xs, us, ok = least_squares_target(MODEL, xr, d, (xr, ur), np.diag([0.0, 0.0, 0.0, 1.0]))
+    assert not ok
+    np.testing.assert_allclose(MODEL.step(xs, us) + d, xs, rtol=0, atol=1e-9)
+    ctrl = OffsetFreeMPC(LMPC(MODEL, Q=np.diag([0.0, 0.0, 0.0, 1.0])), target="references")
+    sol = ctrl.step(xr, xr, ur)  # no LinAlgError from the closed form
+    assert np.isfinite(sol.u).all()
+    xs, us = ctrl.target  # type: ignore[misc]
+    np.testing.assert_allclose(ctrl.predictor.step(xs, us) + ctrl.d_hat, xs, rtol=0, atol=1e-9)
