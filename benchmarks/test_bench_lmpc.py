@@ -21,6 +21,13 @@ def test_lmpc_step_osqp(benchmark, plant: QuadrupleTank, recorded: Recorded) -> 
 
 
 @pytest.mark.benchmark(group="lmpc-step")
+def test_lmpc_step_osqp_hard(benchmark, plant: QuadrupleTank, recorded: Recorded) -> None:
+    """Hard state bounds (``soft=None``): the QP the qpsolvers backends are given."""
+    ctrl = LMPC(plant, soft=None)
+    run_cyclic(benchmark, ctrl.step, recorded)
+
+
+@pytest.mark.benchmark(group="lmpc-step")
 def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorded) -> None:
     """The same problem through CVXPY (DPP, compiled once) with OSQP at the same tolerances."""
     ctrl = LMPC(plant)

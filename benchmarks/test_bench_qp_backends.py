@@ -36,7 +36,7 @@ def _qp(ctrl: LMPC) -> tuple[sp.csc_matrix, sp.csc_matrix, int]:
 @pytest.mark.parametrize("solver", BACKENDS)
 @pytest.mark.benchmark(group="lmpc-qp-backends")
 def test_lmpc_qp_qpsolvers(benchmark, solver: str, plant: QuadrupleTank, recorded: Recorded) -> None:
-    ctrl = LMPC(plant)
+    ctrl = LMPC(plant, soft=None)  # box form (lb, ub on z): hard state bounds; compare with test_lmpc_step_osqp_hard
     P, Aeq, neq = _qp(ctrl)
     dense = solver in ("daqp",)
     Pm = P.toarray() if dense else P

@@ -192,6 +192,22 @@ class DisturbanceEKF:
         if self._tv and rows.size == nx and np.abs(P - self._P_corr).max() <= 1e-6 * np.abs(self._P_corr).max():
             self._tv = False  # back at the steady state: constant gain again
 
+    def predict_linear(self, f: FloatArray, A: FloatArray) -> None:
+        """Time update with a prediction ``f = f(x_hat, u)`` and its Jacobian ``A`` computed elsewhere.
+
+        For a controller that has just linearised its model at the estimate (LTV-MPC), so
+        the filter need not evaluate the model again; otherwise as :meth:`predict`.
+        """
+        z = self._require()
+        nx = self.nx
+        d = z[nx:]
+        self._z = np.concatenate([np.asarray(f, dtype=np.float64) + d, d])
+        F = np.eye(2 * nx)
+        F[:nx, :nx] = A
+        F[:nx, nx:] = np.eye(nx)
+        P = F @ self._P @ F.T + self._Qw
+        self._P = 0.5 * (P + P.T)
+
     def predict(self, u: ArrayLike) -> None:
         """Time update through ``x+ = f(x, u) + d``, ``d+ = d`` with the applied input ``u``."""
         z = self._require()

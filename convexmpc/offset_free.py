@@ -301,7 +301,7 @@ class OffsetFreeMPC:
             self.target_exact = exact
             self.controller.set_disturbance(d)
             sol = self.controller.step(self.estimator.x_hat, xs, us)
-            self.estimator.predict(sol.u)
+            self._predict(sol.u)
             return sol
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
         closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
@@ -315,5 +315,20 @@ class OffsetFreeMPC:
         self.target_exact = exact
         self.controller.set_disturbance(d)
         sol = self.controller.step(self.estimator.x_hat, xs, us)
-        self.estimator.predict(sol.u)
+        self._predict(sol.u)
         return sol
+
+    def _predict(self, u: FloatArray) -> None:
+        """The filter's time update; LTV-MPC's fresh linearisation at the estimate is reused.
+
+        LTV-MPC (``relinearize="state"``, ZOH) has just linearised at ``(x_hat, u_prev)``;
+        its affine model, evaluated at the applied ``u``, is the ZOH prediction from
+        ``x_hat`` to first order in ``u - u_prev`` and is what the controller's QP
+        predicts with, so the filter uses it instead of a second matrix exponential.
+        """
+        c = self.controller
+        lin = c.linear_model if isinstance(c, LTVMPC) and c.relinearize == "state" else None
+        if isinstance(self.predictor, ZOHPredictor) and lin is not None:
+            self.estimator.predict_linear(lin.predict(self.estimator.x_hat, u), lin.A)
+        else:
+            self.estimator.predict(u)

@@ -72,7 +72,7 @@ def data_simulator() -> Any:
 
 def shipped_model_path() -> Path:
     """Stem of the network that ships with the package (``nn/models/``)."""
-    return Path(__file__).resolve().parent / "models" / "fnn_fine_quick"
+    return Path(__file__).resolve().parent / "models" / "fnn_paper_15x3"
 
 
 def load_shipped_model() -> Any:
