@@ -155,7 +155,7 @@ class ZOHPredictor(_Bounds):
         x = np.array(guess[0], dtype=np.float64)
         u = np.array(guess[1], dtype=np.float64)
         x[:2] = setpoints
-        for _ in range(3):  # E refreshes
+        for _ in range(12):  # E refreshes: a fixed-point iteration, contracting fast
             if self._E is None or np.abs(np.concatenate([x, u]) - self._E_at).max() > self.E_REFRESH:
                 self._E = self._E_matrix(x, u)
                 self._E_at = np.concatenate([x, u])

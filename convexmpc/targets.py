@@ -78,11 +78,29 @@ def steady_target(
     # bounded least squares: the set-points as close as the bounds allow
     z0 = np.clip(np.r_[guess[0], guess[1]], np.r_[x_lo, u_lo], np.r_[x_hi, u_hi])
 
-    def residual(z: FloatArray) -> FloatArray:
-        xx, uu = z[:nx], z[nx:]
-        return np.r_[np.asarray(model.step(xx, uu)) + dv - xx, 100.0 * (xx[:2] - r)]
+    nu = u.size
+    sel = np.zeros((2, nx + nu))
+    sel[0, 0] = sel[1, 1] = 100.0
+    cache: dict[bytes, tuple[FloatArray, FloatArray, FloatArray]] = {}
 
-    sol = scipy.optimize.least_squares(residual, z0, bounds=(np.r_[x_lo, u_lo], np.r_[x_hi, u_hi]), xtol=1e-12, ftol=1e-12)
+    def lin(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        key = z.tobytes()
+        if key not in cache:
+            cache.clear()
+            f, A, B = step_and_jacobians(model, z[:nx], z[nx:])
+            cache[key] = (np.asarray(f), np.asarray(A), np.asarray(B))
+        return cache[key]
+
+    def residual(z: FloatArray) -> FloatArray:
+        f, _, _ = lin(z)
+        return np.concatenate([f + dv - z[:nx], 100.0 * (z[:2] - r)])
+
+    def jacobian(z: FloatArray) -> FloatArray:  # the model's own Jacobians (one evaluation per point)
+        _, A, B = lin(z)
+        return np.vstack([np.hstack([A - eye, B]), sel])
+
+    bounds = (np.concatenate([x_lo, u_lo]), np.concatenate([x_hi, u_hi]))
+    sol = scipy.optimize.least_squares(residual, z0, jac=jacobian, bounds=bounds, xtol=1e-12, ftol=1e-12)
     return sol.x[:nx], sol.x[nx:], False
 
 
