@@ -284,39 +284,37 @@ class OffsetFreeMPC:
         ur = as_vector("u_ref", u_ref, int(self.predictor.nu))
         self.estimator.correct(yv)
         d = self.estimator.d_hat
-        if self.target_mode == "references":
-            guess = (
-                self._target
-                if self._target is not None and self._target_ref is not None and np.array_equal(self._target_ref, xr)
-                else (xr, ur)
-            )
-            Q = self.controller.problem.Q
-            fast = self.predictor.references_target(xr, d, Q) if isinstance(self.predictor, AffinePredictor) else None
-            if fast is not None and _inside(self.predictor, *fast):
-                xs, us, exact = fast[0], fast[1], True
-            else:
-                xs, us, exact = least_squares_target(self.predictor, xr, d, guess, Q)
-            self._target_ref = xr
-            self._target = (xs, us)
-            self.target_exact = exact
-            self.controller.set_disturbance(d)
-            sol = self.controller.step(self.estimator.x_hat, xs, us)
-            self._predict(sol.u)
-            return sol
-        guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
-        closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
-        if isinstance(self.predictor, (AffinePredictor, ZOHPredictor)):
-            closed = self.predictor.target(xr[:2], d, guess)
-        if closed is not None and _inside(self.predictor, *closed):
-            xs, us, exact = closed[0], closed[1], True
-        else:
-            xs, us, exact = steady_target(self.predictor, xr[:2], d, guess)
+        xs, us, exact = self._steady_target(xr, ur, d)
+        self._target_ref = xr
         self._target = (xs, us)
         self.target_exact = exact
         self.controller.set_disturbance(d)
         sol = self.controller.step(self.estimator.x_hat, xs, us)
         self._predict(sol.u)
         return sol
+
+    def _steady_target(self, xr: FloatArray, ur: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
+        """Target of this step: the predictor's own fast method where it has one, else the general one.
+
+        Warm-started from the previous target while the references it answers are unchanged
+        (all of ``x_ref`` for ``"references"``, the set-points ``x_ref[0:2]`` otherwise).
+        """
+        pred = self.predictor
+        if self.target_mode == "references":
+            same = self._target_ref is not None and np.array_equal(self._target_ref, xr)
+            guess = self._target if self._target is not None and same else (xr, ur)
+            Q = self.controller.problem.Q
+            fast = pred.references_target(xr, d, Q) if isinstance(pred, AffinePredictor) else None
+            if fast is not None and _inside(pred, *fast):
+                return fast[0], fast[1], True
+            return least_squares_target(pred, xr, d, guess, Q)
+        guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
+        closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
+        if isinstance(pred, (AffinePredictor, ZOHPredictor)):
+            closed = pred.target(xr[:2], d, guess)
+        if closed is not None and _inside(pred, *closed):
+            return closed[0], closed[1], True
+        return steady_target(pred, xr[:2], d, guess)
 
     def _predict(self, u: FloatArray) -> None:
         """The filter's time update; LTV-MPC's fresh linearisation at the estimate is reused.
