@@ -173,11 +173,8 @@ def _compare(args: argparse.Namespace) -> int:
     from convexmpc.compare import format_table, result_to_json, run_comparison
     from convexmpc.io import write_json
 
-    keys = [k.strip().lower() for k in args.controllers.split(",") if k.strip()]
-    if not keys:
-        raise ConfigurationError(f"controllers: expected at least one controller name, got {args.controllers!r}")
-    if args.json and Path(args.json).exists() and not args.force:
-        raise ConfigurationError(f"--json: {args.json} exists; pass --force to replace it")
+    keys = _names("controllers", args.controllers)
+    _refuse_existing("--json", args.json, args.force)
     if args.out and not args.force:
         from convexmpc.report import existing_report_files
 
@@ -220,6 +217,12 @@ def _names(option: str, value: str) -> list[str]:
     return keys
 
 
+def _refuse_existing(option: str, path: str | None, force: bool) -> None:
+    """No silent overwrite: an existing output file needs --force."""
+    if path and Path(path).exists() and not force:
+        raise ConfigurationError(f"{option}: {path} exists; pass --force to replace it")
+
+
 def _faults(args: argparse.Namespace) -> int:
     from convexmpc.compare import DEFAULT_CONTROLLERS
     from convexmpc.faults import FAULT_SCENARIOS, format_table, render_markdown, results_to_json, run_faults, write_markdown
@@ -227,9 +230,8 @@ def _faults(args: argparse.Namespace) -> int:
 
     controllers = _names("controllers", args.controllers)
     scenarios = _names("scenarios", args.scenarios)
-    for option, path in (("--json", args.json), ("--markdown", args.markdown)):
-        if path and Path(path).exists() and not args.force:
-            raise ConfigurationError(f"{option}: {path} exists; pass --force to replace it")
+    _refuse_existing("--json", args.json, args.force)
+    _refuse_existing("--markdown", args.markdown, args.force)
     results = run_faults(controllers, scenarios, args.plant, horizon=args.horizon, seed=args.seed, progress=args.progress)
     duration = float(results[0].trajectory.t[-1])
     print(f"plant: {args.plant}   schedule: paper Table 3, {duration:.0f} s, dt = 5 s, N = {args.horizon}")
