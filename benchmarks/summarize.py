@@ -5,7 +5,6 @@ Usage: ``python benchmarks/summarize.py bench.json``
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from convexmpc.errors import ConfigurationError, ConvexMPCError
+from convexmpc.io import read_json
 
 #: (benchmark name, target median in microseconds) for our controllers.
 TARGETS = {
@@ -56,12 +56,7 @@ def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[floa
         fields pytest-benchmark writes; the message names the file.
     """
     file = Path(path)
-    try:
-        data = json.loads(file.read_bytes().decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigurationError(f"path: {file} is not valid JSON (empty, truncated or corrupt): {exc}") from exc
-    except OSError as exc:
-        raise ConfigurationError(f"path: {file} cannot be read ({exc})") from exc
+    data = read_json(file)
     rows: dict[str, tuple[float, float, float, int]] = {}
     try:
         for b in data["benchmarks"]:

@@ -1,4 +1,4 @@
-"""Safe file writing: atomic replacement, no silent overwrite.
+"""Safe file writing (atomic replacement, no silent overwrite) and reading.
 
 Every file the toolkit writes goes through these helpers (or, for a data-set folder,
 through the same pattern in :mod:`nn.dataset`): the bytes go to a temporary file in the
@@ -98,6 +98,24 @@ def write_json(path: str | os.PathLike[str], data: Any, *, overwrite: bool = Fal
     represent raises ``TypeError`` and leaves ``path`` as it was.
     """
     return atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n", overwrite=overwrite)
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Parse the JSON file ``path``; :class:`ConfigurationError` naming it if it cannot be.
+
+    Raises
+    ------
+    ConfigurationError
+        If the file cannot be read (missing, a folder, no permission) or is not valid
+        UTF-8 JSON (empty, truncated or corrupt).
+    """
+    file = Path(path)
+    try:
+        return json.loads(file.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigurationError(f"path: {file} is not valid JSON (empty, truncated or corrupt): {exc}") from exc
+    except OSError as exc:
+        raise ConfigurationError(f"path: {file} cannot be read ({exc})") from exc
 
 
 def _backup(target: Path) -> Path:

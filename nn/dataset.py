@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
-from convexmpc.io import atomic_write_text
+from convexmpc.io import atomic_write_text, read_json
 from nn.arrays import hash_arrays
 from nn.excitation import ExcitationSettings, excitation
 
@@ -272,12 +272,7 @@ def _read_card(card_path: Path) -> dict[str, Any]:
         raise ConfigurationError(f"path: {card_path.parent} is not a data set (no card.json)")
     if not card_path.is_file():
         raise ConfigurationError(f"path: {card_path} is not a regular file (a folder?)")
-    try:
-        card = json.loads(card_path.read_bytes().decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigurationError(f"path: {card_path} is not valid JSON (empty, truncated or corrupt): {exc}") from exc
-    except OSError as exc:
-        raise ConfigurationError(f"path: {card_path} cannot be read ({exc})") from exc
+    card = read_json(card_path)
     if not isinstance(card, dict):
         raise ConfigurationError(f"path: {card_path} holds a JSON {type(card).__name__}, expected an object (corrupt card)")
     for key in ("plant_fingerprint", "dt", "rows", "data_hash"):
