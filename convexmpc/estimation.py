@@ -104,9 +104,7 @@ class DisturbanceEKF:
         nx = self.nx
         x0 = np.zeros(nx)
         _, A, _ = step_and_jacobians(self.model, x0, np.zeros(int(self.model.nu)))  # type: ignore[arg-type, attr-defined]
-        F = np.eye(2 * nx)
-        F[:nx, :nx] = A
-        F[:nx, nx:] = np.eye(nx)
+        F = self._augmented(A)
         C = np.hstack([np.eye(nx), np.zeros((nx, nx))])
         try:
             Pp = scipy.linalg.solve_discrete_are(F.T, C.T, self._Qw, self._R)  # predicted covariance
@@ -192,6 +190,14 @@ class DisturbanceEKF:
         if self._tv and rows.size == nx and np.abs(P - self._P_corr).max() <= 1e-6 * np.abs(self._P_corr).max():
             self._tv = False  # back at the steady state: constant gain again
 
+    def _augmented(self, A: FloatArray) -> FloatArray:
+        """Jacobian of the augmented model ``(x, d) -> (f(x, u) + d, d)``: ``[[A, I], [0, I]]``."""
+        nx = self.nx
+        F = np.eye(2 * nx)
+        F[:nx, :nx] = A
+        F[:nx, nx:] = np.eye(nx)
+        return F
+
     def predict_linear(self, f: FloatArray, A: FloatArray) -> None:
         """Time update with a prediction ``f = f(x_hat, u)`` and its Jacobian ``A`` computed elsewhere.
 
@@ -202,9 +208,7 @@ class DisturbanceEKF:
         nx = self.nx
         d = z[nx:]
         self._z = np.concatenate([np.asarray(f, dtype=np.float64) + d, d])
-        F = np.eye(2 * nx)
-        F[:nx, :nx] = A
-        F[:nx, nx:] = np.eye(nx)
+        F = self._augmented(A)
         P = F @ self._P @ F.T + self._Qw
         self._P = 0.5 * (P + P.T)
 
@@ -218,9 +222,4 @@ class DisturbanceEKF:
             self._P = self._P_pred
             return
         f, A, _ = step_and_jacobians(self.model, x, np.asarray(u, dtype=np.float64))  # type: ignore[arg-type]
-        F = np.eye(2 * nx)
-        F[:nx, :nx] = A
-        F[:nx, nx:] = np.eye(nx)
-        self._z = np.concatenate([f + d, d])
-        P = F @ self._P @ F.T + self._Qw
-        self._P = 0.5 * (P + P.T)
+        self.predict_linear(f, A)
