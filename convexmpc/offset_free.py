@@ -31,7 +31,7 @@ from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.solution import Solution
-from convexmpc.targets import least_squares_target, steady_target
+from convexmpc.targets import least_squares_target, steady_target, within_bounds
 from convexmpc.validation import as_vector
 from plants.linearization import AffineModel, linearize_zoh
 
@@ -193,10 +193,6 @@ class ZOHPredictor(_Bounds):
         return a, b
 
 
-def _inside(model: Any, x: FloatArray, u: FloatArray) -> bool:
-    return bool((x >= model.x_min).all() and (x <= model.x_max).all() and (u >= model.u_min).all() and (u <= model.u_max).all())
-
-
 def predictor_of(controller: Any) -> Any:
     """The one-step predictor a controller uses (see the module docstring)."""
     if isinstance(controller, LMPC):
@@ -305,14 +301,14 @@ class OffsetFreeMPC:
             guess = self._target if self._target is not None and same else (xr, ur)
             Q = self.controller.problem.Q
             fast = pred.references_target(xr, d, Q) if isinstance(pred, AffinePredictor) else None
-            if fast is not None and _inside(pred, *fast):
+            if fast is not None and within_bounds(pred, *fast):
                 return fast[0], fast[1], True
             return least_squares_target(pred, xr, d, guess, Q)
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
         closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
         if isinstance(pred, (AffinePredictor, ZOHPredictor)):
             closed = pred.target(xr[:2], d, guess)
-        if closed is not None and _inside(pred, *closed):
+        if closed is not None and within_bounds(pred, *closed):
             return closed[0], closed[1], True
         return steady_target(pred, xr[:2], d, guess)
 

@@ -14,9 +14,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = ["least_squares_target", "steady_target"]
+__all__ = ["least_squares_target", "steady_target", "within_bounds"]
 
 FloatArray = NDArray[np.float64]
+
+
+def within_bounds(model: Any, x: FloatArray, u: FloatArray) -> bool:
+    """True if ``x`` and ``u`` are inside the model's state and input bounds."""
+    return bool((x >= model.x_min).all() and (x <= model.x_max).all() and (u >= model.u_min).all() and (u <= model.u_max).all())
 
 
 def steady_target(
@@ -72,8 +77,7 @@ def steady_target(
         if np.abs(step).max() < step_tol:
             ok = True
             break
-    inside = bool((x >= x_lo).all() and (x <= x_hi).all() and (u >= u_lo).all() and (u <= u_hi).all())
-    if ok and inside:
+    if ok and within_bounds(model, x, u):
         return x, u, True
     # bounded least squares: the set-points as close as the bounds allow
     z0 = np.clip(np.r_[guess[0], guess[1]], np.r_[x_lo, u_lo], np.r_[x_hi, u_hi])
@@ -145,7 +149,6 @@ def least_squares_target(
     x = np.array(guess[0], dtype=np.float64)
     u = np.array(guess[1], dtype=np.float64)
     u_lo, u_hi = np.asarray(model.u_min), np.asarray(model.u_max)
-    x_lo, x_hi = np.asarray(model.x_min), np.asarray(model.x_max)
     affine = bool(getattr(model, "affine", False))
     ok = False
     steady = False  # (x, u) is an exact steady state (not just the guess)
@@ -184,8 +187,7 @@ def least_squares_target(
         if moved < 1e-9:
             ok = True
             break
-    inside = bool((x >= x_lo).all() and (x <= x_hi).all())
-    if steady and inside:
+    if steady and within_bounds(model, x, u):  # u is in its box by construction
         return x, u, ok
     xs, us, _ = steady_target(model, xr[:2], dv, guess)
     return xs, us, False
