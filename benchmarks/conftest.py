@@ -8,6 +8,7 @@ timed steps include transients and set-point changes, not one easy repeated stat
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -58,3 +59,32 @@ def run_cyclic(benchmark, step, recorded: Recorded, rounds: int = 2400) -> None:
         step(*next(it))
 
     benchmark.pedantic(one, rounds=rounds, iterations=1, warmup_rounds=20)
+
+
+def run_paired(benchmark, step, peer, recorded: Recorded, rounds: int, warmup_rounds: int = 20) -> None:  # type: ignore[no-untyped-def]
+    """Benchmark ``step`` on each recorded sample and time ``peer`` on the same sample just before it.
+
+    ``peer`` runs in pytest-benchmark's untimed ``setup`` of every round, timed by
+    ``time.perf_counter`` (pytest-benchmark's own timer), so the two alternate step by step
+    and a change of machine speed during the run affects both alike.  The peer's median,
+    95th percentile and mean go to ``extra_info`` (``peer_median_s``, ``peer_p95_s``,
+    ``peer_mean_s``), where ``summarize.py`` reads them.
+    """
+    it = recorded.cycle()
+    times: list[float] = []
+
+    def setup() -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], dict[str, object]]:
+        sample = next(it)
+        t0 = time.perf_counter()
+        peer(*sample)
+        times.append(time.perf_counter() - t0)
+        return sample, {}
+
+    benchmark.pedantic(step, setup=setup, rounds=rounds, iterations=1, warmup_rounds=warmup_rounds)
+    t = np.asarray(times[warmup_rounds:])
+    benchmark.extra_info.update(
+        peer_median_s=float(np.median(t)),
+        peer_p95_s=float(np.percentile(t, 95)),
+        peer_mean_s=float(t.mean()),
+        peer_rounds=int(t.size),
+    )

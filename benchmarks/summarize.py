@@ -28,10 +28,11 @@ RATIOS = [
 ]
 
 
-#: (plain, offset-free, maximum slow-down) pairs measured in the same run (issue #9: 1.5x).
+#: (plain, offset-free, maximum slow-down) pairs (issue #9: 1.5x); the plain step is the
+#: peer timed on the same samples in between (``conftest.run_paired``, row "<name> plain").
 SLOWDOWNS = [
-    (f"test_plain_step[{n}]", f"test_offset_free{kind}_step[{n}]", 1.5)
-    for kind in ("", "_references")
+    (f"test_offset_free{suffix}_step[{n}] plain", f"test_offset_free{suffix}_step[{n}]", 1.5)
+    for suffix in ("", "_references")
     for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
 ]
 
@@ -68,6 +69,14 @@ def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[floa
                 float(b["stats"]["mean"]),
                 int(b["stats"]["rounds"]),
             )
+            extra = b.get("extra_info") or {}
+            if "peer_median_s" in extra:  # a peer timed in between (conftest.run_paired)
+                rows[f"{b['name']} plain"] = (
+                    float(extra["peer_median_s"]),
+                    float(extra["peer_p95_s"]),
+                    float(extra["peer_mean_s"]),
+                    int(extra["peer_rounds"]),
+                )
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ConfigurationError(
             f"path: {file} is not a pytest-benchmark result (missing or bad field: {exc!r}); "
@@ -84,13 +93,14 @@ def main(path: str) -> int:
         print(f"summarize: error: {exc}", file=sys.stderr)
         return 2
     print(f"machine: {data.get('machine_info', {}).get('cpu', {}).get('brand_raw', '?')}, {data.get('datetime', '')}")
-    print(f"{'benchmark':<36} {'median us':>10} {'p95 us':>10} {'mean us':>10} {'rounds':>7} {'target us':>10}")
+    width = max([36, *map(len, rows)])
+    print(f"{'benchmark':<{width}} {'median us':>10} {'p95 us':>10} {'mean us':>10} {'rounds':>7} {'target us':>10}")
     ok = True
     for name, (med, p95, mean, n) in rows.items():
         tgt = TARGETS.get(name)
         flag = "" if tgt is None else ("  ok" if med * 1e6 <= tgt else "  MISSED")
         ok &= tgt is None or med * 1e6 <= tgt
-        print(f"{name:<36} {med * 1e6:10.1f} {p95 * 1e6:10.1f} {mean * 1e6:10.1f} {n:7d} {tgt if tgt else '-':>10}{flag}")
+        print(f"{name:<{width}} {med * 1e6:10.1f} {p95 * 1e6:10.1f} {mean * 1e6:10.1f} {n:7d} {tgt if tgt else '-':>10}{flag}")
     for ours, peer, need in RATIOS:
         if ours in rows and peer in rows:
             ratio = rows[peer][0] / rows[ours][0]

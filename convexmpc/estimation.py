@@ -160,11 +160,12 @@ class DisturbanceEKF:
         """
         nx = self.nx
         yv = as_vector("y", y, nx, finite=False)
-        if np.isinf(yv).any():
+        seen = np.isfinite(yv)
+        complete = bool(seen.all())
+        if not complete and np.isinf(yv).any():
             raise NotFiniteError(f"y: expected finite readings or NaN for a missing one, got {yv}")
-        seen = ~np.isnan(yv)
         if self._z is None:
-            if not seen.all():
+            if not complete:
                 raise NotFiniteError(f"y: the first measurement initialises the estimate and must be complete, got {yv}")
             self._z = np.concatenate([yv, np.zeros(nx)])
             P0 = np.r_[np.full(nx, self.settings.measurement_noise), np.full(nx, self.settings.initial_disturbance)]
@@ -173,21 +174,28 @@ class DisturbanceEKF:
             self._tv = self._K is not None
             return
         if self._K is not None and not self._tv:
-            if seen.all():
+            if complete:
                 self._z = self._z + self._K @ (yv - self._z[:nx])
                 self._P = self._P_corr
                 return
             self._tv = True  # a missing reading: exact time-varying updates until the gain settles again
-        rows = np.flatnonzero(seen)
-        if rows.size == 0:
-            return
         P = self._P
-        S = P[np.ix_(rows, rows)] + self._R[np.ix_(rows, rows)]  # C = rows of [I 0]
-        K = np.linalg.solve(S, P[rows, :]).T
-        self._z = self._z + K @ (yv[rows] - self._z[rows])
-        P = P - K @ P[rows, :]
+        if complete:  # C = [I 0]
+            PC = P[:nx]
+            S = PC[:, :nx] + self._R
+            innovation = yv - self._z[:nx]
+        else:
+            rows = np.flatnonzero(seen)
+            if rows.size == 0:
+                return
+            PC = P[rows]
+            S = PC[:, rows] + self._R[np.ix_(rows, rows)]
+            innovation = yv[rows] - self._z[rows]
+        K = np.linalg.solve(S, PC).T
+        self._z = self._z + K @ innovation
+        P = P - K @ PC
         self._P = 0.5 * (P + P.T)
-        if self._tv and rows.size == nx and np.abs(P - self._P_corr).max() <= 1e-6 * np.abs(self._P_corr).max():
+        if self._tv and complete and np.abs(P - self._P_corr).max() <= 1e-6 * np.abs(self._P_corr).max():
             self._tv = False  # back at the steady state: constant gain again
 
     def _augmented(self, A: FloatArray) -> FloatArray:

@@ -12,6 +12,7 @@ from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import terminal_weight_for
+from convexmpc.validation import as_trajectory, as_vector, check_in_box
 from plants.linearization import (
     AffineModel,
     choose_discretization,
@@ -90,6 +91,7 @@ class LTVMPC(SparseQPController):
         self._P_arg = P
         self._u_prev: FloatArray | None = None
         self.linear_model: AffineModel | None = None
+        self._pending: tuple[bytes, AffineModel] | None = None  # from linearization(), for the next step
         super().__init__(model, horizon, Q, R, settings, warm_start, soft)
         self._P_fixed = None if P is None else self.problem.check_terminal(P)
 
@@ -110,11 +112,36 @@ class LTVMPC(SparseQPController):
         """Forget the previous solution and the last applied input."""
         super().reset()
         self._u_prev = None
+        self._pending = None
+
+    def linearization(self, x: ArrayLike, u_ref: ArrayLike) -> AffineModel:
+        """The affine model the next :meth:`step` from state ``x`` will predict with (``relinearize="state"``).
+
+        The linearisation at ``x`` and the last applied input (``u_ref``, shape ``(nu,)`` or
+        ``(N, nu)``, stands in for it before the first step).  The next ``step`` with the
+        same ``x`` reuses it instead of linearising again, so a caller that needs the
+        model first (the steady-state target of :class:`~convexmpc.OffsetFreeMPC`) costs
+        no second matrix exponential.
+        """
+        if self.relinearize != "state":
+            raise ConfigurationError("linearization: only for relinearize='state' (one model for all stages)")
+        pr = self.problem
+        xv = as_vector("x", x, pr.nx)
+        if self._u_prev is not None:
+            u_last = self._u_prev
+        else:
+            ur = as_trajectory("u_ref", u_ref, self.horizon, pr.nu)
+            check_in_box("u_ref", ur, pr.u_min, pr.u_max)
+            u_last = ur[0]
+        lin = self._linearize(xv, u_last)
+        self._pending = (xv.tobytes(), lin)
+        return lin
 
     def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> None:
         u_last = u_ref[0] if self._u_prev is None else self._u_prev
+        pending, self._pending = self._pending, None
         if self.relinearize == "state" or self._last_X is None or self._last_U is None:
-            lin = self._linearize(x, u_last)
+            lin = pending[1] if pending is not None and pending[0] == x.tobytes() else self._linearize(x, u_last)
             self.linear_model = lin
             self._set_dynamics(lin.A, lin.B, lin.c)
             A_term = lin.A

@@ -31,7 +31,13 @@ from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.solution import Solution
-from convexmpc.targets import least_squares_target, steady_target, within_bounds
+from convexmpc.targets import (
+    affine_references_target,
+    affine_setpoint_target,
+    least_squares_target,
+    steady_target,
+    within_bounds,
+)
 from convexmpc.validation import as_vector
 from plants.linearization import AffineModel, linearize_zoh
 
@@ -47,6 +53,9 @@ class _Bounds:
         self.nx, self.nu, self.dt = int(model.nx), int(model.nu), float(model.dt)
         self.x_min, self.x_max = np.asarray(model.x_min), np.asarray(model.x_max)
         self.u_min, self.u_max = np.asarray(model.u_min), np.asarray(model.u_max)
+        #: bounds of ``z = (x, u)`` (read by the target functions of :mod:`convexmpc.targets`)
+        self.z_min = np.concatenate([self.x_min, self.u_min])
+        self.z_max = np.concatenate([self.x_max, self.u_max])
 
 
 class AffinePredictor(_Bounds):
@@ -67,45 +76,50 @@ class AffinePredictor(_Bounds):
         # x_s = A x_s + B u_s + c + d with x_s[:2] = r:  (A - I)[:, 2:] x_s[2:] + B u_s = -(c + d) - (A - I)[:, :2] r
         J = np.hstack([(lin.A - np.eye(nx))[:, 2:], lin.B])
         self._Jinv = np.linalg.inv(J) if J.shape[0] == J.shape[1] and np.linalg.cond(J) < 1e12 else None
-        self._Ar = (lin.A - np.eye(nx))[:, :2]
         try:
-            self._Minv: FloatArray | None = np.asarray(np.linalg.inv(np.eye(nx) - lin.A), dtype=np.float64)
+            Minv = np.linalg.inv(np.eye(nx) - lin.A)
+            self._M: FloatArray | None = np.asarray(Minv @ lin.B, dtype=np.float64)  # steady states x = M u + m
+            self._Minv, self._m0 = Minv, Minv @ lin.c
         except np.linalg.LinAlgError:
-            self._Minv = None
+            self._M = None
         self._gain_W: FloatArray | None = None
-        self._gain: FloatArray = np.zeros((self.nu, nx))
+        self._gain_of: object = None
+        self._gain: FloatArray | None = None
 
-    def references_target(self, x_ref: FloatArray, d: FloatArray, W: FloatArray) -> tuple[FloatArray, FloatArray] | None:
-        """The steady state closest to ``x_ref`` (``W``-weighted), inputs in bounds, in closed form.
+    def references_target(self, x_ref: FloatArray, d: FloatArray, W: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
+        """The steady state closest to ``x_ref`` (``W``-weighted) in bounds: :func:`~convexmpc.targets.affine_references_target`.
 
         ``x = M u + m`` with ``M = (I - A)^{-1} B``, ``m = (I - A)^{-1} (c + d)``; the
-        unconstrained optimum ``u = (M^T W M)^{-1} M^T W (x_ref - m)`` (gain cached per
-        ``W``); None when it leaves the input bounds (then the general method is used).
+        unconstrained optimum ``u = (M^T W M)^{-1} M^T W (x_ref - m)`` with ``M`` and the
+        gain cached (per ``W``), and the general function when that leaves the bounds.
         """
-        Minv = self._Minv
-        if Minv is None:
-            return None
-        M = Minv @ self.lin.B
-        if self._gain_W is None or not np.array_equal(self._gain_W, W):
-            H = M.T @ W @ M
-            if np.linalg.cond(H) > 1e12:  # Q too weak in the directions the inputs move: no unique optimum
-                return None
-            self._gain = np.asarray(np.linalg.solve(H, M.T @ W), dtype=np.float64)
-            self._gain_W = np.array(W)
-        m = Minv @ (self.lin.c + d)
-        u = self._gain @ (x_ref - m)
-        if (u < self.u_min).any() or (u > self.u_max).any():
-            return None
-        return M @ u + m, u
+        M = self._M
+        if M is not None:
+            same = W is self._gain_of and not W.flags.writeable  # the controller's read-only Q, as every step
+            if not same and (self._gain_W is None or not np.array_equal(self._gain_W, W)):
+                H = M.T @ W @ M
+                # Q too weak in the directions the inputs move: no unique optimum, no closed form
+                self._gain = None if np.linalg.cond(H) > 1e12 else np.asarray(np.linalg.solve(H, M.T @ W), dtype=np.float64)
+                self._gain_W = np.array(W)
+            self._gain_of = W
+            if self._gain is not None:
+                m = self._m0 + self._Minv @ d
+                u = self._gain @ (x_ref - m)
+                x = M @ u + m
+                z = np.concatenate([x, u])
+                if (z >= self.z_min).all() and (z <= self.z_max).all():
+                    return x, u, True
+        return affine_references_target(self.lin, x_ref, d, W, self)
 
     def target(
         self, setpoints: FloatArray, d: FloatArray, guess: tuple[FloatArray, FloatArray] | None = None
-    ) -> tuple[FloatArray, FloatArray] | None:
-        """The exact steady state with ``x_s[:2] = setpoints`` (one matrix-vector product); None if singular."""
-        if self._Jinv is None:
-            return None
-        sol = self._Jinv @ (-(self.lin.c + d) - self._Ar @ setpoints)
-        return np.concatenate([setpoints, sol[: self.nx - 2]]), sol[self.nx - 2 :]
+    ) -> tuple[FloatArray, FloatArray, bool]:
+        """The steady state with ``x_s[:2] = setpoints`` inside the bounds (:func:`~convexmpc.targets.affine_setpoint_target`).
+
+        One matrix-vector product with the cached inverse; the bounded least-squares
+        target when the exact one leaves the bounds (``exact`` False).
+        """
+        return affine_setpoint_target(self.lin, setpoints, d, self, inverse=self._Jinv)
 
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         return np.asarray(x) @ self.lin.A.T + np.asarray(u) @ self.lin.B.T + self.lin.c
@@ -243,6 +257,7 @@ class OffsetFreeMPC:
             )
         self.controller = controller
         self.predictor = predictor_of(controller)
+        self._linearized = isinstance(controller, LTVMPC) and controller.relinearize == "state"
         self.estimator = DisturbanceEKF(self.predictor, estimator)
         self._target: tuple[FloatArray, FloatArray] | None = None
         self._target_ref: FloatArray | None = None
@@ -280,49 +295,50 @@ class OffsetFreeMPC:
         ur = as_vector("u_ref", u_ref, int(self.predictor.nu))
         self.estimator.correct(yv)
         d = self.estimator.d_hat
-        xs, us, exact = self._steady_target(xr, ur, d)
+        x_hat = self.estimator.x_hat
+        # LTV-MPC: the affine model this step predicts with, computed once for target, QP and filter
+        lin = self.controller.linearization(x_hat, ur) if self._linearized else None
+        xs, us, exact = self._steady_target(xr, ur, d, lin)
         self._target_ref = xr
         self._target = (xs, us)
         self.target_exact = exact
         self.controller.set_disturbance(d)
-        sol = self.controller.step(self.estimator.x_hat, xs, us)
-        self._predict(sol.u)
+        sol = self.controller.step(x_hat, xs, us)
+        if lin is not None:
+            self.estimator.predict_linear(lin.predict(x_hat, sol.u), lin.A)
+        else:
+            self.estimator.predict(sol.u)
         return sol
 
-    def _steady_target(self, xr: FloatArray, ur: FloatArray, d: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
-        """Target of this step: the predictor's own fast method where it has one, else the general one.
+    def _steady_target(
+        self, xr: FloatArray, ur: FloatArray, d: FloatArray, lin: AffineModel | None
+    ) -> tuple[FloatArray, FloatArray, bool]:
+        """Target of this step: the steady state of the affine model where there is one, else the general method.
 
-        Warm-started from the previous target while the references it answers are unchanged
-        (all of ``x_ref`` for ``"references"``, the set-points ``x_ref[0:2]`` otherwise).
+        ``lin``: LTV-MPC's model of this step (its steady state is the ZOH model's once the
+        loop is at rest there, which is all offset-freeness needs).  Nonlinear models are
+        warm-started from the previous target while the references it answers are
+        unchanged (all of ``x_ref`` for ``"references"``, the set-points ``x_ref[0:2]``
+        otherwise).
         """
         pred = self.predictor
-        if self.target_mode == "references":
+        refs = self.target_mode == "references"
+        Q = self.controller.problem.Q
+        if lin is not None:
+            if refs:
+                return affine_references_target(lin, xr, d, Q, pred)
+            return affine_setpoint_target(lin, xr[:2], d, pred)
+        if isinstance(pred, AffinePredictor):
+            if refs:
+                return pred.references_target(xr, d, Q)
+            return pred.target(xr[:2], d)
+        if refs:
             same = self._target_ref is not None and np.array_equal(self._target_ref, xr)
             guess = self._target if self._target is not None and same else (xr, ur)
-            Q = self.controller.problem.Q
-            fast = pred.references_target(xr, d, Q) if isinstance(pred, AffinePredictor) else None
-            if fast is not None and within_bounds(pred, *fast):
-                return fast[0], fast[1], True
             return least_squares_target(pred, xr, d, guess, Q)
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
-        closed = None  # affine: closed form; ZOH: Newton on f with E held; otherwise the general method
-        if isinstance(pred, (AffinePredictor, ZOHPredictor)):
+        if isinstance(pred, ZOHPredictor):  # LTV-MPC relinearised along its plan: Newton on f with E held
             closed = pred.target(xr[:2], d, guess)
-        if closed is not None and within_bounds(pred, *closed):
-            return closed[0], closed[1], True
+            if closed is not None and within_bounds(pred, *closed):
+                return closed[0], closed[1], True
         return steady_target(pred, xr[:2], d, guess)
-
-    def _predict(self, u: FloatArray) -> None:
-        """The filter's time update; LTV-MPC's fresh linearisation at the estimate is reused.
-
-        LTV-MPC (``relinearize="state"``, ZOH) has just linearised at ``(x_hat, u_prev)``;
-        its affine model, evaluated at the applied ``u``, is the ZOH prediction from
-        ``x_hat`` to first order in ``u - u_prev`` and is what the controller's QP
-        predicts with, so the filter uses it instead of a second matrix exponential.
-        """
-        c = self.controller
-        lin = c.linear_model if isinstance(c, LTVMPC) and c.relinearize == "state" else None
-        if isinstance(self.predictor, ZOHPredictor) and lin is not None:
-            self.estimator.predict_linear(lin.predict(self.estimator.x_hat, u), lin.A)
-        else:
-            self.estimator.predict(u)

@@ -98,6 +98,11 @@ class SparseQPController:
         self._last_X: FloatArray | None = None
         self._ref_key: tuple[object, ...] | None = None
         self._ref_const = True
+        pr = self.problem
+        # one comparison per bound for a (x_ref, u_ref) pair of vectors; NaN fails it, and so
+        # does inf as long as the bounds are finite (else the full validation runs)
+        self._ref_box = (pr.x_min - 1e-9, pr.x_max + 1e-9, pr.u_min - 1e-9, pr.u_max + 1e-9)
+        self._ref_box_finite = all(np.isfinite(b).all() for b in self._ref_box)
         self._xr = np.zeros((self.horizon + 1, nx))
         self._ur = np.zeros((self.horizon, nu))
         self._cost_const = 0.0
@@ -130,7 +135,7 @@ class SparseQPController:
     def set_disturbance(self, d: ArrayLike) -> None:
         """Predict with ``x_{k+1} = f(x_k, u_k) + d`` from now on (offset-free MPC); ``d`` shape ``(nx,)``."""
         self._d = as_vector("d", d, self.problem.nx).copy()
-        self._write_offsets(self._c)
+        self._write_offsets(None)
 
     @property
     def terminal_weight(self) -> FloatArray:
@@ -204,11 +209,25 @@ class SparseQPController:
         ur_in = np.asarray(u_ref, dtype=np.float64)
         key = (xr_in.shape, xr_in.tobytes(), ur_in.shape, ur_in.tobytes())
         if key != self._ref_key:
-            # bounds are checked on the given arrays (a constant reference is one vector)
-            xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
-            ur = as_trajectory("u_ref", ur_in, N, pr.nu)
-            check_in_box("x_ref", xr_in, pr.x_min, pr.x_max)
-            check_in_box("u_ref", ur_in, pr.u_min, pr.u_max)
+            xlo, xhi, ulo, uhi = self._ref_box
+            if (
+                self._ref_box_finite
+                and xr_in.shape == (pr.nx,)
+                and ur_in.shape == (pr.nu,)
+                and (xr_in >= xlo).all()
+                and (xr_in <= xhi).all()
+                and (ur_in >= ulo).all()
+                and (ur_in <= uhi).all()
+            ):  # the usual case (offset-free MPC's new target every step): two vectors inside the box
+                xr = np.empty((N + 1, pr.nx))
+                xr[:] = xr_in
+                ur = np.empty((N, pr.nu))
+                ur[:] = ur_in
+            else:  # bounds are checked on the given arrays (a constant reference is one vector)
+                xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
+                ur = as_trajectory("u_ref", ur_in, N, pr.nu)
+                check_in_box("x_ref", xr_in, pr.x_min, pr.x_max)
+                check_in_box("u_ref", ur_in, pr.u_min, pr.u_max)
             self._xr, self._ur = xr, ur
             self._ref_const = xr_in.ndim == 1 and ur_in.ndim == 1
             self._ref_key = key
@@ -275,9 +294,11 @@ class SparseQPController:
         self._Px_dirty = True
         self._qN_dirty = True
 
-    def _write_offsets(self, c: FloatArray) -> None:
+    def _write_offsets(self, c: FloatArray | None) -> None:
+        """Write the offsets ``c_k`` (None keeps them) plus the disturbance into ``l, u``."""
         nx, N = self.problem.nx, self.horizon
-        self._c[:] = c
+        if c is not None:
+            self._c[:] = c
         dyn = (self._c + self._d).reshape(-1)
         self._l[nx : nx + N * nx] = -dyn
         self._u[nx : nx + N * nx] = -dyn

@@ -14,7 +14,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = ["least_squares_target", "steady_target", "within_bounds"]
+__all__ = [
+    "affine_references_target",
+    "affine_setpoint_target",
+    "least_squares_target",
+    "steady_target",
+    "within_bounds",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -22,6 +28,132 @@ FloatArray = NDArray[np.float64]
 def within_bounds(model: Any, x: FloatArray, u: FloatArray) -> bool:
     """True if ``x`` and ``u`` are inside the model's state and input bounds."""
     return bool((x >= model.x_min).all() and (x <= model.x_max).all() and (u >= model.u_min).all() and (u <= model.u_max).all())
+
+
+def affine_setpoint_target(
+    lin: Any,
+    setpoints: ArrayLike,
+    d: ArrayLike,
+    bounds: Any,
+    *,
+    inverse: FloatArray | None = None,
+) -> tuple[FloatArray, FloatArray, bool]:
+    r"""Steady state of the affine model ``x+ = A x + B u + c + d`` with ``x[:2] = setpoints``, within bounds.
+
+    The target problem of offset-free linear MPC (Muske & Badgwell 2002):
+
+    .. math::
+
+        x_s = A x_s + B u_s + c + d, \qquad x_{s,1:2} = r
+
+    With as many inputs as set-points it is one linear solve,
+    ``[(A - I)[:, 2:], B] @ (x_s[2:], u_s) = -(c + d) - (A - I)[:, :2] @ r``.  If the
+    system is singular or the solution leaves the state or input bounds, the bounded
+    linear least-squares problem
+
+    .. math::
+
+        \min_{x_{\min} \le x \le x_{\max},\; u_{\min} \le u \le u_{\max}}
+        \|(A - I) x + B u + c + d\|^2 + 10^4 \|x_{1:2} - r\|^2
+
+    is solved instead (BVLS): the set-points as close as the bounds allow, the same
+    problem :func:`steady_target` solves for a nonlinear model, here exact.
+
+    Parameters
+    ----------
+    lin
+        The affine model (``A``, ``B``, ``c``: a :class:`plants.linearization.AffineModel`).
+    setpoints
+        References of the first two states, shape ``(2,)``.
+    d
+        Disturbance estimate, shape ``(nx,)``.
+    bounds
+        Anything with ``x_min``, ``x_max``, ``u_min``, ``u_max`` (the model).
+    inverse
+        The inverse of ``[(A - I)[:, 2:], B]``, cached by a caller whose ``A, B`` do not
+        change (LMPC); None solves the system.
+
+    Returns
+    -------
+    x_s, u_s, exact
+        The target and whether it meets the set-points exactly.
+    """
+    A, B = np.asarray(lin.A), np.asarray(lin.B)
+    r = np.asarray(setpoints, dtype=np.float64)
+    rhs = -(np.asarray(lin.c) + np.asarray(d, dtype=np.float64))
+    nx, nu = B.shape
+    lo, hi = _box_of(bounds)
+    if nu == nx - 2:
+        # (A - I)[:, 2:] = A[:, 2:] - I[:, 2:]; (A - I)[:, :2] r = A[:, :2] r - (r, 0)
+        b = rhs - A[:, :2] @ r
+        b[:2] += r
+        try:
+            if inverse is not None:
+                sol = inverse @ b
+            else:
+                J = np.concatenate([A[:, 2:], B], axis=1)
+                J[2:, : nx - 2] -= np.eye(nx - 2)
+                sol = np.linalg.solve(J, b)
+        except np.linalg.LinAlgError:
+            sol = None
+        if sol is not None:
+            z = np.concatenate([r, sol])
+            if (z >= lo).all() and (z <= hi).all():  # NaN fails both
+                return z[:nx], z[nx:], True
+    sel = np.zeros((2, nx + nu))
+    sel[0, 0] = sel[1, 1] = 100.0
+    M = np.vstack([np.hstack([A - np.eye(nx), B]), sel])
+    z = scipy.optimize.lsq_linear(M, np.r_[rhs, 100.0 * r], bounds=(lo, hi), method="bvls", tol=1e-14).x
+    return np.asarray(z[:nx]), np.asarray(z[nx:]), False
+
+
+def _box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
+    """Bounds of ``z = (x, u)``: ``bounds.z_min, z_max`` where it caches them, else concatenated."""
+    lo = getattr(bounds, "z_min", None)
+    hi = getattr(bounds, "z_max", None)
+    if lo is None or hi is None:
+        lo = np.concatenate([np.asarray(bounds.x_min), np.asarray(bounds.u_min)])
+        hi = np.concatenate([np.asarray(bounds.x_max), np.asarray(bounds.u_max)])
+    return lo, hi
+
+
+def affine_references_target(
+    lin: Any, x_ref: ArrayLike, d: ArrayLike, weight: ArrayLike, bounds: Any
+) -> tuple[FloatArray, FloatArray, bool]:
+    r"""Steady state of ``x+ = A x + B u + c + d`` closest to all of ``x_ref``, inputs in bounds.
+
+    .. math::
+
+        \min_{u_{\min} \le u \le u_{\max}} (x - x^r)^T W (x - x^r)
+        \quad\text{s.t.}\; x = A x + B u + c + d
+
+    The steady states are ``x = M u + m`` with ``M = (I - A)^{-1} B`` and
+    ``m = (I - A)^{-1} (c + d)``, so this is a small box-constrained least-squares problem in
+    ``u`` (closed form when its optimum is inside the box, else BVLS).  If ``I - A`` is
+    singular or the resulting state leaves its bounds,
+    :func:`affine_setpoint_target` for the first two references is returned instead.
+
+    Returns
+    -------
+    x_s, u_s, ok
+        The target and whether it is the least-squares optimum (False: the fallback).
+    """
+    A, B = np.asarray(lin.A), np.asarray(lin.B)
+    xr = np.asarray(x_ref, dtype=np.float64)
+    nx = B.shape[0]
+    try:
+        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64)]))
+    except np.linalg.LinAlgError:
+        Mm = None
+    if Mm is not None:
+        M, m = Mm[:, :-1], Mm[:, -1]
+        u = _box_lsq(M, xr - m, np.asarray(weight, dtype=np.float64), np.asarray(bounds.u_min), np.asarray(bounds.u_max))
+        if u is not None:
+            x = M @ u + m
+            if within_bounds(bounds, x, u):
+                return x, u, True
+    xs, us, _ = affine_setpoint_target(lin, xr[:2], d, bounds)
+    return xs, us, False
 
 
 def steady_target(

@@ -10,6 +10,7 @@ from convexmpc.errors import ConfigurationError, NotFiniteError
 from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.metrics import steady_state_error
 from convexmpc.offset_free import AffinePredictor, OffsetFreeMPC, ZOHPredictor, predictor_of, steady_target
+from convexmpc.targets import affine_references_target, affine_setpoint_target, within_bounds
 from plants import FineEffects, FinePlant, QuadrupleTank
 
 MODEL = QuadrupleTank()
@@ -159,22 +160,53 @@ def test_affine_filter_is_the_limit_of_the_time_varying_kalman_filter() -> None:
     np.testing.assert_allclose(slow.d_hat, fast.d_hat, rtol=0, atol=1e-9)
 
 
-def test_affine_closed_form_target_equals_newton() -> None:
+def test_affine_target_equals_the_general_method() -> None:
+    """Closed form (cached inverse) and its BVLS fallback against Newton and scipy's nonlinear least squares."""
     pred = predictor_of(LMPC(MODEL))
     assert isinstance(pred, AffinePredictor)
     rng = np.random.default_rng(9)
-    for _ in range(20):
-        h = rng.uniform(0.4, 0.8)
+    kinds = set()
+    for _ in range(40):
+        h = rng.uniform(0.3, 0.8)
         r = np.array([h, h + rng.uniform(-0.1, 0.1)])
         d = rng.normal(0.0, 1e-3, 4)
-        closed = pred.target(r, d)
-        assert closed is not None
-        xs, us = closed
-        np.testing.assert_allclose(pred.step(xs, us) + d, xs, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(xs[:2], r)
-        xn, un, exact = steady_target(pred, r, d, MODEL.steady_state(*r))
+        xs, us, exact = pred.target(r, d)
+        xn, un, exact_n = steady_target(pred, r, d, MODEL.steady_state(0.5, 0.5))
+        assert exact == exact_n
+        kinds.add(exact)
+        assert within_bounds(MODEL, xs, us)
         if exact:
+            np.testing.assert_allclose(pred.step(xs, us) + d, xs, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(xs[:2], r)
             np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-9)
+        else:  # the same convex bounded least-squares problem, solved exactly (BVLS) and iteratively (TRF)
+            np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-6)
+    assert kinds == {True, False}, "both the closed form and the fallback must be exercised"
+
+
+@pytest.mark.parametrize("refs", [False, True], ids=["setpoints", "references"])
+def test_ltv_target_is_the_steady_state_of_this_steps_linearisation(refs: bool) -> None:
+    """LTV-MPC+OF: the target is a steady state of the model the QP predicts with, and the filter uses it too."""
+    plant = BiasedPumps()
+    ctrl = OffsetFreeMPC(LTVMPC(MODEL), target="references" if refs else "setpoints")
+    x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
+    W = ctrl.controller.problem.Q
+    x = np.full(4, 0.6)
+    for _ in range(40):
+        sol = ctrl.step(x, x_ref, u_ref)
+        lin = ctrl.controller.linear_model
+        assert lin is not None
+        np.testing.assert_array_equal(lin.x_lin, sol.X[0])  # linearised once, at the estimate
+        d = ctrl.controller.disturbance
+        xs, us = ctrl.target
+        assert within_bounds(MODEL, xs, us)
+        if ctrl.target_exact:
+            np.testing.assert_allclose(lin.predict(xs, us) + d, xs, rtol=0, atol=1e-12)
+        again = affine_references_target(lin, x_ref, d, W, MODEL) if refs else affine_setpoint_target(lin, x_ref[:2], d, MODEL)
+        np.testing.assert_allclose(np.r_[xs, us], np.r_[again[0], again[1]], rtol=0, atol=1e-12)
+        # the filter predicted with the same model and the applied input
+        np.testing.assert_allclose(ctrl.x_hat, lin.predict(sol.X[0], sol.u) + d, rtol=0, atol=1e-15)
+        x = plant.step(x, sol.u)
 
 
 # --------------------------------------------------------------------------------------
