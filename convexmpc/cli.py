@@ -102,6 +102,20 @@ def build_parser() -> argparse.ArgumentParser:
     flt.add_argument("--force", action="store_true", help="allow --json and --markdown to replace existing files")
     flt.add_argument("--progress", action="store_true", help="show a progress bar per run")
 
+    bnd = sub.add_parser(
+        "steady-bound",
+        help="the least 4-tank steady-state error (sse_mm) any controller can reach on the fine plant",
+        description=(
+            "For each set-point segment of the paper's schedule, search the constant pump commands whose steady state "
+            "on the noise-free fine plant has the least mean |h - h_ref| over the four tanks (grids over the input box, "
+            "every run held on the plant until it settles, then Newton on the two levels nearest their references), "
+            "and print them: two pumps cannot set four levels, so no controller's sse_mm goes below this figure. "
+            "About a minute."
+        ),
+    )
+    bnd.add_argument("--json", metavar="PATH", help="also write the bound as JSON to PATH")
+    bnd.add_argument("--force", action="store_true", help="allow --json to replace an existing file")
+
     gen = sub.add_parser(
         "generate-data",
         help="simulate the identification experiment (paper Table 2) on the fine plant and write a data set",
@@ -261,6 +275,33 @@ def _faults(args: argparse.Namespace) -> int:
     return 0
 
 
+def _steady_bound(args: argparse.Namespace) -> int:
+    from convexmpc.io import write_json
+    from plants.mismatch import TABLE3_SETPOINTS
+    from plants.steady_bound import schedule_references, steady_error_bound
+
+    _refuse_existing("--json", args.json, args.force)
+    bound = steady_error_bound(schedule_references(TABLE3_SETPOINTS))
+    print("least steady-state error at constant inputs, noise-free fine plant, paper Table 3 references:")
+    print(bound.table())
+    print("per tank (mm): " + ", ".join(f"h{i + 1} {v:.2f}" for i, v in enumerate(bound.per_tank_mm())))
+    if args.json:
+        data = {
+            "setpoints": [list(sp) for sp in TABLE3_SETPOINTS],
+            "references": bound.references.tolist(),
+            "inputs": bound.inputs.tolist(),
+            "levels": bound.levels.tolist(),
+            "error_mm": bound.error_mm.tolist(),
+            "mean_abs_mm": bound.mean_abs_mm.tolist(),
+            "per_tank_mm": bound.per_tank_mm().tolist(),
+            "sse_mm": bound.sse_mm,
+            "residual": bound.residual.tolist(),
+            "python": platform.python_version(),
+        }
+        print(f"wrote {write_json(args.json, data, overwrite=args.force)}")
+    return 0
+
+
 def _generate(args: argparse.Namespace) -> int:
     from nn.identify import run_generate
 
@@ -322,6 +363,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _compare(args)
         if args.command == "faults":
             return _faults(args)
+        if args.command == "steady-bound":
+            return _steady_bound(args)
         if args.command == "generate-data":
             return _generate(args)
         if args.command == "identify":
