@@ -91,6 +91,11 @@ CONTROLLERS: Mapping[str, tuple[str, Callable[[object, int], Controller]]] = Map
         "ltv+of4": ("LTV-MPC+OF4", _offset_free(_ltvmpc, "references")),
         "nlmpc+of4": ("NLMPC+OF4", _offset_free(_nlmpc, "references")),
         "nnmpc+of4": ("NN-MPC+OF4", _offset_free(_nnmpc, "references")),
+        # ... closest in the mean absolute error (the paper's metric), not in least squares
+        "lmpc+ofl1": ("LMPC+OF-L1", _offset_free(_lmpc, "references-l1")),
+        "ltv+ofl1": ("LTV-MPC+OF-L1", _offset_free(_ltvmpc, "references-l1")),
+        "nlmpc+ofl1": ("NLMPC+OF-L1", _offset_free(_nlmpc, "references-l1")),
+        "nnmpc+ofl1": ("NN-MPC+OF-L1", _offset_free(_nnmpc, "references-l1")),
     }
 )
 

@@ -30,18 +30,19 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
-from convexmpc.solution import Solution
-from convexmpc.targets import (
+from convexmpc.reference_targets import (
+    affine_l1_target,
     affine_references_target,
-    affine_setpoint_target,
+    l1_box,
+    l1_target,
     least_squares_target,
-    steady_target,
-    within_bounds,
 )
+from convexmpc.solution import Solution
+from convexmpc.targets import affine_setpoint_target, steady_target, within_bounds
 from convexmpc.validation import as_vector
 from plants.linearization import AffineModel, linearize_zoh
 
-__all__ = ["AffinePredictor", "OffsetFreeMPC", "ZOHPredictor", "predictor_of", "steady_target"]
+__all__ = ["TARGETS", "AffinePredictor", "OffsetFreeMPC", "ZOHPredictor", "predictor_of", "steady_target"]
 
 FloatArray = NDArray[np.float64]
 
@@ -87,8 +88,9 @@ class AffinePredictor(_Bounds):
         self._gain: FloatArray | None = None
 
     def references_target(self, x_ref: FloatArray, d: FloatArray, W: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
-        """The steady state closest to ``x_ref`` (``W``-weighted) in bounds: :func:`~convexmpc.targets.affine_references_target`.
+        """The steady state closest to ``x_ref`` (``W``-weighted least squares) inside the bounds.
 
+        As :func:`~convexmpc.reference_targets.affine_references_target`, faster:
         ``x = M u + m`` with ``M = (I - A)^{-1} B``, ``m = (I - A)^{-1} (c + d)``; the
         unconstrained optimum ``u = (M^T W M)^{-1} M^T W (x_ref - m)`` with ``M`` and the
         gain cached (per ``W``), and the general function when that leaves the bounds.
@@ -110,6 +112,19 @@ class AffinePredictor(_Bounds):
                 if (z >= self.z_min).all() and (z <= self.z_max).all():
                     return x, u, True
         return affine_references_target(self.lin, x_ref, d, W, self)
+
+    def l1_target(self, x_ref: FloatArray, d: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
+        """The steady state with the least ``w``-weighted absolute distance to ``x_ref``.
+
+        As :func:`~convexmpc.reference_targets.affine_l1_target`, with ``M`` cached: one
+        linear programme over the steady states ``x = M u + m``.
+        """
+        if self._M is not None:
+            m = self._m0 + self._Minv @ d
+            u = l1_box(self._M, m, x_ref, w, self)
+            if u is not None:
+                return self._M @ u + m, u, True
+        return affine_l1_target(self.lin, x_ref, d, w, self)
 
     def target(
         self, setpoints: FloatArray, d: FloatArray, guess: tuple[FloatArray, FloatArray] | None = None
@@ -216,6 +231,10 @@ def predictor_of(controller: Any) -> Any:
     return controller.model
 
 
+#: target modes of :class:`OffsetFreeMPC`
+TARGETS = ("setpoints", "references", "references-l1")
+
+
 class OffsetFreeMPC:
     """Offset-free wrapper: estimator, target calculation and the wrapped controller.
 
@@ -231,8 +250,12 @@ class OffsetFreeMPC:
         ``x_ref[0:2]`` (offset free on the two levels two pumps can set; the other levels
         go where the plant puts them).  ``"references"``: the steady state closest to all
         of ``x_ref`` in the ``Q``-weighted least-squares sense
-        (:func:`convexmpc.targets.least_squares_target`), the best compromise when there
-        are more references than inputs, as in the paper's 4-tank metric.
+        (:func:`convexmpc.reference_targets.least_squares_target`), the best compromise
+        when there are more references than inputs.  ``"references-l1"``: the steady
+        state with the least mean absolute distance to all of ``x_ref``, weighted by the
+        diagonal of ``Q`` (:func:`convexmpc.reference_targets.l1_target`): the optimum of
+        the paper's 4-tank steady-state metric, which usually meets as many references
+        exactly as there are inputs.
 
     Notes
     -----
@@ -248,8 +271,8 @@ class OffsetFreeMPC:
     handles_missing_measurements = True
 
     def __init__(self, controller: Any, estimator: EstimatorSettings | None = None, *, target: str = "setpoints") -> None:
-        if target not in ("setpoints", "references"):
-            raise ConfigurationError(f"target: expected 'setpoints' or 'references', got {target!r}")
+        if target not in TARGETS:
+            raise ConfigurationError(f"target: expected one of {', '.join(map(repr, TARGETS))}, got {target!r}")
         self.target_mode = target
         if not hasattr(controller, "set_disturbance"):
             raise ConfigurationError(
@@ -259,6 +282,7 @@ class OffsetFreeMPC:
         self.predictor = predictor_of(controller)
         self._linearized = isinstance(controller, LTVMPC) and controller.relinearize == "state"
         self.estimator = DisturbanceEKF(self.predictor, estimator)
+        self._l1_weight = np.diag(controller.problem.Q).copy() if target == "references-l1" else np.zeros(0)
         self._target: tuple[FloatArray, FloatArray] | None = None
         self._target_ref: FloatArray | None = None
         self.target_exact = True
@@ -322,19 +346,26 @@ class OffsetFreeMPC:
         otherwise).
         """
         pred = self.predictor
-        refs = self.target_mode == "references"
+        mode = self.target_mode
         Q = self.controller.problem.Q
+        w = self._l1_weight
         if lin is not None:
-            if refs:
+            if mode == "references":
                 return affine_references_target(lin, xr, d, Q, pred)
+            if mode == "references-l1":
+                return affine_l1_target(lin, xr, d, w, pred)
             return affine_setpoint_target(lin, xr[:2], d, pred)
         if isinstance(pred, AffinePredictor):
-            if refs:
+            if mode == "references":
                 return pred.references_target(xr, d, Q)
+            if mode == "references-l1":
+                return pred.l1_target(xr, d, w)
             return pred.target(xr[:2], d)
-        if refs:
+        if mode != "setpoints":
             same = self._target_ref is not None and np.array_equal(self._target_ref, xr)
             guess = self._target if self._target is not None and same else (xr, ur)
+            if mode == "references-l1":
+                return l1_target(pred, xr, d, guess, w)
             return least_squares_target(pred, xr, d, guess, Q)
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
         if isinstance(pred, ZOHPredictor):  # LTV-MPC relinearised along its plan: Newton on f with E held

@@ -1,7 +1,9 @@
 """Steady-state targets of a model: ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d``.
 
 Used by offset-free MPC (:mod:`convexmpc.offset_free`, with the disturbance estimate) and
-by NN-MPC's ``target="model"`` option (the network's own equilibrium, ``d = 0``).
+by NN-MPC's ``target="model"`` option (the network's own equilibrium, ``d = 0``).  These
+targets meet the set-points ``x_s[:2]``; :mod:`convexmpc.reference_targets` has the
+steady states closest to all references (least squares, least absolute error).
 """
 
 from __future__ import annotations
@@ -14,13 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = [
-    "affine_references_target",
-    "affine_setpoint_target",
-    "least_squares_target",
-    "steady_target",
-    "within_bounds",
-]
+__all__ = ["affine_setpoint_target", "steady_target", "within_bounds"]
 
 FloatArray = NDArray[np.float64]
 
@@ -117,45 +113,6 @@ def _box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
     return lo, hi
 
 
-def affine_references_target(
-    lin: Any, x_ref: ArrayLike, d: ArrayLike, weight: ArrayLike, bounds: Any
-) -> tuple[FloatArray, FloatArray, bool]:
-    r"""Steady state of ``x+ = A x + B u + c + d`` closest to all of ``x_ref``, inputs in bounds.
-
-    .. math::
-
-        \min_{u_{\min} \le u \le u_{\max}} (x - x^r)^T W (x - x^r)
-        \quad\text{s.t.}\; x = A x + B u + c + d
-
-    The steady states are ``x = M u + m`` with ``M = (I - A)^{-1} B`` and
-    ``m = (I - A)^{-1} (c + d)``, so this is a small box-constrained least-squares problem in
-    ``u`` (closed form when its optimum is inside the box, else BVLS).  If ``I - A`` is
-    singular or the resulting state leaves its bounds,
-    :func:`affine_setpoint_target` for the first two references is returned instead.
-
-    Returns
-    -------
-    x_s, u_s, ok
-        The target and whether it is the least-squares optimum (False: the fallback).
-    """
-    A, B = np.asarray(lin.A), np.asarray(lin.B)
-    xr = np.asarray(x_ref, dtype=np.float64)
-    nx = B.shape[0]
-    try:
-        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64)]))
-    except np.linalg.LinAlgError:
-        Mm = None
-    if Mm is not None:
-        M, m = Mm[:, :-1], Mm[:, -1]
-        u = _box_lsq(M, xr - m, np.asarray(weight, dtype=np.float64), np.asarray(bounds.u_min), np.asarray(bounds.u_max))
-        if u is not None:
-            x = M @ u + m
-            if within_bounds(bounds, x, u):
-                return x, u, True
-    xs, us, _ = affine_setpoint_target(lin, xr[:2], d, bounds)
-    return xs, us, False
-
-
 def steady_target(
     model: Any,
     setpoints: ArrayLike,
@@ -238,103 +195,3 @@ def steady_target(
     bounds = (np.concatenate([x_lo, u_lo]), np.concatenate([x_hi, u_hi]))
     sol = scipy.optimize.least_squares(residual, z0, jac=jacobian, bounds=bounds, xtol=1e-12, ftol=1e-12)
     return sol.x[:nx], sol.x[nx:], False
-
-
-def least_squares_target(
-    model: Any,
-    x_ref: ArrayLike,
-    d: ArrayLike,
-    guess: tuple[FloatArray, FloatArray],
-    weight: ArrayLike,
-    *,
-    iterations: int = 3,
-    tol: float = 1e-10,
-) -> tuple[FloatArray, FloatArray, bool]:
-    r"""Steady state closest to *all* references: ``min (x - x_ref)^T W (x - x_ref)`` s.t. ``x = f(x, u) + d``.
-
-    For a plant with fewer inputs than references (two pumps, four levels) the references
-    cannot all be met; this is the best compromise at steady state in the weighted
-    least-squares sense (``W`` the MPC's state weight ``Q``), inside the input bounds.
-
-    Gauss-Newton on ``u``: at the current point the steady-state condition is linearised,
-    ``x = M u + m`` with ``M = (I - A)^{-1} B``, the weighted problem in ``u`` is solved
-    over the input box (closed form when the unconstrained optimum is inside, else
-    :func:`scipy.optimize.lsq_linear`), and ``x`` is brought back to the exact steady
-    state of ``u`` by Newton.  With exact Jacobians a fixed point satisfies the first-order
-    conditions of the problem (LTV-MPC's ZOH predictor leaves out ``dE/dx f``, which
-    moves its fixed point by ~1e-4 m³/h in ``u`` for a 2 mm disturbance); warm-started
-    from the previous step's target one or two iterations suffice.  Where it fails (a
-    singular system, a Newton solve that does not converge) or the state leaves its
-    bounds, :func:`steady_target` for the first two references is used instead, so the
-    result is always a steady state of the model.
-
-    Returns
-    -------
-    x_s, u_s, ok
-        The target and whether the iteration converged inside the bounds.
-    """
-    xr = np.asarray(x_ref, dtype=np.float64)
-    dv = np.asarray(d, dtype=np.float64)
-    W = np.asarray(weight, dtype=np.float64)
-    nx = int(model.nx)
-    eye = np.eye(nx)
-    x = np.array(guess[0], dtype=np.float64)
-    u = np.array(guess[1], dtype=np.float64)
-    u_lo, u_hi = np.asarray(model.u_min), np.asarray(model.u_max)
-    affine = bool(getattr(model, "affine", False))
-    ok = False
-    steady = False  # (x, u) is an exact steady state (not just the guess)
-    for _ in range(iterations):
-        f, A, B = step_and_jacobians(model, x, u)
-        try:
-            inv = np.linalg.inv(eye - A)
-        except np.linalg.LinAlgError:
-            break
-        M = inv @ B
-        m = inv @ (f - A @ x - B @ u + dv)
-        u_new = _box_lsq(M, xr - m, W, u_lo, u_hi)
-        if u_new is None:
-            break
-        x_new = M @ u_new + m
-        if affine:  # the linearisation is the model: exact in one iteration
-            x, u, ok, steady = x_new, u_new, True, True
-            break
-        converged = False
-        for _ in range(20):  # exact steady state of u_new: x = f(x, u) + d
-            f, A, _ = step_and_jacobians(model, x_new, u_new)
-            res = f + dv - x_new
-            if np.abs(res).max() < tol:
-                converged = True
-                break
-            try:
-                x_new = x_new - np.linalg.solve(A - eye, res)
-            except np.linalg.LinAlgError:
-                break
-            if not np.isfinite(x_new).all():
-                break
-        if not converged:
-            break
-        moved = max(np.abs(u_new - u).max(), np.abs(x_new - x).max())
-        x, u, steady = x_new, u_new, True
-        if moved < 1e-9:
-            ok = True
-            break
-    if steady and within_bounds(model, x, u):  # u is in its box by construction
-        return x, u, ok
-    xs, us, _ = steady_target(model, xr[:2], dv, guess)
-    return xs, us, False
-
-
-def _box_lsq(M: FloatArray, r: FloatArray, W: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray | None:
-    """``argmin_u (M u - r)^T W (M u - r)`` over ``lo <= u <= hi`` (None if ``M^T W M`` is singular)."""
-    H = M.T @ W @ M
-    g = M.T @ W @ r
-    try:
-        u = np.linalg.solve(H, g)
-    except np.linalg.LinAlgError:
-        return None
-    if (u >= lo).all() and (u <= hi).all():
-        return np.asarray(u)
-    L = np.linalg.cholesky(0.5 * (W + W.T) + 1e-15 * np.eye(W.shape[0])).T  # W = L^T L
-    sol = scipy.optimize.lsq_linear(L @ M, L @ r, bounds=(lo, hi), method="bvls", tol=1e-14)
-    return np.asarray(sol.x)

@@ -201,41 +201,56 @@ def _polish(
     hi: FloatArray,
     tol: float,
     max_time: float,
-    iterations: int = 6,
+    iterations: int = 8,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Newton on the two levels closest to their references, kept where it lowers the mean error.
+    """Newton on every pair of levels from the grid's best point, kept where it lowers the mean error.
 
     A minimum of a sum of ``|h_i(u) - r_i|`` over two inputs lies, as a rule, where two of
     the terms vanish: the grid finds the neighbourhood, Newton (steady-state Jacobian by
     finite differences, every run on the plant) the point, beyond the grid's resolution.
+    Each of the six pairs is tried (all at once), since the grid's best point need not
+    show which two terms vanish at the minimum.
     """
     rows = refs.shape[0]
-    idx = np.arange(rows)
-    pair = np.argsort(np.abs(h - refs), axis=1)[:, :2]  # (R, 2) the two nearly met levels
+    pairs = np.array([(i, j) for i in range(4) for j in range(i + 1, 4)])  # (6, 2)
+    P = len(pairs)
+    # one Newton run per (row, pair): rows repeated P times
+    R = np.repeat(refs, P, axis=0)
+    pair = np.tile(pairs, (rows, 1))
+    uu, hh = np.repeat(u, P, axis=0), np.repeat(h, P, axis=0)
+    n = rows * P
+    idx = np.arange(n)
+    best_u, best_h, best_res = u.copy(), h.copy(), res.copy()
     best_err = np.abs(h - refs).mean(axis=1)
-    best = (u.copy(), h.copy(), res.copy())
     step = 1e-4
     for _ in range(iterations):
-        probe = np.concatenate([u, u + np.array([step, 0.0]), u + np.array([0.0, step])])  # (3R, 2)
-        hp, rp = _settle(sim, probe, np.concatenate([h, h, h]), tol, max_time)
-        h0, h1, h2 = hp[:rows], hp[rows : 2 * rows], hp[2 * rows :]
-        J = np.stack([(h1 - h0) / step, (h2 - h0) / step], axis=2)  # (R, 4, 2)
-        err = np.abs(h0 - refs).mean(axis=1)
-        better = err < best_err
-        best_err = np.where(better, err, best_err)
-        best = (
-            np.where(better[:, None], u, best[0]),
-            np.where(better[:, None], h0, best[1]),
-            np.where(better, rp[:rows], best[2]),
+        probe = np.concatenate([uu, uu + np.array([step, 0.0]), uu + np.array([0.0, step])])  # (3n, 2)
+        hp, rp = _settle(sim, probe, np.concatenate([hh, hh, hh]), tol, max_time)
+        h0 = hp[:n]
+        err = np.abs(h0 - R).mean(axis=1).reshape(rows, P)
+        k = err.argmin(axis=1)
+        pick = np.arange(rows) * P + k
+        better = err[np.arange(rows), k] < best_err
+        best_err = np.where(better, err[np.arange(rows), k], best_err)
+        best_u = np.where(better[:, None], uu[pick], best_u)
+        best_h = np.where(better[:, None], h0[pick], best_h)
+        best_res = np.where(better, rp[pick], best_res)
+        J = np.stack([(hp[n : 2 * n] - h0) / step, (hp[2 * n :] - h0) / step], axis=2)  # (n, 4, 2)
+        Jp = J[idx[:, None], pair]  # (n, 2, 2)
+        gap = (h0 - R)[idx[:, None], pair]  # (n, 2)
+        det = Jp[:, 0, 0] * Jp[:, 1, 1] - Jp[:, 0, 1] * Jp[:, 1, 0]
+        safe = np.abs(det) > 1e-12
+        det = np.where(safe, det, 1.0)
+        du = (
+            np.stack(
+                [-(Jp[:, 1, 1] * gap[:, 0] - Jp[:, 0, 1] * gap[:, 1]), -(-Jp[:, 1, 0] * gap[:, 0] + Jp[:, 0, 0] * gap[:, 1])],
+                axis=1,
+            )
+            / det[:, None]
         )
-        Jp = J[idx[:, None], pair]  # (R, 2, 2)
-        gap = (h0 - refs)[idx[:, None], pair]  # (R, 2)
-        try:
-            du = np.linalg.solve(Jp, -gap[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            break
-        u, h = np.clip(u + du, lo, hi), h0
-    return best
+        uu = np.clip(uu + np.where(safe[:, None], du, 0.0), lo, hi)
+        hh = h0
+    return best_u, best_h, best_res
 
 
 def schedule_references(setpoints: Sequence[tuple[float, float]]) -> FloatArray:

@@ -10,7 +10,8 @@ from convexmpc.errors import ConfigurationError, NotFiniteError
 from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.metrics import steady_state_error
 from convexmpc.offset_free import AffinePredictor, OffsetFreeMPC, ZOHPredictor, predictor_of, steady_target
-from convexmpc.targets import affine_references_target, affine_setpoint_target, within_bounds
+from convexmpc.reference_targets import affine_references_target
+from convexmpc.targets import affine_setpoint_target, within_bounds
 from plants import FineEffects, FinePlant, QuadrupleTank
 
 MODEL = QuadrupleTank()
@@ -309,7 +310,7 @@ def _slsqp_target(model, xr, d, guess, W):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("which", ["affine", "rk4"])
 def test_least_squares_target_matches_nlp_oracle(which: str) -> None:
-    from convexmpc.targets import least_squares_target
+    from convexmpc.reference_targets import least_squares_target
 
     model = predictor_of(LMPC(MODEL)) if which == "affine" else MODEL
     W = np.eye(4)
@@ -350,7 +351,7 @@ def test_offset_free_target_option_is_validated() -> None:
 
 def test_least_squares_target_is_always_a_steady_state() -> None:
     """A weight too weak to fix the inputs (rank 1 < 2 inputs) falls back to the set-point target, never to the guess."""
-    from convexmpc.targets import least_squares_target
+    from convexmpc.reference_targets import least_squares_target
 
     xr, ur = MODEL.steady_state(0.5, 0.75)
     xr = xr + np.array([0.0, 0.0, 0.1, -0.3])

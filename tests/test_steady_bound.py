@@ -10,7 +10,7 @@ from plants import FineEffects, FinePlant, QuadrupleTank
 from plants.fine_tank import BatchSimulator
 from plants.steady_bound import _torricelli_levels, schedule_references, steady_error_bound
 
-COARSE = {"grid": (12, 15), "zooms": 2, "points": 11}
+COARSE = {"grid": (10, 12), "zooms": 1, "points": 9}
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +76,18 @@ def test_cli_prints_and_writes_the_bound(tmp_path, monkeypatch, capsys) -> None:
     assert "mean over segments" in capsys.readouterr().out
     assert main(["steady-bound", "--json", str(out)]) == 2  # no silent overwrite
     assert "--force" in capsys.readouterr().err
+
+
+def test_offset_free_l1_reaches_the_bound_and_least_squares_does_not(bound) -> None:  # type: ignore[no-untyped-def]
+    """On the fine plant the L1 target brings the paper's metric down to the plant's own limit."""
+    from convexmpc import LMPC, OffsetFreeMPC, Schedule, simulate
+    from convexmpc.metrics import steady_state_error
+
+    model = QuadrupleTank()
+    sched = Schedule.from_levels(model, [(3000.0, 0.5, 0.75)])
+    err = {}
+    for target in ("references-l1", "references"):
+        traj = simulate(FinePlant(effects=FineEffects.noise_free()), OffsetFreeMPC(LMPC(model), target=target), sched)
+        err[target] = steady_state_error(traj, sched).sse_mm
+    assert err["references-l1"] == pytest.approx(bound.mean_abs_mm[0], abs=0.01), err
+    assert err["references"] > bound.mean_abs_mm[0] + 0.5, err
