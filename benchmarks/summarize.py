@@ -32,7 +32,7 @@ RATIOS = [
 #: peer timed on the same samples in between (``conftest.run_paired``, row "<name> plain").
 SLOWDOWNS = [
     (f"test_offset_free{suffix}_step[{n}] plain", f"test_offset_free{suffix}_step[{n}]", 1.5)
-    for suffix in ("", "_references")
+    for suffix in ("", "_references", "_l1")
     for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
 ]
 

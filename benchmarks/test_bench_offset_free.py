@@ -75,3 +75,12 @@ def test_offset_free_references_step(benchmark, plant: QuadrupleTank, name: str)
     rec = _own_loop(plant, name, "references")
     ctrl = OffsetFreeMPC(FACTORIES[name](plant), target="references")
     run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("name", list(FACTORIES))
+@pytest.mark.benchmark(group="offset-free")
+def test_offset_free_l1_step(benchmark, plant: QuadrupleTank, name: str) -> None:  # type: ignore[no-untyped-def]
+    """``target="references-l1"``: the steady state with the least mean absolute error to all four references."""
+    rec = _own_loop(plant, name, "references-l1")
+    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target="references-l1")
+    run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]

@@ -31,11 +31,13 @@ from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
 from convexmpc.reference_targets import (
+    L1Memo,
     affine_l1_target,
     affine_references_target,
     l1_box,
     l1_target,
     least_squares_target,
+    vertex_geometry,
 )
 from convexmpc.solution import Solution
 from convexmpc.targets import affine_setpoint_target, steady_target, within_bounds
@@ -113,7 +115,9 @@ class AffinePredictor(_Bounds):
                     return x, u, True
         return affine_references_target(self.lin, x_ref, d, W, self)
 
-    def l1_target(self, x_ref: FloatArray, d: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, bool]:
+    def l1_target(
+        self, x_ref: FloatArray, d: FloatArray, w: FloatArray, memo: L1Memo | None = None
+    ) -> tuple[FloatArray, FloatArray, bool]:
         """The steady state with the least ``w``-weighted absolute distance to ``x_ref``.
 
         As :func:`~convexmpc.reference_targets.affine_l1_target`, with ``M`` cached: one
@@ -121,7 +125,10 @@ class AffinePredictor(_Bounds):
         """
         if self._M is not None:
             m = self._m0 + self._Minv @ d
-            u = l1_box(self._M, m, x_ref, w, self)
+            memo = memo if memo is not None else L1Memo()
+            if memo.fixed_M is not self._M:
+                memo.fixed_M, memo.geometry = self._M, vertex_geometry(self._M)
+            u = l1_box(self._M, m, x_ref, w, self, memo=memo)
             if u is not None:
                 return self._M @ u + m, u, True
         return affine_l1_target(self.lin, x_ref, d, w, self)
@@ -283,6 +290,7 @@ class OffsetFreeMPC:
         self._linearized = isinstance(controller, LTVMPC) and controller.relinearize == "state"
         self.estimator = DisturbanceEKF(self.predictor, estimator)
         self._l1_weight = np.diag(controller.problem.Q).copy() if target == "references-l1" else np.zeros(0)
+        self._l1_memo = L1Memo()  # warm start of the L1 target's linear programme
         self._target: tuple[FloatArray, FloatArray] | None = None
         self._target_ref: FloatArray | None = None
         self.target_exact = True
@@ -310,6 +318,7 @@ class OffsetFreeMPC:
         self._target = None
         self._target_ref = None
         self.target_exact = True
+        self._l1_memo = L1Memo()
 
     def step(self, y: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
         """Estimate, compute the target, control, predict (see the class docstring)."""
@@ -353,19 +362,19 @@ class OffsetFreeMPC:
             if mode == "references":
                 return affine_references_target(lin, xr, d, Q, pred)
             if mode == "references-l1":
-                return affine_l1_target(lin, xr, d, w, pred)
+                return affine_l1_target(lin, xr, d, w, pred, memo=self._l1_memo)
             return affine_setpoint_target(lin, xr[:2], d, pred)
         if isinstance(pred, AffinePredictor):
             if mode == "references":
                 return pred.references_target(xr, d, Q)
             if mode == "references-l1":
-                return pred.l1_target(xr, d, w)
+                return pred.l1_target(xr, d, w, self._l1_memo)
             return pred.target(xr[:2], d)
         if mode != "setpoints":
             same = self._target_ref is not None and np.array_equal(self._target_ref, xr)
             guess = self._target if self._target is not None and same else (xr, ur)
             if mode == "references-l1":
-                return l1_target(pred, xr, d, guess, w)
+                return l1_target(pred, xr, d, guess, w, memo=self._l1_memo)
             return least_squares_target(pred, xr, d, guess, Q)
         guess = self._target if self._target is not None and np.array_equal(self._target[0][:2], xr[:2]) else (xr, ur)
         if isinstance(pred, ZOHPredictor):  # LTV-MPC relinearised along its plan: Newton on f with E held

@@ -86,6 +86,11 @@ class SparseQPController:
         self._P_terminal = self.problem.check_terminal(P)
         self._Px = self.layout.cost_data(self._P_terminal)
         self._q = np.zeros(self.layout.n)
+        lay = self.layout
+        self._q_stage_x = self._q[: self.horizon * nx].reshape(self.horizon, nx)  # views of q, stage by stage
+        self._q_stage_u = self._q[lay.n_states : lay.n_states + self.horizon * nu].reshape(self.horizon, nu)
+        if self.problem.soft is not None:  # the slacks' linear penalty, constant
+            self._q[lay.n_states + self.horizon * nu :] = 0.5 * self.problem.soft.l1
         x_guess = np.clip(np.zeros(nx), self.problem.x_min, self.problem.x_max)
         self._l, self._u = self.layout.bounds(x_guess, self._c)
         A_mat = self.layout.A_pattern.copy()
@@ -312,12 +317,15 @@ class SparseQPController:
         nx = pr.nx
         if self._q_dirty:  # references changed: the whole linear cost
             xr, ur = self._xr, self._ur
-            self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
             # constant of the cost (stage part), to report the paper's objective from OSQP's
-            if self._ref_const:  # one vector each, held over the horizon
+            if self._ref_const:  # one vector each, held over the horizon: write -Q x_r, -R u_r into views of q
                 x0r, u0r = xr[0], ur[0]
-                self._cost_const_stages = N * float(x0r @ pr.Q @ x0r + u0r @ pr.R @ u0r)
+                qx, qu = pr.Q @ x0r, pr.R @ u0r
+                self._q_stage_x[:] = -qx
+                self._q_stage_u[:] = -qu
+                self._cost_const_stages = N * float(x0r @ qx + u0r @ qu)
             else:
+                self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
                 self._cost_const_stages = float(((xr[:N] @ pr.Q) * xr[:N]).sum() + ((ur @ pr.R) * ur).sum())
             self._qN_dirty = True
         if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only

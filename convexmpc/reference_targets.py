@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,11 +23,13 @@ from convexmpc.targets import affine_setpoint_target, steady_target, within_boun
 from plants.protocol import step_and_jacobians
 
 __all__ = [
+    "L1Memo",
     "affine_l1_target",
     "affine_references_target",
     "l1_box",
     "l1_target",
     "least_squares_target",
+    "vertex_geometry",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -184,6 +187,7 @@ def l1_target(
     *,
     iterations: int = 6,
     tol: float = 1e-10,
+    memo: L1Memo | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
     r"""Steady state with the least weighted mean absolute distance to *all* references.
 
@@ -199,22 +203,23 @@ def l1_target(
     to the exact steady state of the new ``u``; the optimum of the LP is, as a rule, a
     point where as many distances vanish as there are inputs, so near the solution the
     iteration is Newton's method on those equations.  Fallback and return values as
-    :func:`least_squares_target`.
+    :func:`least_squares_target`; ``memo`` as :func:`l1_box`.
     """
     w = np.asarray(weight, dtype=np.float64)
     if w.ndim == 2:
         w = np.diag(w).copy()
-    return _steady_compromise(model, x_ref, d, guess, lambda M, m, xr: l1_box(M, m, xr, w, model), iterations, tol)
+    return _steady_compromise(model, x_ref, d, guess, lambda M, m, xr: l1_box(M, m, xr, w, model, memo=memo), iterations, tol)
 
 
 def affine_l1_target(
-    lin: Any, x_ref: ArrayLike, d: ArrayLike, weight: ArrayLike, bounds: Any
+    lin: Any, x_ref: ArrayLike, d: ArrayLike, weight: ArrayLike, bounds: Any, *, memo: L1Memo | None = None
 ) -> tuple[FloatArray, FloatArray, bool]:
     """:func:`l1_target` for the affine model ``x+ = A x + B u + c + d`` (one linear programme, exact).
 
     The steady states are ``x = M u + m`` with ``M = (I - A)^{-1} B``,
     ``m = (I - A)^{-1} (c + d)``; if ``I - A`` is singular or no steady state meets the
-    bounds, :func:`affine_setpoint_target` is returned instead (``ok`` False).
+    bounds, :func:`affine_setpoint_target` is returned instead (``ok`` False).  ``memo`` as
+    :func:`l1_box`.
     """
     A, B = np.asarray(lin.A), np.asarray(lin.B)
     nx = B.shape[0]
@@ -228,43 +233,153 @@ def affine_l1_target(
         Mm = None
     if Mm is not None:
         M, m = Mm[:, :-1], Mm[:, -1]
-        u = l1_box(M, m, xr, w, bounds)
+        u = l1_box(M, m, xr, w, bounds, memo=memo)
         if u is not None:
             return M @ u + m, u, True
     xs, us, _ = affine_setpoint_target(lin, xr[:2], d, bounds)
     return xs, us, False
 
 
-def l1_box(M: FloatArray, m: FloatArray, x_ref: FloatArray, w: FloatArray, bounds: Any) -> FloatArray | None:
+@dataclass
+class L1Memo:
+    """What :func:`l1_box` keeps between calls of one controller (a cache, not a setting).
+
+    Attributes
+    ----------
+    pair : tuple of int, or None
+        The two reference lines whose intersection was optimal last time.
+    geometry : VertexGeometry or None
+        :func:`vertex_geometry` of ``fixed_M``.
+    fixed_M : ndarray or None
+        The ``M`` the geometry belongs to (LMPC's, which does not change).
+    """
+
+    pair: tuple[int, int] | None = None
+    geometry: VertexGeometry | None = None
+    fixed_M: FloatArray | None = None
+
+
+def l1_box(
+    M: FloatArray, m: FloatArray, x_ref: FloatArray, w: FloatArray, bounds: Any, *, memo: L1Memo | None = None
+) -> FloatArray | None:
     r"""``argmin_u sum_i w_i |M_i u + m_i - x^r_i|`` over the input box and the state bounds on ``M u + m``.
 
     A linear programme.  With two inputs it is solved exactly by enumeration: its optimum
     is a vertex of the arrangement of the lines ``M_i u + m_i = x^r_i`` (where a term's
     sign changes) and of the bound lines, so every pairwise intersection inside the
-    bounds is evaluated (at most 120 for four states) and the best kept; with more inputs
-    by :func:`scipy.optimize.linprog` (HiGHS).  None if no input meets the state bounds.
+    bounds is evaluated and the best kept: first without the state bounds (28 points for
+    four states; that optimum is the answer when it meets them), else with them (120);
+    with more inputs by :func:`scipy.optimize.linprog` (HiGHS).  None if no input meets
+    the state bounds.
+
+    ``memo`` (an :class:`L1Memo` kept by the caller) makes repeated calls cheap: the
+    vertex of last time's two reference lines is tried first and taken when the LP's
+    optimality conditions certify it (:func:`_certified`: inside the bounds, and
+    multipliers ``|lambda| <= w`` of its two lines balance the gradient of the other terms),
+    and the geometry of an ``M`` that does not change is kept.
     """
     _, nu = M.shape
     ulo, uhi = np.asarray(bounds.u_min, dtype=np.float64), np.asarray(bounds.u_max, dtype=np.float64)
     xlo, xhi = np.asarray(bounds.x_min, dtype=np.float64), np.asarray(bounds.x_max, dtype=np.float64)
     if nu != 2:
         return _l1_linprog(M, m, x_ref, w, ulo, uhi, xlo, xhi)
-    # First without the state bounds (the residual and input-bound lines only): if that
-    # optimum meets the state bounds it is the optimum; otherwise all lines.
-    lines = np.vstack([M, _EYE2, _EYE2])  # a . u = b
+    if memo is not None and memo.pair is not None:
+        u = _certified(M, m, x_ref, w, memo.pair, ulo, uhi, xlo, xhi)
+        if u is not None:
+            return u
+    if memo is not None and memo.fixed_M is M and memo.geometry is not None:
+        geom = memo.geometry
+    else:
+        geom = vertex_geometry(M)
     rhs = np.concatenate([x_ref - m, ulo, uhi])
-    u = _best_vertex(lines, rhs, M, m, x_ref, w, ulo, uhi, None)
+    u, k = _best_vertex(geom, rhs, M, m, x_ref, w, ulo, uhi, None)
+    if memo is not None:
+        nx = M.shape[0]
+        memo.pair = (int(geom[0][k]), int(geom[1][k])) if u is not None and geom[1][k] < nx else None
     if u is not None:
         x = M @ u + m
         if (x >= xlo - 1e-10).all() and (x <= xhi + 1e-10).all():
             return u
-    lines = np.vstack([lines, M, M])
+    full = vertex_geometry(M, state_bounds=True)
     rhs = np.concatenate([rhs, xlo - m, xhi - m])  # an infinite bound gives no vertex
-    return _best_vertex(lines, rhs, M, m, x_ref, w, ulo, uhi, (xlo, xhi))
+    return _best_vertex(full, rhs, M, m, x_ref, w, ulo, uhi, (xlo, xhi))[0]
+
+
+def _certified(
+    M: FloatArray,
+    m: FloatArray,
+    x_ref: FloatArray,
+    w: FloatArray,
+    pair: tuple[int, int],
+    ulo: FloatArray,
+    uhi: FloatArray,
+    xlo: FloatArray,
+    xhi: FloatArray,
+) -> FloatArray | None:
+    """The intersection of reference lines ``pair`` if it is optimal for :func:`l1_box`, else None.
+
+    Strictly inside the input and state bounds, the optimality condition of
+    ``sum_k w_k |M_k u + m_k - r_k|`` at a point where terms ``i, j`` vanish and no other
+    does is ``lambda_i M_i + lambda_j M_j = -sum_{k != i, j} w_k sign(res_k) M_k`` with
+    ``|lambda_i| <= w_i``, ``|lambda_j| <= w_j`` (0 in the subdifferential).  Any other case
+    returns None and the caller enumerates.
+    """
+    i, j = pair
+    # a handful of numbers: plain Python floats are several times faster than numpy calls here
+    Ml, ml, rl, wl = M.tolist(), m.tolist(), x_ref.tolist(), w.tolist()
+    (p00, p01), (p10, p11) = Ml[i], Ml[j]
+    det = p00 * p11 - p01 * p10
+    if abs(det) < 1e-14 * max(1.0, abs(p00 * p11), abs(p01 * p10)):
+        return None
+    bi, bj = rl[i] - ml[i], rl[j] - ml[j]
+    u0, u1 = (bi * p11 - p01 * bj) / det, (p00 * bj - bi * p10) / det
+    t = 1e-9
+    if not (ulo[0] + t < u0 < uhi[0] - t and ulo[1] + t < u1 < uhi[1] - t):
+        return None
+    g0 = g1 = 0.0
+    for k, (a0, a1) in enumerate(Ml):
+        xk = a0 * u0 + a1 * u1 + ml[k]
+        if not (xlo[k] + t < xk < xhi[k] - t):
+            return None
+        if k in (i, j):
+            continue
+        res = xk - rl[k]
+        if abs(res) < 1e-12:  # degenerate: a third term vanishes too
+            return None
+        sw = wl[k] if res > 0.0 else -wl[k]
+        g0 += sw * a0
+        g1 += sw * a1
+    # lambda solves P^T lambda = -g
+    lam0 = (-g0 * p11 + p10 * g1) / det
+    lam1 = (-p00 * g1 + g0 * p01) / det
+    if abs(lam0) <= wl[i] and abs(lam1) <= wl[j]:
+        return np.array([u0, u1])
+    return None
+
+
+#: ``(i, j, Ci, Cj)``: line pairs and the coefficients of their intersections ``U = rhs_i Ci + rhs_j Cj``
+VertexGeometry = tuple[NDArray[np.intp], NDArray[np.intp], FloatArray, FloatArray]
+
+
+def vertex_geometry(M: FloatArray, *, state_bounds: bool = False) -> VertexGeometry:
+    """Pairwise intersections of the lines of :func:`l1_box` (two inputs), up to their right-hand sides.
+
+    The lines are ``M_i u`` (references), the input bounds ``u_k`` twice, and with
+    ``state_bounds`` ``M_i u`` twice more; parallel pairs get infinite coefficients
+    (their "intersection" fails every bound).
+    """
+    lines = np.vstack([M, _EYE2, _EYE2, M, M] if state_bounds else [M, _EYE2, _EYE2])
+    i, j = _pairs(lines.shape[0])
+    a0, a1, b0, b1 = lines[i, 0], lines[i, 1], lines[j, 0], lines[j, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):  # parallel: inf or NaN (0 * inf)
+        inv_det = 1.0 / (a0 * b1 - a1 * b0)
+        Ci = np.stack([b1 * inv_det, -b0 * inv_det], axis=1)
+        Cj = np.stack([-a1 * inv_det, a0 * inv_det], axis=1)
+    return i, j, Ci, Cj
 
 
 def _best_vertex(
-    lines: FloatArray,
+    geom: VertexGeometry,
     rhs: FloatArray,
     M: FloatArray,
     m: FloatArray,
@@ -273,23 +388,21 @@ def _best_vertex(
     ulo: FloatArray,
     uhi: FloatArray,
     x_bounds: tuple[FloatArray, FloatArray] | None,
-) -> FloatArray | None:
-    """The intersection of two of the lines ``lines @ u = rhs`` in the bounds with the least cost (None: none)."""
-    i, j = _pairs(rhs.size)
-    a0, a1, b0, b1 = lines[i, 0], lines[i, 1], lines[j, 0], lines[j, 1]
-    ri, rj = rhs[i], rhs[j]
+) -> tuple[FloatArray | None, int]:
+    """The intersection of two of the lines in the bounds with the least cost and its pair index (None, -1: none)."""
+    i, j, Ci, Cj = geom
     t = 1e-10
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # parallel lines: inf/NaN fails the bounds
-        inv_det = 1.0 / (a0 * b1 - a1 * b0)
-        U = np.stack([(ri * b1 - a1 * rj) * inv_det, (a0 * rj - ri * b0) * inv_det], axis=1)
+    with np.errstate(invalid="ignore", over="ignore"):  # parallel lines: inf/NaN fails the bounds
+        U = rhs[i, None] * Ci + rhs[j, None] * Cj
         feasible = ((U >= ulo - t) & (U <= uhi + t)).all(1)
         X = U @ M.T + m
         if x_bounds is not None:
             feasible &= ((X >= x_bounds[0] - t) & (X <= x_bounds[1] + t)).all(1)
         if not feasible.any():
-            return None
+            return None, -1
         cost = np.where(feasible, np.abs(X - x_ref) @ w, np.inf)
-    return np.asarray(np.clip(U[int(cost.argmin())], ulo, uhi))
+    k = int(cost.argmin())
+    return np.asarray(np.clip(U[k], ulo, uhi)), k
 
 
 _EYE2 = np.eye(2)

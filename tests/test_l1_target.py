@@ -126,3 +126,26 @@ def test_offset_free_l1_mode_runs_and_targets_steady_states(make) -> None:  # ty
     xs, _ = ctrl.target  # type: ignore[misc]
     assert ctrl.target_exact
     assert (xs >= MODEL.x_min).all() and (xs <= MODEL.x_max).all()
+
+
+def test_warm_start_certificate_gives_the_enumerated_optimum() -> None:
+    """With an L1Memo the last optimal vertex is taken when certified; the optimum never changes."""
+    from convexmpc.reference_targets import L1Memo
+
+    rng = np.random.default_rng(5)
+    M = rng.normal(0.0, 1.0, (4, 2))
+    box = _Box(np.full(4, -5.0), np.full(4, 5.0), np.full(2, -3.0), np.full(2, 3.0))
+    memo = L1Memo()
+    m, r, w = rng.normal(0, 1, 4), rng.normal(0, 1, 4), np.ones(4)
+    certified = 0
+    for _ in range(300):  # a slowly moving problem, as from one control step to the next
+        m = m + rng.normal(0.0, 0.02, 4)
+        r = r + rng.normal(0.0, 0.02, 4)
+        before = memo.pair
+        u_warm = l1_box(M, m, r, w, box, memo=memo)
+        u_cold = l1_box(M, m, r, w, box)
+        assert u_warm is not None and u_cold is not None
+        jw, jc = float(np.abs(M @ u_warm + m - r) @ w), float(np.abs(M @ u_cold + m - r) @ w)
+        assert jw == pytest.approx(jc, rel=1e-12, abs=1e-12)
+        certified += before is not None and memo.pair == before
+    assert certified > 150, certified
