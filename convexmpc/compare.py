@@ -178,17 +178,18 @@ def run_comparison(
 
 
 def format_table(results: Sequence[ControllerResult]) -> str:
-    """Plain-text table: our sse_mm and step times beside the paper's Table 5."""
+    """Plain-text table: our sse_mm and step times beside the paper's Table 5 (errors in mm, 3 decimals)."""
+    width = max([10, *(len(r.name) for r in results)])
     head = (
-        f"{'controller':<10} {'sse_mm':>8} {'h1':>7} {'h2':>7} {'h3':>7} {'h4':>7} "
+        f"{'controller':<{width}} {'sse_mm':>8} {'h1':>8} {'h2':>8} {'h3':>8} {'h4':>8} "
         f"{'mean ms':>8} {'median ms':>9} {'p95 ms':>7} {'fallbacks':>9} {'paper sse_mm':>12} {'paper s':>8}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
         paper = PAPER_TABLE5.get(r.name)
-        tanks = " ".join(f"{v:7.4g}" for v in r.error.per_tank_mm)
+        tanks = " ".join(f"{v:8.3f}" for v in r.error.per_tank_mm)
         lines.append(
-            f"{r.name:<10} {r.error.sse_mm:8.4g} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
+            f"{r.name:<{width}} {r.error.sse_mm:8.3f} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
             f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} "
             f"{(f'{paper.sse_mm:.3f}' if paper else '-'):>12} {(f'{paper.step_s:.3f}' if paper else '-'):>8}"
         )

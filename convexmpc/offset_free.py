@@ -28,17 +28,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
+from convexmpc.l1_lp import L1Memo, l1_box, vertex_geometry
 from convexmpc.lmpc import LMPC
 from convexmpc.ltvmpc import LTVMPC
-from convexmpc.reference_targets import (
-    L1Memo,
-    affine_l1_target,
-    affine_references_target,
-    l1_box,
-    l1_target,
-    least_squares_target,
-    vertex_geometry,
-)
+from convexmpc.reference_targets import affine_l1_target, affine_references_target, l1_target, least_squares_target
 from convexmpc.solution import Solution
 from convexmpc.targets import affine_setpoint_target, steady_target, within_bounds
 from convexmpc.validation import as_vector

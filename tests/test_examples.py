@@ -20,6 +20,11 @@ EXPECTED = {
     "05_bring_your_own_plant.py": [r"final angle 60\.0\d deg \(target 60\), status solved"],
     "06_train_small_network.py": [r"one-step MSE: train \d\.\d\de-0[5-7]", r"network\s+open-loop MSE after 1 step"],
     "07_nn_mpc.py": [r"NN-MPC \(shipped network\)\s+sse =\s+\d+\.\d\d mm .* fallbacks 0"],
+    "08_offset_free.py": [
+        r"target=setpoints\s+sse =\s+\d+\.\d\d mm\s+per tank \(mm\): h1\s+0\.00\s+h2\s+0\.00",
+        r"target=references-l1\s+sse =\s+(?P<l1>\d+\.\d\d) mm",
+        r"plant's own floor for this segment: \d+\.\d\d mm",
+    ],
 }
 
 

@@ -7,8 +7,9 @@ import pytest
 from scipy.optimize import linprog, minimize
 
 from convexmpc import LMPC, LTVMPC, OffsetFreeMPC
+from convexmpc.l1_lp import l1_box
 from convexmpc.offset_free import predictor_of
-from convexmpc.reference_targets import affine_l1_target, l1_box, l1_target
+from convexmpc.reference_targets import affine_l1_target, l1_target
 from plants import QuadrupleTank
 
 MODEL = QuadrupleTank()
@@ -130,7 +131,7 @@ def test_offset_free_l1_mode_runs_and_targets_steady_states(make) -> None:  # ty
 
 def test_warm_start_certificate_gives_the_enumerated_optimum() -> None:
     """With an L1Memo the last optimal vertex is taken when certified; the optimum never changes."""
-    from convexmpc.reference_targets import L1Memo
+    from convexmpc.l1_lp import L1Memo
 
     rng = np.random.default_rng(5)
     M = rng.normal(0.0, 1.0, (4, 2))
