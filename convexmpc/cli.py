@@ -38,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=",".join(DEFAULT_CONTROLLERS),
         help=(
             f"comma-separated controllers to run, from {', '.join(CONTROLLERS)} "
-            f"(default: {','.join(DEFAULT_CONTROLLERS)}; '+of' adds disturbance estimation and target calculation)"
+            f"(default: {','.join(DEFAULT_CONTROLLERS)}; '+of' adds disturbance estimation and a target for h1, h2; "
+            "'+of4' and '+ofl1' target all four levels, in least squares and in mean absolute error)"
         ),
     )
     cmp_.add_argument(
