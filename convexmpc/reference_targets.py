@@ -243,4 +243,4 @@ def _box_lsq(M: FloatArray, r: FloatArray, W: FloatArray, lo: FloatArray, hi: Fl
         return np.asarray(u)
     L = np.linalg.cholesky(0.5 * (W + W.T) + 1e-15 * np.eye(W.shape[0])).T  # W = L^T L
     sol = scipy.optimize.lsq_linear(L @ M, L @ r, bounds=(lo, hi), method="bvls", tol=1e-14)
-    return np.asarray(sol.x)
+    return np.asarray(np.clip(sol.x, lo, hi))  # BVLS can end 1e-16 outside an active bound

@@ -100,6 +100,7 @@ def affine_setpoint_target(
     sel[0, 0] = sel[1, 1] = 100.0
     M = np.vstack([np.hstack([A - np.eye(nx), B]), sel])
     z = scipy.optimize.lsq_linear(M, np.r_[rhs, 100.0 * r], bounds=(lo, hi), method="bvls", tol=1e-14).x
+    z = np.clip(z, lo, hi)  # BVLS can end 1e-16 outside an active bound
     return np.asarray(z[:nx]), np.asarray(z[nx:]), False
 
 

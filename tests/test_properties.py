@@ -61,6 +61,9 @@ OFFSET_FREE = {
     "LMPC+OF": lambda: OffsetFreeMPC(LMPC(MODEL)),
     "LTV-MPC+OF": lambda: OffsetFreeMPC(LTVMPC(MODEL)),
     "NLMPC+OF4": lambda: OffsetFreeMPC(NLMPC(MODEL), target="references"),
+    "LMPC+OF-L1": lambda: OffsetFreeMPC(LMPC(MODEL), target="references-l1"),
+    "LTV-MPC+OF-L1": lambda: OffsetFreeMPC(LTVMPC(MODEL), target="references-l1"),
+    "NLMPC+OF-L1": lambda: OffsetFreeMPC(NLMPC(MODEL), target="references-l1"),
 }
 reading = st.one_of(levels, st.just(float("nan")))  # a level, or a missing reading
 
@@ -87,3 +90,6 @@ def test_offset_free_input_is_finite_and_in_bounds(name: str, ys: list[tuple[flo
         assert np.isfinite(sol.u).all() and np.isfinite(sol.U).all() and np.isfinite(sol.X).all()
         assert (sol.U >= MODEL.u_min).all() and (sol.U <= MODEL.u_max).all()
         assert np.isfinite(ctrl.x_hat).all() and np.isfinite(ctrl.d_hat).all()
+        xs, us = ctrl.target  # type: ignore[misc]
+        assert (us >= MODEL.u_min).all() and (us <= MODEL.u_max).all()  # every target mode stays in the input box
+        assert np.isfinite(xs).all()
