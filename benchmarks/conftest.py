@@ -82,6 +82,8 @@ def run_paired(benchmark, step, peer, recorded: Recorded, rounds: int, warmup_ro
 
     benchmark.pedantic(step, setup=setup, rounds=rounds, iterations=1, warmup_rounds=warmup_rounds)
     t = np.asarray(times[warmup_rounds:])
+    if t.size == 0:  # --benchmark-disable: one call, nothing timed
+        return
     benchmark.extra_info.update(
         peer_median_s=float(np.median(t)),
         peer_p95_s=float(np.percentile(t, 95)),

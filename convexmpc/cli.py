@@ -105,13 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     bnd = sub.add_parser(
         "steady-bound",
-        help="the least 4-tank steady-state error (sse_mm) any controller can reach on the fine plant",
+        help="the least 4-tank steady-state error (sse_mm) constant inputs leave on the fine plant",
         description=(
             "For each set-point segment of the paper's schedule, search the constant pump commands whose steady state "
             "on the noise-free fine plant has the least mean |h - h_ref| over the four tanks (grids over the input box, "
-            "every run held on the plant until it settles, then Newton on the two levels nearest their references), "
-            "and print them: two pumps cannot set four levels, so no controller's sse_mm goes below this figure. "
-            "About a minute."
+            "every run held on the plant until it settles, then Newton on each pair of levels), and print them: two "
+            "pumps cannot set four levels, so with steady inputs no controller's sse_mm on the noise-free fine plant "
+            "goes below this figure (up to the search, which tests check against random inputs). About a minute."
         ),
     )
     bnd.add_argument("--json", metavar="PATH", help="also write the bound as JSON to PATH")

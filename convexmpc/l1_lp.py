@@ -15,6 +15,8 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
 
+from convexmpc.errors import NotFiniteError
+
 __all__ = ["L1Memo", "VertexGeometry", "l1_box", "vertex_geometry"]
 
 FloatArray = NDArray[np.float64]
@@ -83,6 +85,8 @@ def l1_box(
         x = M @ u + m
         if (x >= xlo - 1e-10).all() and (x <= xhi + 1e-10).all():
             return u
+    if memo is not None:
+        memo.pair = None  # the state bounds decide: no reference pair to certify next time
     full = vertex_geometry(M, state_bounds=True)
     rhs = np.concatenate([rhs, xlo - m, xhi - m])  # an infinite bound gives no vertex
     return _best_vertex(full, rhs, M, m, x_ref, w, ulo, uhi, (xlo, xhi))[0]
@@ -181,6 +185,8 @@ def _best_vertex(
             return None, -1
         cost = np.where(feasible, np.abs(X - x_ref) @ w, np.inf)
     k = int(cost.argmin())
+    if np.isnan(cost[k]):  # NaN data (argmin picks a NaN first)
+        raise NotFiniteError("M, m, x_ref, w: expected finite values in the L1 target's linear programme")
     return np.asarray(np.clip(U[k], ulo, uhi)), k
 
 

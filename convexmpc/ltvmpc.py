@@ -12,7 +12,7 @@ from convexmpc.osqp_backend import OSQPSettings
 from convexmpc.problem import SoftConstraints
 from convexmpc.qp_controller import SparseQPController, WarmStart
 from convexmpc.terminal import terminal_weight_for
-from convexmpc.validation import as_trajectory, as_vector, check_in_box
+from convexmpc.validation import as_trajectory, as_vector
 from plants.linearization import (
     AffineModel,
     choose_discretization,
@@ -117,11 +117,12 @@ class LTVMPC(SparseQPController):
     def linearization(self, x: ArrayLike, u_ref: ArrayLike) -> AffineModel:
         """The affine model the next :meth:`step` from state ``x`` will predict with (``relinearize="state"``).
 
-        The linearisation at ``x`` and the last applied input (``u_ref``, shape ``(nu,)`` or
-        ``(N, nu)``, stands in for it before the first step).  The next ``step`` with the
-        same ``x`` reuses it instead of linearising again, so a caller that needs the
-        model first (the steady-state target of :class:`~convexmpc.OffsetFreeMPC`) costs
-        no second matrix exponential.
+        The linearisation at ``x`` and the last applied input (before the first step,
+        ``u_ref[0]`` clipped into the input box stands in for it; ``u_ref`` has shape
+        ``(nu,)`` or ``(N, nu)``).  The next ``step`` from the same ``x`` and the same last
+        input reuses it instead of linearising again, so a caller that needs the model first
+        (the steady-state target of :class:`~convexmpc.OffsetFreeMPC`) costs no second
+        matrix exponential.
         """
         if self.relinearize != "state":
             raise ConfigurationError("linearization: only for relinearize='state' (one model for all stages)")
@@ -129,19 +130,18 @@ class LTVMPC(SparseQPController):
         xv = as_vector("x", x, pr.nx)
         if self._u_prev is not None:
             u_last = self._u_prev
-        else:
-            ur = as_trajectory("u_ref", u_ref, self.horizon, pr.nu)
-            check_in_box("u_ref", ur, pr.u_min, pr.u_max)
-            u_last = ur[0]
+        else:  # a seed only: clipped into the box (step() checks the u_ref it is given)
+            u_last = np.clip(as_trajectory("u_ref", u_ref, self.horizon, pr.nu)[0], pr.u_min, pr.u_max)
         lin = self._linearize(xv, u_last)
-        self._pending = (xv.tobytes(), lin)
+        self._pending = (xv.tobytes() + np.asarray(u_last, dtype=np.float64).tobytes(), lin)
         return lin
 
     def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> None:
         u_last = u_ref[0] if self._u_prev is None else self._u_prev
         pending, self._pending = self._pending, None
         if self.relinearize == "state" or self._last_X is None or self._last_U is None:
-            lin = pending[1] if pending is not None and pending[0] == x.tobytes() else self._linearize(x, u_last)
+            same = pending is not None and pending[0] == x.tobytes() + np.asarray(u_last, dtype=np.float64).tobytes()
+            lin = pending[1] if same else self._linearize(x, u_last)  # type: ignore[index]
             self.linear_model = lin
             self._set_dynamics(lin.A, lin.B, lin.c)
             A_term = lin.A

@@ -4,18 +4,19 @@ r"""Offset-free MPC: disturbance estimation, steady-state target calculation, tr
 
 1. the estimator (:class:`~convexmpc.estimation.DisturbanceEKF`) corrects ``(x, d)`` with
    the measurement;
-2. the target ``(x_s, u_s)`` is computed for the set-points ``h1, h2`` (``x_ref[0:2]``):
-   :math:`x_s = f(x_s, u_s) + d`, with ``x_s[0:2]`` at the set-points, inside the bounds
-   (Newton from the previous target; a bounded least-squares problem when the exact
-   target would leave the bounds);
+2. a steady state ``(x_s, u_s)`` of the model with the disturbance,
+   :math:`x_s = f(x_s, u_s) + d`, inside the bounds, is the target: with ``x_s[0:2]`` at the
+   set-points ``x_ref[0:2]`` (``target="setpoints"``), or the closest to all of ``x_ref``
+   in least squares (``"references"``) or in mean absolute error (``"references-l1"``);
 3. the controller predicts with ``f + d`` (``controller.set_disturbance``) and tracks the
    target from the estimated state;
 4. the estimator predicts with the applied input.
 
 ``f`` is the controller's own one-step predictor, so the estimate, the target and the
 prediction agree and the closed loop has no steady-state offset whenever the target is
-reachable: the affine model of LMPC, the ZOH linearisation at the current point for
-LTV-MPC, the RK4 model of NLMPC, the network of NN-MPC.
+reachable: the affine model of LMPC, the linearisation of the step for LTV-MPC (computed
+once, :meth:`LTVMPC.linearization`, and shared by target, QP and filter), the RK4 model of
+NLMPC, the network of NN-MPC.
 """
 
 from __future__ import annotations
@@ -119,7 +120,7 @@ class AffinePredictor(_Bounds):
         if self._M is not None:
             m = self._m0 + self._Minv @ d
             memo = memo if memo is not None else L1Memo()
-            if memo.fixed_M is not self._M:
+            if memo.fixed_M is not self._M and self._M.shape[1] == 2:  # the enumeration's geometry (two inputs)
                 memo.fixed_M, memo.geometry = self._M, vertex_geometry(self._M)
             u = l1_box(self._M, m, x_ref, w, self, memo=memo)
             if u is not None:
@@ -262,7 +263,9 @@ class OffsetFreeMPC:
     ``step(y, x_ref, u_ref)`` takes the *measurement* ``y``, in which NaN marks a missing
     reading (a sensor dropout: the estimator then predicts that level instead of
     correcting it, see :meth:`DisturbanceEKF.correct`); ``x_ref[0:2]`` are the
-    set-points, the rest of ``x_ref`` and ``u_ref`` only seed the first target.  The
+    set-points, and the rest of ``x_ref`` counts for the ``"references"`` modes only;
+    ``u_ref`` (and ``x_ref`` for the set-point mode) seed the first target of a nonlinear
+    model, and LTV-MPC's first linearisation.  The
     returned :class:`~convexmpc.Solution` is the wrapped controller's; :attr:`target`,
     :attr:`x_hat`, :attr:`d_hat` expose the rest.
     """
@@ -330,8 +333,9 @@ class OffsetFreeMPC:
         self.target_exact = exact
         self.controller.set_disturbance(d)
         sol = self.controller.step(x_hat, xs, us)
-        if lin is not None:
-            self.estimator.predict_linear(lin.predict(x_hat, sol.u), lin.A)
+        if lin is not None:  # the model the QP predicted with (lin itself from the second step on)
+            used = self.controller.linear_model
+            self.estimator.predict_linear(used.predict(x_hat, sol.u), used.A)
         else:
             self.estimator.predict(sol.u)
         return sol

@@ -44,16 +44,19 @@ def affine_setpoint_target(
 
     With as many inputs as set-points it is one linear solve,
     ``[(A - I)[:, 2:], B] @ (x_s[2:], u_s) = -(c + d) - (A - I)[:, :2] @ r``.  If the
-    system is singular or the solution leaves the state or input bounds, the bounded
-    linear least-squares problem
+    system is singular or the solution leaves the state or input bounds, the steady state
+    in the bounds whose first two levels are closest to the set-points:
 
     .. math::
 
-        \min_{x_{\min} \le x \le x_{\max},\; u_{\min} \le u \le u_{\max}}
-        \|(A - I) x + B u + c + d\|^2 + 10^4 \|x_{1:2} - r\|^2
+        \min_{x, u}\; \|x_{1:2} - r\|^2 \quad\text{s.t.}\; x = A x + B u + c + d,\;
+        x_{\min} \le x \le x_{\max},\; u_{\min} \le u \le u_{\max}
 
-    is solved instead (BVLS): the set-points as close as the bounds allow, the same
-    problem :func:`steady_target` solves for a nonlinear model, here exact.
+    (a QP in the two inputs over the steady states ``x = M u + m``, solved exactly by
+    enumerating the unconstrained optimum, the minimum along each edge of the feasible
+    polygon and its vertices).  Only when no steady state lies in the bounds does the
+    target stop being one: the bounded least-squares problem
+    ``min 1e4 |(A - I) x + B u + c + d|^2 + |x[:2] - r|^2`` (BVLS) then gives the nearest.
 
     Parameters
     ----------
@@ -76,10 +79,11 @@ def affine_setpoint_target(
     """
     A, B = np.asarray(lin.A), np.asarray(lin.B)
     r = np.asarray(setpoints, dtype=np.float64)
-    rhs = -(np.asarray(lin.c) + np.asarray(d, dtype=np.float64))
+    dv = np.asarray(d, dtype=np.float64)
+    rhs = -(np.asarray(lin.c) + dv)
     nx, nu = B.shape
     lo, hi = _box_of(bounds)
-    if nu == nx - 2:
+    if nu == 2:  # [(A - I)[:, 2:], B] is square
         # (A - I)[:, 2:] = A[:, 2:] - I[:, 2:]; (A - I)[:, :2] r = A[:, :2] r - (r, 0)
         b = rhs - A[:, :2] @ r
         b[:2] += r
@@ -94,14 +98,76 @@ def affine_setpoint_target(
             sol = None
         if sol is not None:
             z = np.concatenate([r, sol])
-            if (z >= lo).all() and (z <= hi).all():  # NaN fails both
-                return z[:nx], z[nx:], True
+            # in the box (NaN fails), and a steady state to rounding (an ill-conditioned system is not)
+            if (z >= lo).all() and (z <= hi).all():
+                res = A @ z[:nx] + B @ z[nx:] - z[:nx] - rhs
+                if np.abs(res).max() <= 1e-9 * max(1.0, float(np.abs(rhs).max())):
+                    return z[:nx], z[nx:], True
+    closest = _closest_steady_state(A, B, rhs, r, lo, hi)
+    if closest is not None:
+        return closest[0], closest[1], False
+    # no steady state in the bounds (or I - A singular): the least steady-state residual, then the set-points
     sel = np.zeros((2, nx + nu))
-    sel[0, 0] = sel[1, 1] = 100.0
-    M = np.vstack([np.hstack([A - np.eye(nx), B]), sel])
-    z = scipy.optimize.lsq_linear(M, np.r_[rhs, 100.0 * r], bounds=(lo, hi), method="bvls", tol=1e-14).x
+    sel[0, 0] = sel[1, 1] = 1.0
+    M = np.vstack([100.0 * np.hstack([A - np.eye(nx), B]), sel])
+    z = scipy.optimize.lsq_linear(M, np.r_[100.0 * rhs, r], bounds=(lo, hi), method="bvls", tol=1e-14).x
     z = np.clip(z, lo, hi)  # BVLS can end 1e-16 outside an active bound
     return np.asarray(z[:nx]), np.asarray(z[nx:]), False
+
+
+def _closest_steady_state(
+    A: FloatArray, B: FloatArray, rhs: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """The steady state in the bounds with ``x[:2]`` closest to ``r``: a QP in two inputs, solved exactly.
+
+    The steady states are ``x = M u + m`` (``M = (I - A)^{-1} B``, ``m = -(I - A)^{-1} rhs``);
+    ``|M[:2] u + m[:2] - r|^2`` is minimised over the polygon of inputs in their box whose
+    state is in its bounds.  The optimum is the unconstrained one, the minimum along one
+    edge line, or a vertex: every candidate inside the polygon is evaluated.  None for
+    other than two inputs, a singular ``I - A`` or an empty polygon.
+    """
+    nx, nu = B.shape
+    if nu != 2:
+        return None
+    try:
+        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, -rhs]))
+    except np.linalg.LinAlgError:
+        return None
+    M, m = Mm[:, :2], Mm[:, 2]
+    ulo, uhi, xlo, xhi = lo[nx:], hi[nx:], lo[:nx], hi[:nx]
+    G, h = M[:2], r - m[:2]
+    lines = np.vstack([np.eye(2), np.eye(2), M, M])  # a . u = b: the polygon's edge lines
+    offs = np.concatenate([ulo, uhi, xlo - m, xhi - m])
+    keep = np.isfinite(offs)
+    lines, offs = lines[keep], offs[keep]
+    cand = []
+    try:
+        cand.append(np.linalg.lstsq(G, h, rcond=None)[0])  # unconstrained
+    except np.linalg.LinAlgError:
+        pass
+    for a, b in zip(lines, offs, strict=True):  # the minimum along each edge line
+        n2 = float(a @ a)
+        if n2 == 0.0:
+            continue
+        p0, v = a * (b / n2), np.array([-a[1], a[0]])
+        gv = G @ v
+        t = float(gv @ (h - G @ p0)) / float(gv @ gv) if float(gv @ gv) > 0.0 else 0.0
+        cand.append(p0 + t * v)
+    i, j = np.triu_indices(len(offs), 1)  # vertices
+    P = np.stack([lines[i], lines[j]], axis=1)  # (K, 2, 2)
+    det = np.linalg.det(P)
+    ok = np.abs(det) > 1e-12
+    if ok.any():
+        cand.extend(np.linalg.solve(P[ok], np.stack([offs[i], offs[j]], axis=1)[ok][..., None])[..., 0])
+    U = np.array(cand)
+    X = U @ M.T + m
+    t = 1e-10
+    feasible = ((U >= ulo - t) & (U <= uhi + t)).all(1) & ((X >= xlo - t) & (X <= xhi + t)).all(1)
+    if not feasible.any():
+        return None
+    cost = np.where(feasible, ((X[:, :2] - r) ** 2).sum(1), np.inf)
+    u = np.clip(U[int(cost.argmin())], ulo, uhi)
+    return M @ u + m, u
 
 
 def _box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
@@ -131,8 +197,8 @@ def steady_target(
     after it is then of the order of the step squared, so no further evaluation of ``f``
     is spent to confirm it: from the previous step's target, one evaluation usually
     suffices).  If it fails or the result leaves the bounds, the bounded least-squares problem
-    ``min |f(x, u) + d - x|^2 + 1e4 |x[:2] - setpoints|^2`` over the box is solved instead
-    (the set-points are then met as closely as the bounds allow).
+    ``min 1e4 |f(x, u) + d - x|^2 + |x[:2] - setpoints|^2`` over the box is solved instead:
+    nearly a steady state (the weight), with the set-points as close as the bounds allow.
 
     Returns
     -------
@@ -174,7 +240,7 @@ def steady_target(
 
     nu = u.size
     sel = np.zeros((2, nx + nu))
-    sel[0, 0] = sel[1, 1] = 100.0
+    sel[0, 0] = sel[1, 1] = 1.0
     cache: dict[bytes, tuple[FloatArray, FloatArray, FloatArray]] = {}
 
     def lin(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -185,13 +251,13 @@ def steady_target(
             cache[key] = (np.asarray(f), np.asarray(A), np.asarray(B))
         return cache[key]
 
-    def residual(z: FloatArray) -> FloatArray:
+    def residual(z: FloatArray) -> FloatArray:  # steadiness weighted 100 (1e4 in the squares) over the set-points
         f, _, _ = lin(z)
-        return np.concatenate([f + dv - z[:nx], 100.0 * (z[:2] - r)])
+        return np.concatenate([100.0 * (f + dv - z[:nx]), z[:2] - r])
 
     def jacobian(z: FloatArray) -> FloatArray:  # the model's own Jacobians (one evaluation per point)
         _, A, B = lin(z)
-        return np.vstack([np.hstack([A - eye, B]), sel])
+        return np.vstack([100.0 * np.hstack([A - eye, B]), sel])
 
     bounds = (np.concatenate([x_lo, u_lo]), np.concatenate([x_hi, u_hi]))
     sol = scipy.optimize.least_squares(residual, z0, jac=jacobian, bounds=bounds, xtol=1e-12, ftol=1e-12)

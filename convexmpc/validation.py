@@ -83,7 +83,7 @@ def as_trajectory(name: str, value: ArrayLike, length: int, size: int) -> FloatA
         return out
     if arr.shape == (length, size):
         _check_finite(name, arr)
-        return arr
+        return arr.copy()  # the caller may change its array later: the controller keeps its own
     raise DimensionError(f"{name}: expected shape ({size},) or ({length}, {size}), got {arr.shape}")
 
 

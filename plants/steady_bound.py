@@ -13,8 +13,8 @@ with ``h^{ss}(u)`` the plant's own steady levels under ``u``.  :func:`steady_err
 computes it with the plant as the oracle: a grid of constant inputs over the whole input
 box, every run held on the fine plant until it settles (all runs at once, with
 :class:`~plants.fine_tank.BatchSimulator`), then grids zoomed round the best point, then
-Newton on the two levels nearest their references (the minimum of a sum of absolute
-values of two inputs lies, as a rule, where two terms vanish).  Every candidate is an
+Newton on each pair of levels from there (the minimum of a sum of absolute values of two
+inputs lies, as a rule, where two terms vanish).  Every candidate is an
 actual steady state of the plant, so the result is attained, and it is the minimum up to
 the search: the grids guard against the wrong basin, Newton against their resolution (the
 steady levels move by about 0.5 m per m³/h, so a grid alone resolves ``e*`` only to
@@ -223,7 +223,7 @@ def _polish(
     best_u, best_h, best_res = u.copy(), h.copy(), res.copy()
     best_err = np.abs(h - refs).mean(axis=1)
     step = 1e-4
-    for _ in range(iterations):
+    for it in range(iterations + 1):  # the last pass only evaluates the last Newton update
         probe = np.concatenate([uu, uu + np.array([step, 0.0]), uu + np.array([0.0, step])])  # (3n, 2)
         hp, rp = _settle(sim, probe, np.concatenate([hh, hh, hh]), tol, max_time)
         h0 = hp[:n]
@@ -235,6 +235,8 @@ def _polish(
         best_u = np.where(better[:, None], uu[pick], best_u)
         best_h = np.where(better[:, None], h0[pick], best_h)
         best_res = np.where(better, rp[pick], best_res)
+        if it == iterations:
+            break
         J = np.stack([(hp[n : 2 * n] - h0) / step, (hp[2 * n :] - h0) / step], axis=2)  # (n, 4, 2)
         Jp = J[idx[:, None], pair]  # (n, 2, 2)
         gap = (h0 - R)[idx[:, None], pair]  # (n, 2)

@@ -150,3 +150,34 @@ def test_warm_start_certificate_gives_the_enumerated_optimum() -> None:
         assert jw == pytest.approx(jc, rel=1e-12, abs=1e-12)
         certified += before is not None and memo.pair == before
     assert certified > 150, certified
+
+
+def test_nan_references_are_refused() -> None:
+    from convexmpc.errors import NotFiniteError
+
+    box = _Box(np.full(4, -5.0), np.full(4, 5.0), np.full(2, -3.0), np.full(2, 3.0))
+    M = np.array([[1.0, 0.2], [0.1, 1.0], [0.5, 0.5], [0.3, -0.4]])
+    with pytest.raises(NotFiniteError, match="x_ref"):
+        l1_box(M, np.zeros(4), np.array([0.1, np.nan, 0.0, 0.2]), np.ones(4), box)
+
+
+def test_one_input_uses_linprog_and_lmpc_l1_target_works() -> None:
+    """nu != 2: no vertex enumeration (review finding: the cached geometry assumed two inputs)."""
+    from types import SimpleNamespace
+
+    from convexmpc.offset_free import AffinePredictor
+    from plants.linearization import AffineModel
+
+    A = np.diag([0.9, 0.8, 0.7])
+    B = np.array([[0.1], [0.2], [0.05]])
+    lin = AffineModel(A=A, B=B, c=np.zeros(3), x_lin=np.zeros(3), u_lin=np.zeros(1), dt=1.0)
+    bounds = SimpleNamespace(nx=3, nu=1, dt=1.0, x_min=np.full(3, -10.0), x_max=np.full(3, 10.0), u_min=[-1.0], u_max=[1.0])
+    pred = AffinePredictor(lin, bounds)
+    xr = np.array([0.5, 1.0, 0.1])
+    xs, us, ok = pred.l1_target(xr, np.zeros(3), np.ones(3))
+    assert ok and -1.0 <= us[0] <= 1.0
+    np.testing.assert_allclose(xs, np.linalg.solve(np.eye(3) - A, B[:, 0] * us[0]), atol=1e-12)
+    grid = np.linspace(-1, 1, 20001)
+    M = np.linalg.solve(np.eye(3) - A, B)[:, 0]
+    best = np.abs(np.outer(grid, M) - xr).sum(1).min()
+    assert np.abs(xs - xr).sum() <= best + 1e-9

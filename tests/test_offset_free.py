@@ -161,6 +161,27 @@ def test_affine_filter_is_the_limit_of_the_time_varying_kalman_filter() -> None:
     np.testing.assert_allclose(slow.d_hat, fast.d_hat, rtol=0, atol=1e-9)
 
 
+def _slsqp_setpoint_fallback(model, r, d):  # type: ignore[no-untyped-def]
+    """Oracle: min |x[:2] - r|^2 s.t. x = step(x, u) + d and the bounds (SLSQP from several starts)."""
+    from scipy.optimize import minimize
+
+    bounds = list(zip(np.r_[model.x_min, model.u_min], np.r_[model.x_max, model.u_max], strict=True))
+    best = np.inf
+    for u0 in ([0.5, 0.5], [1.6, 2.0], [3.0, 3.5], [0.1, 3.8], [3.2, 0.1]):
+        x0 = np.clip(np.linalg.solve(np.eye(4) - model.lin.A, model.lin.B @ u0 + model.lin.c + d), model.x_min, model.x_max)
+        res = minimize(
+            lambda z: float(((z[:2] - r) ** 2).sum()),
+            np.r_[x0, u0],
+            method="SLSQP",
+            bounds=bounds,
+            constraints=[{"type": "eq", "fun": lambda z: model.step(z[:4], z[4:]) + d - z[:4]}],
+            options={"ftol": 1e-15, "maxiter": 500},
+        )
+        if res.success:
+            best = min(best, float(res.fun))
+    return best
+
+
 def test_affine_target_equals_the_general_method() -> None:
     """Closed form (cached inverse) and its BVLS fallback against Newton and scipy's nonlinear least squares."""
     pred = predictor_of(LMPC(MODEL))
@@ -176,12 +197,14 @@ def test_affine_target_equals_the_general_method() -> None:
         assert exact == exact_n
         kinds.add(exact)
         assert within_bounds(MODEL, xs, us)
+        np.testing.assert_allclose(pred.step(xs, us) + d, xs, rtol=0, atol=1e-12)  # always a steady state
         if exact:
-            np.testing.assert_allclose(pred.step(xs, us) + d, xs, rtol=0, atol=1e-12)
             np.testing.assert_array_equal(xs[:2], r)
             np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-9)
-        else:  # the same convex bounded least-squares problem, solved exactly (BVLS) and iteratively (TRF)
-            np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-6)
+        else:  # the steady state in the bounds closest to the set-points, against SLSQP on that problem
+            j = float(((xs[:2] - r) ** 2).sum())
+            jo = _slsqp_setpoint_fallback(pred, r, d)
+            assert jo - 1e-9 <= j <= jo + 1e-10, (j, jo)
     assert kinds == {True, False}, "both the closed form and the fallback must be exercised"
 
 
@@ -364,3 +387,17 @@ def test_least_squares_target_is_always_a_steady_state() -> None:
     assert np.isfinite(sol.u).all()
     xs, us = ctrl.target  # type: ignore[misc]
     np.testing.assert_allclose(ctrl.predictor.step(xs, us) + ctrl.d_hat, xs, rtol=0, atol=1e-9)
+
+
+def test_ltv_linearization_is_reused_only_for_the_same_state_and_last_input() -> None:
+    ctrl = LTVMPC(MODEL)
+    x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
+    x0 = np.full(4, 0.6)
+    ctrl.linearization(x0, [0.5, 0.5])  # a seed input other than the one step() is given
+    ctrl.step(x0, x_ref, u_ref)
+    np.testing.assert_array_equal(ctrl.linear_model.u_lin, u_ref)  # linearised at step()'s own last input
+    lin = ctrl.linearization(x0 + 0.01, u_ref)  # now the last input is step()'s: reused
+    ctrl.step(x0 + 0.01, x_ref, u_ref)
+    assert ctrl.linear_model is lin
+    # a seed outside the input box is clipped, not refused (step() checks its own u_ref)
+    OffsetFreeMPC(LTVMPC(MODEL)).step(x0, x_ref, MODEL.u_max + 1.0)
