@@ -18,7 +18,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.l1_lp import L1Memo, l1_box
-from convexmpc.targets import affine_setpoint_target, steady_target, within_bounds
+from convexmpc.targets import affine_setpoint_target, steady_state_of, steady_target, within_bounds
 from plants.protocol import step_and_jacobians
 
 __all__ = ["affine_l1_target", "affine_references_target", "l1_target", "least_squares_target"]
@@ -143,21 +143,10 @@ def _steady_compromise(
         if affine:  # the linearisation is the model: exact in one iteration
             x, u, ok, steady = x_new, u_new, True, True
             break
-        converged = False
-        for _ in range(20):  # exact steady state of u_new: x = f(x, u) + d
-            f, A, _ = step_and_jacobians(model, x_new, u_new)
-            res = f + dv - x_new
-            if np.abs(res).max() < tol:
-                converged = True
-                break
-            try:
-                x_new = x_new - np.linalg.solve(A - eye, res)
-            except np.linalg.LinAlgError:
-                break
-            if not np.isfinite(x_new).all():
-                break
-        if not converged:
+        exact = steady_state_of(model, u_new, x_new, dv, tol=tol)  # x = f(x, u_new) + d
+        if exact is None:
             break
+        x_new = exact
         moved = max(np.abs(u_new - u).max(), np.abs(x_new - x).max())
         x, u, steady = x_new, u_new, True
         if moved < 1e-9:

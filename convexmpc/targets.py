@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = ["affine_setpoint_target", "steady_target", "within_bounds"]
+__all__ = ["affine_setpoint_target", "steady_state_of", "steady_target", "within_bounds"]
 
 FloatArray = NDArray[np.float64]
 
@@ -196,9 +196,13 @@ def steady_target(
     when the residual is below ``tol`` or a Newton step is below ``step_tol`` (the residual
     after it is then of the order of the step squared, so no further evaluation of ``f``
     is spent to confirm it: from the previous step's target, one evaluation usually
-    suffices).  If it fails or the result leaves the bounds, the bounded least-squares problem
-    ``min 1e4 |f(x, u) + d - x|^2 + |x[:2] - setpoints|^2`` over the box is solved instead:
-    nearly a steady state (the weight), with the set-points as close as the bounds allow.
+    suffices).  If it fails or the result leaves the bounds, the steady state in the bounds
+    with ``x[:2]`` closest to the set-points is computed by sequential quadratic programming
+    (:func:`_closest_steady_state_slp`: the exact two-input QP of the affine fallback on the
+    model linearised at the current point, then Newton to the exact steady state of its
+    input).  Only if that fails, the bounded least-squares problem
+    ``min 1e4 |f(x, u) + d - x|^2 + |x[:2] - setpoints|^2`` over the box gives a target that
+    is nearly a steady state.
 
     Returns
     -------
@@ -235,7 +239,11 @@ def steady_target(
             break
     if ok and within_bounds(model, x, u):
         return x, u, True
-    # bounded least squares: the set-points as close as the bounds allow
+    lo, hi = _box_of(model)
+    closest = _closest_steady_state_slp(model, r, dv, guess, lo, hi)
+    if closest is not None:
+        return closest[0], closest[1], False
+    # bounded least squares: nearly steady, the set-points as close as the bounds allow
     z0 = np.clip(np.r_[guess[0], guess[1]], np.r_[x_lo, u_lo], np.r_[x_hi, u_hi])
 
     nu = u.size
@@ -262,3 +270,66 @@ def steady_target(
     bounds = (np.concatenate([x_lo, u_lo]), np.concatenate([x_hi, u_hi]))
     sol = scipy.optimize.least_squares(residual, z0, jac=jacobian, bounds=bounds, xtol=1e-12, ftol=1e-12)
     return sol.x[:nx], sol.x[nx:], False
+
+
+def steady_state_of(
+    model: Any, u: FloatArray, x0: FloatArray, d: FloatArray, *, tol: float = 1e-10, max_iter: int = 20
+) -> FloatArray | None:
+    """The state ``x`` with ``x = f(x, u) + d`` for the input ``u`` (Newton from ``x0``; None if it fails)."""
+    x = np.array(x0, dtype=np.float64)
+    eye = np.eye(x.size)
+    for _ in range(max_iter):
+        f, A, _ = step_and_jacobians(model, x, u)
+        res = f + d - x
+        if np.abs(res).max() < tol:
+            return x
+        try:
+            x = x - np.linalg.solve(A - eye, res)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.isfinite(x).all():
+            return None
+    return None
+
+
+def _closest_steady_state_slp(
+    model: Any,
+    r: FloatArray,
+    d: FloatArray,
+    guess: tuple[FloatArray, FloatArray],
+    lo: FloatArray,
+    hi: FloatArray,
+    iterations: int = 25,
+) -> tuple[FloatArray, FloatArray] | None:
+    """The steady state in the bounds with ``x[:2]`` closest to ``r``, for a nonlinear model.
+
+    Each iteration linearises at the current point, takes the input of
+    :func:`_closest_steady_state` for that affine model and brings ``x`` to the exact steady
+    state of the input (:func:`steady_state_of`); a fixed point meets the optimality
+    conditions of the nonlinear problem, since ``(I - A)^{-1} B`` is the exact sensitivity
+    of the steady states to the input.  Where the optimum meets two active constraints the
+    iteration converges quadratically; with one (the minimum along an edge) linearly, as
+    Gauss-Newton.  None if an iteration fails, it does not settle or the result leaves the
+    bounds.
+    """
+    nx = int(model.nx)
+    x = np.clip(np.asarray(guess[0], dtype=np.float64), lo[:nx], hi[:nx])
+    u = np.clip(np.asarray(guess[1], dtype=np.float64), lo[nx:], hi[nx:])
+    for _ in range(iterations):
+        f, A, B = step_and_jacobians(model, x, u)
+        got = _closest_steady_state(A, B, -(f - A @ x - B @ u + d), r, lo, hi)
+        if got is None:
+            return None
+        u_new = got[1]
+        x_new = steady_state_of(model, u_new, got[0], d)
+        if x_new is None:
+            return None
+        moved = max(np.abs(u_new - u).max(), np.abs(x_new - x).max())
+        x, u = x_new, u_new
+        if moved < 1e-10:
+            z = np.concatenate([x, u])
+            if (z < lo - 1e-12).any() or (z > hi + 1e-12).any():
+                return None
+            z = np.clip(z, lo, hi)  # an active bound met to rounding
+            return z[:nx], z[nx:]
+    return None

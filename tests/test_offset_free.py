@@ -168,7 +168,12 @@ def _slsqp_setpoint_fallback(model, r, d):  # type: ignore[no-untyped-def]
     bounds = list(zip(np.r_[model.x_min, model.u_min], np.r_[model.x_max, model.u_max], strict=True))
     best = np.inf
     for u0 in ([0.5, 0.5], [1.6, 2.0], [3.0, 3.5], [0.1, 3.8], [3.2, 0.1]):
-        x0 = np.clip(np.linalg.solve(np.eye(4) - model.lin.A, model.lin.B @ u0 + model.lin.c + d), model.x_min, model.x_max)
+        lin = getattr(model, "lin", None)
+        x0 = (
+            np.clip(np.linalg.solve(np.eye(4) - lin.A, lin.B @ u0 + lin.c + d), model.x_min, model.x_max)
+            if lin is not None
+            else np.full(4, 0.7)
+        )
         res = minimize(
             lambda z: float(((z[:2] - r) ** 2).sum()),
             np.r_[x0, u0],
@@ -401,3 +406,17 @@ def test_ltv_linearization_is_reused_only_for_the_same_state_and_last_input() ->
     assert ctrl.linear_model is lin
     # a seed outside the input box is clipped, not refused (step() checks its own u_ref)
     OffsetFreeMPC(LTVMPC(MODEL)).step(x0, x_ref, MODEL.u_max + 1.0)
+
+
+def test_nonlinear_setpoint_fallback_is_the_closest_steady_state() -> None:
+    """Set-points no steady state in the bounds meets: the RK4 model's target is still a steady state, the closest one."""
+    cases = [((1.3, 1.3), np.zeros(4)), ((0.25, 1.2), np.array([0.0, 0.0, 2e-3, 0.0])), ((0.9, 0.3), np.zeros(4))]
+    for r, d in cases:
+        r = np.array(r)
+        xs, us, exact = steady_target(MODEL, r, d, MODEL.steady_state(0.5, 0.5))
+        assert not exact
+        assert within_bounds(MODEL, xs, us)
+        np.testing.assert_allclose(MODEL.step(xs, us) + d, xs, rtol=0, atol=1e-9)  # a steady state, not nearly one
+        j = float(((xs[:2] - r) ** 2).sum())
+        jo = _slsqp_setpoint_fallback(MODEL, r, d)
+        assert jo - 1e-9 <= j <= jo + 1e-9, (r, j, jo)
