@@ -23,7 +23,16 @@ from plants.fine_params import FineEffects, FineParameters
 from plants.fine_tank import BatchSimulator
 from plants.quadruple_tank import QuadrupleTank
 
-__all__ = ["TABLE3_SETPOINTS", "SteadyMismatch", "StepResponses", "plot_mismatch", "steady_state_mismatch", "step_responses"]
+__all__ = [
+    "TABLE3_SETPOINTS",
+    "SteadyMismatch",
+    "StepResponses",
+    "hold_until_settled",
+    "noise_free_effects",
+    "plot_mismatch",
+    "steady_state_mismatch",
+    "step_responses",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -31,7 +40,8 @@ FloatArray = NDArray[np.float64]
 TABLE3_SETPOINTS: tuple[tuple[float, float], ...] = ((0.65, 0.65), (0.30, 0.30), (0.50, 0.75), (0.90, 0.75))
 
 
-def _effects(effects: FineEffects | None) -> FineEffects:
+def noise_free_effects(effects: FineEffects | None) -> FineEffects:
+    """``effects`` (default: every physical effect) without sensor noise and quantisation: true levels are compared."""
     eff = FineEffects.noise_free() if effects is None else effects
     if not isinstance(eff, FineEffects):
         raise ConfigurationError(f"effects: expected FineEffects, got {type(eff).__name__}")
@@ -106,20 +116,39 @@ def steady_state_mismatch(
     max_time
         Give up after this much simulated time, s (``residual`` then says how far it was).
     """
-    sim = BatchSimulator(params, _effects(effects))
+    sim = BatchSimulator(params, noise_free_effects(effects))
     model = QuadrupleTank(sim.params.tank)
     rows = [model.steady_state(float(h1), float(h2)) for h1, h2 in setpoints]
     x_t = np.array([r[0] for r in rows])
     u = np.array([r[1] for r in rows])
-    sim.reset(x_t)
+    h, residual, settle_time = hold_until_settled(sim, u, x_t, tol=tol, max_time=max_time, chunk=200)
+    return SteadyMismatch(np.array(setpoints, dtype=np.float64), u, x_t, h, residual, settle_time)
+
+
+def hold_until_settled(
+    sim: BatchSimulator, u: FloatArray, start: FloatArray, *, tol: float, max_time: float, chunk: int = 100
+) -> tuple[FloatArray, FloatArray, float]:
+    """Hold every input row of ``u`` (B, 2) on ``sim`` from the levels ``start`` (B, 4) until it settles.
+
+    Runs ``chunk`` steps at a time until no level of any run moves more than ``tol`` over
+    one step, or ``max_time`` seconds have been simulated.
+
+    Returns
+    -------
+    levels, residual, seconds
+        The final levels (B, 4), each run's largest change over the last step (B,), the
+        simulated time.
+    """
+    sim.reset(start)
+    block = np.broadcast_to(u, (chunk, *u.shape))
     steps = round(max_time / sim.dt)
-    chunk = np.broadcast_to(u, (200, *u.shape))
-    done, residual, h = 0, np.full(len(rows), np.inf), x_t
-    while done < steps and residual.max() > tol:
-        true, _ = sim.run(chunk)
+    done = 0
+    while True:
+        true, _ = sim.run(block)
+        done += chunk
         residual = np.abs(true[-1] - true[-2]).max(axis=1)
-        h, done = true[-1], done + chunk.shape[0]
-    return SteadyMismatch(np.array(setpoints, dtype=np.float64), u, x_t, h.copy(), residual, done * sim.dt)
+        if done >= steps or residual.max() <= tol:
+            return true[-1].copy(), residual, done * sim.dt
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,7 +208,7 @@ def step_responses(
     tor[0] = settled.torricelli[0]
     for i in range(k):
         tor[i + 1] = model.step(tor[i], steps)
-    sim = BatchSimulator(params, _effects(effects))
+    sim = BatchSimulator(params, noise_free_effects(effects))
     sim.reset(np.repeat(settled.fine, 2, axis=0))
     fine, _ = sim.run(np.broadcast_to(steps, (k, 2, 2)))
     fine = np.concatenate([np.repeat(settled.fine, 2, axis=0)[None], fine])

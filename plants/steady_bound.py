@@ -23,7 +23,6 @@ steady levels move by about 0.5 m per m³/h, so a grid alone resolves ``e*`` onl
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -33,6 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.errors import ConfigurationError, DimensionError
 from plants.fine_params import FineEffects, FineParameters
 from plants.fine_tank import BatchSimulator
+from plants.mismatch import hold_until_settled, noise_free_effects
 
 __all__ = ["SteadyErrorBound", "schedule_references", "steady_error_bound"]
 
@@ -106,16 +106,11 @@ def _torricelli_levels(params: FineParameters, u: FloatArray) -> FloatArray:
 
 
 def _settle(sim: BatchSimulator, u: FloatArray, start: FloatArray, tol: float, max_time: float) -> tuple[FloatArray, FloatArray]:
-    """Hold every input row of ``u`` on the plant from ``start`` until no level moves more than ``tol`` per step."""
-    sim.reset(np.clip(start, 1e-3, np.asarray(sim.params.tank_height)))
-    chunk = np.broadcast_to(u, (100, *u.shape))
-    steps = max(1, math.ceil(max_time / sim.dt / 100))
-    for _ in range(steps):
-        true, _ = sim.run(chunk)
-        residual = np.abs(true[-1] - true[-2]).max(axis=1)
-        if residual.max() < tol:
-            break
-    return true[-1], residual
+    """:func:`~plants.mismatch.hold_until_settled` from ``start`` clipped into the tanks."""
+    h, residual, _ = hold_until_settled(
+        sim, u, np.clip(start, 1e-3, np.asarray(sim.params.tank_height)), tol=tol, max_time=max_time
+    )
+    return h, residual
 
 
 def steady_error_bound(
@@ -163,8 +158,7 @@ def steady_error_bound(
             f"grid, points, zooms: expected >= 2 points per pump, odd points >= 3, zooms >= 0; got {grid}, {points}, {zooms}"
         )
     pars = FineParameters() if params is None else params
-    eff = FineEffects.noise_free() if effects is None else effects
-    sim = BatchSimulator(pars, eff.without("sensor_noise", "quantisation"))
+    sim = BatchSimulator(pars, noise_free_effects(effects))
     lo = np.array(pars.tank.q_min, dtype=np.float64)
     hi = np.array(pars.tank.q_max, dtype=np.float64)
     rows = refs.shape[0]
