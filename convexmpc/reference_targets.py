@@ -18,7 +18,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.l1_lp import L1Memo, l1_box
-from convexmpc.targets import affine_setpoint_target, steady_state_of, steady_target, within_bounds
+from convexmpc.targets import affine_setpoint_target, steady_state_map, steady_state_of, steady_target, within_bounds
 from plants.protocol import step_and_jacobians
 
 __all__ = ["affine_l1_target", "affine_references_target", "l1_target", "least_squares_target"]
@@ -49,13 +49,9 @@ def affine_references_target(
     """
     A, B = np.asarray(lin.A), np.asarray(lin.B)
     xr = np.asarray(x_ref, dtype=np.float64)
-    nx = B.shape[0]
-    try:
-        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64)]))
-    except np.linalg.LinAlgError:
-        Mm = None
-    if Mm is not None:
-        M, m = Mm[:, :-1], Mm[:, -1]
+    mm = steady_state_map(A, B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64))
+    if mm is not None:
+        M, m = mm
         u = _box_lsq(M, xr - m, np.asarray(weight, dtype=np.float64), np.asarray(bounds.u_min), np.asarray(bounds.u_max))
         if u is not None:
             x = M @ u + m
@@ -121,8 +117,6 @@ def _steady_compromise(
     """
     xr = np.asarray(x_ref, dtype=np.float64)
     dv = np.asarray(d, dtype=np.float64)
-    nx = int(model.nx)
-    eye = np.eye(nx)
     x = np.array(guess[0], dtype=np.float64)
     u = np.array(guess[1], dtype=np.float64)
     affine = bool(getattr(model, "affine", False))
@@ -130,12 +124,10 @@ def _steady_compromise(
     steady = False  # (x, u) is an exact steady state (not just the guess)
     for _ in range(iterations):
         f, A, B = step_and_jacobians(model, x, u)
-        try:
-            inv = np.linalg.inv(eye - A)
-        except np.linalg.LinAlgError:
+        mm = steady_state_map(A, B, f - A @ x - B @ u + dv)  # of the model linearised here
+        if mm is None:
             break
-        M = inv @ B
-        m = inv @ (f - A @ x - B @ u + dv)
+        M, m = mm
         u_new = solve_u(M, m, xr)
         if u_new is None:
             break
@@ -202,17 +194,13 @@ def affine_l1_target(
     :func:`l1_box`.
     """
     A, B = np.asarray(lin.A), np.asarray(lin.B)
-    nx = B.shape[0]
     w = np.asarray(weight, dtype=np.float64)
     if w.ndim == 2:
         w = np.diag(w).copy()
     xr = np.asarray(x_ref, dtype=np.float64)
-    try:
-        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64)]))
-    except np.linalg.LinAlgError:
-        Mm = None
-    if Mm is not None:
-        M, m = Mm[:, :-1], Mm[:, -1]
+    mm = steady_state_map(A, B, np.asarray(lin.c) + np.asarray(d, dtype=np.float64))
+    if mm is not None:
+        M, m = mm
         u = l1_box(M, m, xr, w, bounds, memo=memo)
         if u is not None:
             return M @ u + m, u, True

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from plants.protocol import step_and_jacobians
 
-__all__ = ["affine_setpoint_target", "steady_state_of", "steady_target", "within_bounds"]
+__all__ = ["affine_setpoint_target", "steady_state_map", "steady_state_of", "steady_target", "within_bounds"]
 
 FloatArray = NDArray[np.float64]
 
@@ -115,6 +115,19 @@ def affine_setpoint_target(
     return np.asarray(z[:nx]), np.asarray(z[nx:]), False
 
 
+def steady_state_map(A: FloatArray, B: FloatArray, offset: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """The steady states of ``x+ = A x + B u + offset``: ``x = M u + m``, ``M = (I - A)^{-1} B``, ``m = (I - A)^{-1} offset``.
+
+    None when ``I - A`` is singular (an integrator: no unique steady state per input).
+    """
+    nx = A.shape[0]
+    try:
+        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, offset]))
+    except np.linalg.LinAlgError:
+        return None
+    return np.asarray(Mm[:, :-1], dtype=np.float64), np.asarray(Mm[:, -1], dtype=np.float64)
+
+
 def _closest_steady_state(
     A: FloatArray, B: FloatArray, rhs: FloatArray, r: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> tuple[FloatArray, FloatArray] | None:
@@ -129,11 +142,10 @@ def _closest_steady_state(
     nx, nu = B.shape
     if nu != 2:
         return None
-    try:
-        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, -rhs]))
-    except np.linalg.LinAlgError:
+    mm = steady_state_map(A, B, -rhs)
+    if mm is None:
         return None
-    M, m = Mm[:, :2], Mm[:, 2]
+    M, m = mm
     ulo, uhi, xlo, xhi = lo[nx:], hi[nx:], lo[:nx], hi[:nx]
     G, h = M[:2], r - m[:2]
     lines = np.vstack([np.eye(2), np.eye(2), M, M])  # a . u = b: the polygon's edge lines
