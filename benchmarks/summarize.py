@@ -31,8 +31,8 @@ RATIOS = [
 #: (plain, offset-free, maximum slow-down) pairs (issue #9: 1.5x); the plain step is the
 #: peer timed on the same samples in between (``conftest.run_paired``, row "<name> plain").
 SLOWDOWNS = [
-    (f"test_offset_free{suffix}_step[{n}] plain", f"test_offset_free{suffix}_step[{n}]", 1.5)
-    for suffix in ("", "_references", "_l1")
+    (f"test_offset_free_step[{n}-{target}] plain", f"test_offset_free_step[{n}-{target}]", 1.5)
+    for target in ("setpoints", "references", "references-l1")
     for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
 ]
 

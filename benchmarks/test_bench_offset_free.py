@@ -24,6 +24,7 @@ import pytest
 from conftest import Recorded, run_paired
 
 from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, OffsetFreeMPC
+from convexmpc.offset_free import TARGETS
 from convexmpc.schedule import Schedule
 from convexmpc.simulation import simulate
 from plants import FineEffects, FinePlant, QuadrupleTank
@@ -59,28 +60,15 @@ def _rounds(rec: Recorded) -> int:
     return len(rec.x_ref) - 20
 
 
+@pytest.mark.parametrize("target", TARGETS)
 @pytest.mark.parametrize("name", list(FACTORIES))
 @pytest.mark.benchmark(group="offset-free")
-def test_offset_free_step(benchmark, plant: QuadrupleTank, name: str) -> None:  # type: ignore[no-untyped-def]
-    """``OffsetFreeMPC(controller)``, the plain controller timed on the same samples in between."""
-    rec = _own_loop(plant, name, "setpoints")
-    ctrl = OffsetFreeMPC(FACTORIES[name](plant))
-    run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]
+def test_offset_free_step(benchmark, plant: QuadrupleTank, name: str, target: str) -> None:  # type: ignore[no-untyped-def]
+    """``OffsetFreeMPC(controller, target=target)``, the plain controller timed on the same samples in between.
 
-
-@pytest.mark.parametrize("name", list(FACTORIES))
-@pytest.mark.benchmark(group="offset-free")
-def test_offset_free_references_step(benchmark, plant: QuadrupleTank, name: str) -> None:  # type: ignore[no-untyped-def]
-    """``target="references"``: the steady state closest to all four references."""
-    rec = _own_loop(plant, name, "references")
-    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target="references")
-    run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]
-
-
-@pytest.mark.parametrize("name", list(FACTORIES))
-@pytest.mark.benchmark(group="offset-free")
-def test_offset_free_l1_step(benchmark, plant: QuadrupleTank, name: str) -> None:  # type: ignore[no-untyped-def]
-    """``target="references-l1"``: the steady state with the least mean absolute error to all four references."""
-    rec = _own_loop(plant, name, "references-l1")
-    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target="references-l1")
+    ``"setpoints"``: h1, h2 at their set-points; ``"references"``: the steady state closest to
+    all four references; ``"references-l1"``: the least mean absolute error to all four.
+    """
+    rec = _own_loop(plant, name, target)
+    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target=target)
     run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]
