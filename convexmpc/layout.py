@@ -272,6 +272,11 @@ class SparseLayout:
         if pr.soft is not None:
             q[nxs + N * self.nu :] = 0.5 * pr.soft.l1
 
+    def stage_cost_views(self, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Views ``(N, nx)`` and ``(N, nu)`` of the stage parts of ``q`` (states 0..N-1, inputs), for in-place writes."""
+        nx, nu, N, nxs = self.nx, self.nu, self.horizon, self.n_states
+        return q[: N * nx].reshape(N, nx), q[nxs : nxs + N * nu].reshape(N, nu)
+
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Return views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
         nxs = self.n_states

@@ -86,11 +86,9 @@ class SparseQPController:
         self._P_terminal = self.problem.check_terminal(P)
         self._Px = self.layout.cost_data(self._P_terminal)
         self._q = np.zeros(self.layout.n)
-        lay = self.layout
-        self._q_stage_x = self._q[: self.horizon * nx].reshape(self.horizon, nx)  # views of q, stage by stage
-        self._q_stage_u = self._q[lay.n_states : lay.n_states + self.horizon * nu].reshape(self.horizon, nu)
-        if self.problem.soft is not None:  # the slacks' linear penalty, constant
-            self._q[lay.n_states + self.horizon * nu :] = 0.5 * self.problem.soft.l1
+        # the slacks' penalty (constant) and zero references; constant references later go through the views
+        self.layout.linear_cost(self._q, np.zeros((self.horizon + 1, nx)), np.zeros((self.horizon, nu)), self._P_terminal)
+        self._q_stage_x, self._q_stage_u = self.layout.stage_cost_views(self._q)
         x_guess = np.clip(np.zeros(nx), self.problem.x_min, self.problem.x_max)
         self._l, self._u = self.layout.bounds(x_guess, self._c)
         A_mat = self.layout.A_pattern.copy()
