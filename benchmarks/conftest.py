@@ -17,8 +17,8 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from convexmpc import LMPC
-from convexmpc.schedule import Schedule
-from convexmpc.simulation import simulate
+from convexmpc.sim.closed_loop import simulate
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from plants import QuadrupleTank
 
 
@@ -47,7 +47,7 @@ def plant() -> QuadrupleTank:
 @pytest.fixture(scope="session")
 def recorded(plant: QuadrupleTank) -> Recorded:
     """States of an LMPC closed loop over the paper's 12,000 s schedule (2,400 steps)."""
-    traj = simulate(plant, LMPC(plant), Schedule.paper(plant))
+    traj = simulate(plant, LMPC(plant), paper_schedule(plant), PAPER_X0)
     return Recorded(traj.x, traj.x_ref, traj.u_ref)
 
 

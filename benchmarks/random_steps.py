@@ -16,7 +16,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, OffsetFreeMPC
-from nn.identify import load_shipped_model
+from convexmpc.study.identify import load_shipped_model
 from plants import QuadrupleTank
 
 
@@ -24,7 +24,7 @@ def main(n: int, offset_free: bool = False) -> int:
     model = QuadrupleTank()
     if offset_free:
         ctrls: dict[str, object] = {
-            f"{name}+{tag}": OffsetFreeMPC(make(model), target=target)
+            f"{name}+{tag}": OffsetFreeMPC(make(model), target=target, controlled=(0, 1))
             for name, make in (("LMPC", LMPC), ("LTV-MPC", LTVMPC), ("NLMPC", NLMPC))
             for tag, target in (("OF", "setpoints"), ("OF-L1", "references-l1"))
         }

@@ -10,7 +10,7 @@ import pytest
 from conftest import Recorded, run_cyclic
 
 from convexmpc import LMPC
-from convexmpc.cvxpy_formulation import CvxpyMPC
+from convexmpc.control.cvxpy_formulation import CvxpyMPC
 from plants import QuadrupleTank
 
 

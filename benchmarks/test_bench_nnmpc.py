@@ -6,7 +6,7 @@ import pytest
 from conftest import Recorded, run_cyclic
 
 from convexmpc import NNMPC
-from nn.identify import load_shipped_model
+from convexmpc.study.identify import load_shipped_model
 
 
 @pytest.mark.benchmark(group="nmpc-step")

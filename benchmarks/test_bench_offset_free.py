@@ -24,14 +24,14 @@ import pytest
 from conftest import Recorded, run_paired
 
 from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, OffsetFreeMPC
-from convexmpc.offset_free import TARGETS
-from convexmpc.schedule import Schedule
-from convexmpc.simulation import simulate
+from convexmpc.estimation.offset_free import TARGETS
+from convexmpc.sim.closed_loop import simulate
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from plants import FineEffects, FinePlant, QuadrupleTank
 
 
 def _nn(plant: QuadrupleTank) -> NNMPC:
-    from nn.identify import load_shipped_model
+    from convexmpc.study.identify import load_shipped_model
 
     return NNMPC(load_shipped_model())
 
@@ -49,8 +49,8 @@ def _own_loop(plant: QuadrupleTank, name: str, target: str) -> Recorded:
     """Measurements of ``OffsetFreeMPC(name, target=target)`` in closed loop on the fine plant (2,400 steps)."""
     key = (name, target)
     if key not in _LOOPS:
-        ctrl = OffsetFreeMPC(FACTORIES[name](plant), target=target)  # type: ignore[arg-type]
-        traj = simulate(FinePlant(effects=FineEffects.noise_free()), ctrl, Schedule.paper(plant))
+        ctrl = OffsetFreeMPC(FACTORIES[name](plant), target=target, controlled=(0, 1))  # type: ignore[arg-type]
+        traj = simulate(FinePlant(effects=FineEffects.noise_free()), ctrl, paper_schedule(plant), PAPER_X0)
         _LOOPS[key] = Recorded(traj.y, traj.x_ref, traj.u_ref)
     return _LOOPS[key]
 
@@ -70,5 +70,5 @@ def test_offset_free_step(benchmark, plant: QuadrupleTank, name: str, target: st
     all four references; ``"references-l1"``: the least mean absolute error to all four.
     """
     rec = _own_loop(plant, name, target)
-    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target=target)
+    ctrl = OffsetFreeMPC(FACTORIES[name](plant), target=target, controlled=(0, 1))
     run_paired(benchmark, ctrl.step, FACTORIES[name](plant).step, rec, rounds=_rounds(rec))  # type: ignore[attr-defined]

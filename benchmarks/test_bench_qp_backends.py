@@ -23,12 +23,10 @@ BACKENDS = [s for s in ("osqp", "daqp", "proxqp", "clarabel") if s in qpsolvers.
 
 
 def _qp(ctrl: LMPC) -> tuple[sp.csc_matrix, sp.csc_matrix, int]:
-    lay = ctrl.layout
-    P = lay.P_pattern.copy()
-    P.data = ctrl._Px.copy()
-    P = (P + sp.triu(P, 1).T).tocsc()
-    A = lay.A_pattern.copy()
-    A.data = ctrl._Ax.copy()
+    lay = ctrl.qp.layout
+    data = ctrl.qp.data()
+    P = (data.P + sp.triu(data.P, 1).T).tocsc()
+    A = data.A
     neq = lay.nx * (lay.horizon + 1)
     return P, A.tocsr()[:neq].tocsc(), neq
 
@@ -45,11 +43,12 @@ def test_lmpc_qp_qpsolvers(benchmark, solver: str, plant: QuadrupleTank, recorde
 
     def step(x, x_ref, u_ref):  # type: ignore[no-untyped-def]
         ctrl._read_inputs(x, x_ref, u_ref)  # references -> q (the controller's own bookkeeping)
-        ctrl._write_state(x)
-        ctrl._flush()
-        b = ctrl._l[:neq].copy()
-        lb, ub = ctrl._l[neq:], ctrl._u[neq:]
-        z = qpsolvers.solve_qp(Pm, ctrl._q, A=Am, b=b, lb=lb, ub=ub, solver=solver)
+        ctrl.qp.set_state(x)
+        ctrl.qp.flush()
+        data = ctrl.qp.data()
+        b = data.l[:neq]
+        lb, ub = data.l[neq:], data.u[neq:]
+        z = qpsolvers.solve_qp(Pm, data.q, A=Am, b=b, lb=lb, ub=ub, solver=solver)
         if z is None or not np.isfinite(z[nx]):
             raise RuntimeError(f"{solver} failed")
         return z

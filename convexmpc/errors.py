@@ -9,13 +9,16 @@ working.  Messages name the offending argument and say what was expected.
 from __future__ import annotations
 
 __all__ = [
+    "EXTRAS",
     "BoundsError",
     "ConfigurationError",
     "ConvexMPCError",
     "DimensionError",
+    "MissingDependencyError",
     "NotFiniteError",
     "SolverError",
     "WeightError",
+    "missing_extra",
 ]
 
 
@@ -45,3 +48,25 @@ class ConfigurationError(ConvexMPCError, ValueError):
 
 class SolverError(ConvexMPCError, RuntimeError):
     """A solver could not be set up or failed in a way the caller must handle."""
+
+
+class MissingDependencyError(ConvexMPCError, ImportError):
+    """An optional dependency (an extra of the package) is not installed; the message names the ``pip install``."""
+
+
+#: The extras of the distribution and what each brings.
+EXTRAS = {
+    "nn": "torch and safetensors (neural-network models, NN-MPC with the shipped network)",
+    "plot": "matplotlib (figures)",
+    "fmi": "fmpy and pythonfmu (FMU export and FMU plants)",
+    "cvxpy": "CVXPY (the reference formulation)",
+    "dask": "dask and distributed (sweeps on a cluster)",
+}
+
+
+def missing_extra(package: str, extra: str, purpose: str) -> MissingDependencyError:
+    """Build the error for a missing ``package`` of the extra ``extra`` (raise it ``from`` the ImportError)."""
+    return MissingDependencyError(
+        f"{purpose} needs {package}, which is not installed: pip install 'convexmpc[{extra}]' "
+        f"(the '{extra}' extra: {EXTRAS[extra]})"
+    )

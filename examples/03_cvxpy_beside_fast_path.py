@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from convexmpc import LMPC
-from convexmpc.cvxpy_formulation import CvxpyMPC
+from convexmpc.control.cvxpy_formulation import CvxpyMPC
 from plants import QuadrupleTank
 
 plant = QuadrupleTank()

@@ -7,12 +7,13 @@ Run: ``python examples/04_ltv_vs_nonlinear.py``
 
 import numpy as np
 
-from convexmpc import LMPC, LTVMPC, NLMPC, Schedule, SQPSettings, simulate
-from convexmpc.metrics import steady_state_error, step_time_stats
+from convexmpc import LMPC, LTVMPC, NLMPC, SQPSettings, simulate
+from convexmpc.sim.metrics import steady_state_error, step_time_stats
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from plants import QuadrupleTank
 
 plant = QuadrupleTank()
-schedule = Schedule.paper(plant)
+schedule = paper_schedule(plant)
 controllers = {
     "LMPC (fixed linearisation)": LMPC(plant),
     "LTV-MPC (relinearised)": LTVMPC(plant),
@@ -20,7 +21,7 @@ controllers = {
     "NLMPC (real-time iteration)": NLMPC(plant, sqp=SQPSettings.rti()),
 }
 for name, ctrl in controllers.items():
-    traj = simulate(plant, ctrl, schedule)
+    traj = simulate(plant, ctrl, schedule, PAPER_X0)
     err = steady_state_error(traj, schedule)
     t = step_time_stats(traj)
     print(

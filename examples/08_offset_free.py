@@ -10,29 +10,30 @@ steady-state target each step.  Which target depends on what you want:
 - ``"references-l1"``: the least mean absolute error to all four, the paper's metric.
 
 Two pumps cannot set four levels, so the paper's 4-tank metric has a floor set by the
-plant itself; ``plants.steady_bound`` finds it by holding constant inputs on the plant.
+plant itself; ``convexmpc.study.steady_bound`` finds it by holding constant inputs on the plant.
 Run: ``python examples/08_offset_free.py`` (about half a minute).
 """
 
 import numpy as np
 
-from convexmpc import LMPC, OffsetFreeMPC, Schedule, simulate
-from convexmpc.metrics import steady_state_error
+from convexmpc import LMPC, OffsetFreeMPC, simulate
+from convexmpc.sim.metrics import steady_state_error
+from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
+from convexmpc.study.steady_bound import schedule_references, steady_error_bound
 from plants import FineEffects, FinePlant, QuadrupleTank
-from plants.steady_bound import schedule_references, steady_error_bound
 
 model = QuadrupleTank()
-schedule = Schedule.from_levels(model, [(3000.0, 0.5, 0.75)])  # one segment of the paper's Table 3
+schedule = schedule_from_levels(model, [(3000.0, 0.5, 0.75)])  # one segment of the paper's Table 3
 
 controllers = {
     "LMPC (plain)": LMPC(model),
-    "LMPC + OF, target=setpoints": OffsetFreeMPC(LMPC(model)),
+    "LMPC + OF, target=setpoints": OffsetFreeMPC(LMPC(model), controlled=(0, 1)),
     "LMPC + OF, target=references": OffsetFreeMPC(LMPC(model), target="references"),
     "LMPC + OF, target=references-l1": OffsetFreeMPC(LMPC(model), target="references-l1"),
 }
 for name, ctrl in controllers.items():
     plant = FinePlant(effects=FineEffects.noise_free())  # a fresh plant for each run
-    err = steady_state_error(simulate(plant, ctrl, schedule), schedule)
+    err = steady_state_error(simulate(plant, ctrl, schedule, PAPER_X0), schedule)
     tanks = "  ".join(f"h{i + 1} {e:6.2f}" for i, e in enumerate(err.per_tank_mm))
     print(f"{name:<33} sse = {err.sse_mm:5.2f} mm   per tank (mm): {tanks}")
 

@@ -30,13 +30,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, missing_extra
 from convexmpc.io import atomic_write_files
 from nn.arrays import hash_arrays
 from nn.network import FNN, Architecture, Normalization
-from nn.train import TrainResult
+from nn.training import TrainResult
+
+try:
+    import torch
+except ImportError as exc:  # the optional extra is not installed
+    raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
 
 __all__ = [
     "CARD_FORMAT",

@@ -57,7 +57,7 @@ def prediction_errors(model: Any, dataset: Any, *, horizon: int = 5, starts: int
     Parameters
     ----------
     model
-        Any :class:`plants.protocol.Model` (the network, the Torricelli model, ...).
+        Any :class:`convexmpc.model.protocol.Model` (the network, the Torricelli model, ...).
     dataset
         A :class:`nn.dataset.DataSet` (its card gives ``runs`` and ``steps_per_run``).
     horizon

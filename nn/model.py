@@ -1,4 +1,4 @@
-r"""A trained network as a prediction model (:class:`plants.protocol.Model`).
+r"""A trained network as a prediction model (:class:`convexmpc.model.protocol.Model`).
 
 :class:`NetworkModel` wraps an :class:`~nn.network.FNN` with the sampling period and the
 state/input bounds of the plant it imitates.  ``step`` and the Jacobians are batched over
@@ -24,12 +24,16 @@ import copy
 from typing import Any, Literal
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
-from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, missing_extra
 from nn.network import FNN
+
+try:
+    import torch
+except ImportError as exc:  # the optional extra is not installed
+    raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
 
 __all__ = ["JacobianPath", "NetworkModel"]
 

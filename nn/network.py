@@ -29,10 +29,14 @@ from dataclasses import asdict, dataclass
 from typing import Any, cast
 
 import numpy as np
-import torch
 from numpy.typing import NDArray
 
-from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, missing_extra
+
+try:
+    import torch
+except ImportError as exc:  # the optional extra is not installed
+    raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
 
 __all__ = ["ACTIVATIONS", "FNN", "Architecture", "Normalization"]
 
@@ -232,11 +236,11 @@ class FNN(torch.nn.Module):
         Layer widths, activation and the residual option.
     normalization
         Input/output statistics; default: identity (set it from the training data, which
-        :func:`nn.train.train` does).
+        :func:`nn.training.train` does).
     generator
         Source of the initial weights (PyTorch's default rule for ``Linear``: uniform in
         ``±1/sqrt(fan_in)``); None draws from the global torch generator.
-        :func:`nn.train.train` passes a seeded local generator, so training never reads
+        :func:`nn.training.train` passes a seeded local generator, so training never reads
         or changes the global RNG and concurrent trainings stay reproducible.
     """
 

@@ -1,27 +1,65 @@
-"""Dynamical models behind one protocol (:class:`plants.protocol.Model`)."""
+"""Plants behind the :class:`convexmpc.model.Model` protocol.
 
-from plants.fine_params import FineEffects, FineParameters
-from plants.fine_tank import BatchSimulator, FinePlant, simulate_batch
-from plants.linearization import AffineModel, linearize_step, linearize_zoh, zoh
-from plants.protocol import ContinuousModel, Model, ModelPlant, Plant, step_and_jacobians
-from plants.quadruple_tank import NOMINAL_LEVELS, QuadrupleTank, TankParameters
+The Torricelli quadruple tank (:class:`QuadrupleTank`), the fine-scale plant
+(:class:`FinePlant` and its batched simulator), fault models, one registry of the plants
+the study knows (:func:`make_plant`), and FMU export and FMU plants (:mod:`plants.fmu`).
+Importing this package loads no QP solver and no torch.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from convexmpc._lazy import lazy_exports
+
+if TYPE_CHECKING:
+    from plants.faults import Fault, FaultyPlant, Leak, NoiseBurst, PumpFault, SensorDropout, StuckValve
+    from plants.fine_params import FineEffects, FineParameters
+    from plants.fine_tank import BatchSimulator, FinePlant, simulate_batch
+    from plants.fmu.plant import FMUPlant
+    from plants.quadruple_tank import NOMINAL_LEVELS, QuadrupleTank, TankParameters
+    from plants.registry import PLANT_NAMES, make_plant
+
+_EXPORTS = {
+    "Fault": "plants.faults",
+    "FaultyPlant": "plants.faults",
+    "Leak": "plants.faults",
+    "NoiseBurst": "plants.faults",
+    "PumpFault": "plants.faults",
+    "SensorDropout": "plants.faults",
+    "StuckValve": "plants.faults",
+    "FineEffects": "plants.fine_params",
+    "FineParameters": "plants.fine_params",
+    "BatchSimulator": "plants.fine_tank",
+    "FinePlant": "plants.fine_tank",
+    "simulate_batch": "plants.fine_tank",
+    "FMUPlant": "plants.fmu.plant",
+    "NOMINAL_LEVELS": "plants.quadruple_tank",
+    "QuadrupleTank": "plants.quadruple_tank",
+    "PLANT_NAMES": "plants.registry",
+    "make_plant": "plants.registry",
+    "TankParameters": "plants.quadruple_tank",
+}
 
 __all__ = [
     "NOMINAL_LEVELS",
-    "AffineModel",
+    "PLANT_NAMES",
     "BatchSimulator",
-    "ContinuousModel",
+    "FMUPlant",
+    "Fault",
+    "FaultyPlant",
     "FineEffects",
     "FineParameters",
     "FinePlant",
-    "Model",
-    "ModelPlant",
-    "Plant",
+    "Leak",
+    "NoiseBurst",
+    "PumpFault",
     "QuadrupleTank",
+    "SensorDropout",
+    "StuckValve",
     "TankParameters",
-    "linearize_step",
-    "linearize_zoh",
+    "make_plant",
     "simulate_batch",
-    "step_and_jacobians",
-    "zoh",
 ]
+
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -14,7 +14,7 @@ the paper (pump 1 gives ``qa``, valve 1 splits it between tanks 1 and 4):
 - :class:`NoiseBurst`: Gaussian noise of standard deviation ``sigma`` on the readings.
 - :class:`SensorDropout`: the listed sensors read NaN.
 
-:class:`FaultyPlant` wraps a :class:`plants.protocol.Plant` (or a model) and applies them:
+:class:`FaultyPlant` wraps a :class:`convexmpc.model.protocol.Plant` (or a model) and applies them:
 pump and sensor faults in the wrapper, valve and leak faults through the plant's
 ``set_faults`` (:meth:`plants.fine_tank.FinePlant.set_faults`), which keeps the plant's state.
 A fault takes effect at the first sample time at or after its ``start``: the input held
@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError
-from plants.protocol import ModelPlant, Plant
+from convexmpc.model.protocol import ModelPlant, Plant
 
 __all__ = ["MAX_LEAK_AREA", "Fault", "FaultyPlant", "Leak", "NoiseBurst", "PumpFault", "SensorDropout", "StuckValve"]
 
@@ -212,8 +212,8 @@ class FaultyPlant:
     Parameters
     ----------
     plant
-        A :class:`plants.protocol.Plant` (the fine-scale tank, ...) or a model, which is
-        wrapped in :class:`plants.protocol.ModelPlant`.  Valve and leak faults need a plant
+        A :class:`convexmpc.model.protocol.Plant` (the fine-scale tank, ...) or a model, which is
+        wrapped in :class:`convexmpc.model.protocol.ModelPlant`.  Valve and leak faults need a plant
         with ``set_faults`` (:class:`plants.FinePlant`; ``FinePlant(effects=FineEffects.all_off())``
         is the Torricelli model).
     faults
@@ -274,7 +274,7 @@ class FaultyPlant:
         return self._k * self.dt
 
     def steady_state(self, h1: float, h2: float, **kwargs: Any) -> tuple[FloatArray, FloatArray]:
-        """The inner plant's static model (so ``Schedule.paper(plant)`` works)."""
+        """The inner plant's static model (so ``paper_schedule(plant)`` works)."""
         steady = getattr(self.plant, "steady_state", None)
         if steady is None:
             raise ConfigurationError(f"plant: {type(self.plant).__name__} has no steady_state(h1, h2)")

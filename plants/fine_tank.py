@@ -68,7 +68,7 @@ where the non-smooth weir onset and near-empty discharge limit the order.
 
 One implementation serves everything: :class:`BatchSimulator` advances ``B`` runs as
 arrays; :func:`simulate_batch` wraps it; :class:`FinePlant` is a ``B = 1`` simulator
-behind the :class:`plants.protocol.Plant` protocol.
+behind the :class:`convexmpc.model.protocol.Plant` protocol.
 """
 
 from __future__ import annotations
@@ -373,7 +373,7 @@ def simulate_batch(
 
 
 class FinePlant:
-    """The fine-scale quadruple tank as a :class:`plants.protocol.Plant` (a ``B = 1`` :class:`BatchSimulator`).
+    """The fine-scale quadruple tank as a :class:`convexmpc.model.protocol.Plant` (a ``B = 1`` :class:`BatchSimulator`).
 
     Parameters
     ----------
@@ -411,7 +411,7 @@ class FinePlant:
     nominal_state = property(lambda self: self.torricelli.nominal_state, doc="The paper's nominal point h0, m.")
 
     def steady_state(self, h1: float, h2: float, *, check_bounds: bool = True) -> tuple[FloatArray, FloatArray]:
-        """Torricelli static model (paper Table 3), so ``Schedule.paper(plant)`` works."""
+        """Torricelli static model (paper Table 3), so ``paper_schedule(plant)`` works."""
         return self.torricelli.steady_state(h1, h2, check_bounds=check_bounds)
 
     def fingerprint(self) -> str:

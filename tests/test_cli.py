@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convexmpc.cli import build_parser, main
 from convexmpc.errors import ConfigurationError, ConvexMPCError
 from convexmpc.io import atomic_write_text, write_json
+from convexmpc.study.cli import build_parser, main
 
 REQUIRED_KEYS = ("sse_mm", "step_ms_mean", "step_ms_median")
 OPTIONS = ("--controllers", "--plant", "--horizon", "--json", "--force")
@@ -176,7 +176,7 @@ def test_out_folder_gets_report_figures_and_csvs(tmp_path: Path, capsys: pytest.
 
 def test_subprocess_compare(tmp_path: Path) -> None:
     path = tmp_path / "sub.json"
-    cmd = [sys.executable, "-m", "convexmpc.cli", "compare", "--controllers", "lmpc", "--json", str(path)]
+    cmd = [sys.executable, "-m", "convexmpc.study.cli", "compare", "--controllers", "lmpc", "--json", str(path)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
     assert "LMPC" in proc.stdout and "22.189" in proc.stdout
@@ -257,7 +257,7 @@ def test_write_json_round_trip(tmp_path: Path) -> None:
 
 def test_compare_out_refuses_a_folder_with_results_but_no_report(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """--out without --force refuses any report file, not only report.md; the file is left as it was."""
-    from convexmpc.cli import main
+    from convexmpc.study.cli import main
 
     (tmp_path / "results.json").write_text("{}\n")
     assert main(["compare", "--controllers", "lmpc", "--plant", "torricelli", "--out", str(tmp_path)]) == 2

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from convexmpc.cli import main
 from convexmpc.errors import ConfigurationError
+from convexmpc.study.cli import main
 from nn.dataset import generate_dataset, load_dataset
 from nn.evaluate import prediction_errors
 from nn.excitation import ExcitationSettings, excitation, prbs_bits

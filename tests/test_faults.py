@@ -14,13 +14,15 @@ import numpy as np
 import pytest
 
 from convexmpc import LMPC, Schedule, simulate
-from convexmpc.cli import main
-from convexmpc.compare import DEFAULT_CONTROLLERS
+from convexmpc.control.solution import Solution, SolveStatus
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError
-from convexmpc.faults import FAULT_SCENARIOS, MARKERS, FaultResult, FaultScenario, run_faults
-from convexmpc.simulation import Trajectory
-from convexmpc.solution import Solution, SolveStatus
-from plants import FineEffects, FinePlant, ModelPlant, QuadrupleTank
+from convexmpc.model import ModelPlant
+from convexmpc.sim.closed_loop import Trajectory
+from convexmpc.study.benchmark import schedule_from_levels
+from convexmpc.study.cli import main
+from convexmpc.study.registry import DEFAULT_CONTROLLERS
+from convexmpc.study.scenarios import FAULT_SCENARIOS, MARKERS, FaultResult, FaultScenario, run_faults
+from plants import FineEffects, FinePlant, QuadrupleTank
 from plants.faults import FaultyPlant, Leak, NoiseBurst, PumpFault, SensorDropout, StuckValve
 
 MODEL = QuadrupleTank()
@@ -217,7 +219,7 @@ def test_trajectory_without_dropout_record_counts_none() -> None:
 
 
 #: The paper's schedule at a fifth of its length (segments of 600 s, the steady-state window).
-SHORT = Schedule.from_levels(MODEL, [(600.0, 0.65, 0.65), (1200.0, 0.30, 0.30), (1800.0, 0.50, 0.75), (2400.0, 0.90, 0.75)])
+SHORT = schedule_from_levels(MODEL, [(600.0, 0.65, 0.65), (1200.0, 0.30, 0.30), (1800.0, 0.50, 0.75), (2400.0, 0.90, 0.75)])
 
 
 def compressed(scenario: FaultScenario, factor: float = 0.2) -> FaultScenario:

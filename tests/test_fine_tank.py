@@ -1,4 +1,4 @@
-"""Tests of the fine-scale quadruple tank (plants.fine_tank, plants.fine_params, plants.mismatch).
+"""Tests of the fine-scale quadruple tank (plants.fine_tank, plants.fine_params, convexmpc.study.mismatch).
 
 Oracles: the Torricelli model (QuadrupleTank) for the effects-off case, scipy's solve_ivp
 (Radau, rtol 1e-10) on the same ODE written in its original variables, the physics of each
@@ -15,11 +15,12 @@ from scipy.integrate import solve_ivp
 
 from convexmpc import LMPC, simulate
 from convexmpc.errors import BoundsError, ConfigurationError, ConvexMPCError, DimensionError, NotFiniteError
+from convexmpc.model.protocol import Plant
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
+from convexmpc.study.mismatch import plot_mismatch, steady_state_mismatch, step_responses
 from plants import QuadrupleTank
 from plants.fine_params import FineEffects, FineParameters
 from plants.fine_tank import BatchSimulator, FinePlant, simulate_batch
-from plants.mismatch import plot_mismatch, steady_state_mismatch, step_responses
-from plants.protocol import Plant
 
 X0 = np.full(4, 0.6)
 Q_MAX = np.array([3.26, 4.0])
@@ -327,11 +328,13 @@ def test_fingerprint_is_stable_and_sensitive() -> None:
 
 def test_fine_plant_in_closed_loop_with_lmpc() -> None:
     plant = FinePlant()
-    traj = simulate(plant, LMPC(plant.torricelli), duration=300.0, seed=0)
+    traj = simulate(plant, LMPC(plant.torricelli), paper_schedule(plant), PAPER_X0, duration=300.0, seed=0)
     assert traj.x.shape == (61, 4) and traj.u.shape == (60, 2)
     assert np.isfinite(traj.x).all() and traj.fallbacks == 0
     assert np.abs(traj.x[-1, :2] - 0.65).max() < np.abs(traj.x[0, :2] - 0.65).max()
-    noisy = simulate(FinePlant(effects=FineEffects.all_on()), LMPC(plant.torricelli), duration=50.0, seed=4)
+    noisy = simulate(
+        FinePlant(effects=FineEffects.all_on()), LMPC(plant.torricelli), paper_schedule(plant), PAPER_X0, duration=50.0, seed=4
+    )
     assert not np.array_equal(noisy.x, noisy.y)
 
 

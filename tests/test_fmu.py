@@ -11,6 +11,7 @@ import pytest
 
 from convexmpc import LMPC, Schedule, simulate
 from convexmpc.errors import ConfigurationError, ConvexMPCError, DimensionError
+from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
 from plants import QuadrupleTank
 from plants.fine_params import FineEffects
 from plants.fine_tank import FinePlant
@@ -24,7 +25,7 @@ def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _short_schedule(model: QuadrupleTank) -> Schedule:
-    return Schedule.from_levels(model, [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    return schedule_from_levels(model, [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
 
 
 def test_export_is_a_cosimulation_fmu(fmu_path: Path) -> None:
@@ -50,8 +51,8 @@ def test_torricelli_round_trip_is_exact(fmu_path: Path) -> None:
     model = QuadrupleTank()
     sched = _short_schedule(model)
     with FMUPlant(fmu_path, parameters={"plant": "torricelli"}) as plant:
-        via_fmu = simulate(plant, LMPC(model), sched)
-    direct = simulate(model, LMPC(model), sched)
+        via_fmu = simulate(plant, LMPC(model), sched, PAPER_X0)
+    direct = simulate(model, LMPC(model), sched, PAPER_X0)
     assert np.abs(via_fmu.x - direct.x).max() < 1e-12
     assert np.abs(via_fmu.u - direct.u).max() < 1e-12
 
@@ -61,9 +62,9 @@ def test_fine_plant_round_trip_matches_python(fmu_path: Path, noise: bool) -> No
     model = QuadrupleTank()
     sched = _short_schedule(model)
     with FMUPlant(fmu_path, parameters={"plant": "fine", "noise": noise}) as plant:
-        via_fmu = simulate(plant, LMPC(model), sched, seed=3)
+        via_fmu = simulate(plant, LMPC(model), sched, PAPER_X0, seed=3)
     effects = FineEffects.all_on() if noise else FineEffects.noise_free()
-    direct = simulate(FinePlant(effects=effects), LMPC(model), sched, seed=3)
+    direct = simulate(FinePlant(effects=effects), LMPC(model), sched, PAPER_X0, seed=3)
     assert np.abs(via_fmu.x - direct.x).max() < 1e-6
     assert np.abs(via_fmu.y - direct.y).max() < 1e-6
     if noise:

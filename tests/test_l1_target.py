@@ -7,9 +7,8 @@ import pytest
 from scipy.optimize import linprog, minimize
 
 from convexmpc import LMPC, LTVMPC, OffsetFreeMPC
-from convexmpc.l1_lp import l1_box
-from convexmpc.offset_free import predictor_of
-from convexmpc.reference_targets import affine_l1_target, l1_target
+from convexmpc.targets.l1_lp import l1_box
+from convexmpc.targets.references import affine_l1_target, l1_target
 from plants import QuadrupleTank
 
 MODEL = QuadrupleTank()
@@ -83,7 +82,7 @@ def _slsqp_l1(model, xr, d, start, w):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("which", ["affine", "rk4"])
 def test_l1_target_matches_nlp_oracle(which: str) -> None:
-    model = predictor_of(LMPC(MODEL)) if which == "affine" else MODEL
+    model = LMPC(MODEL).prediction_model() if which == "affine" else MODEL
     w = np.ones(4)
     rng = np.random.default_rng(12)
     for pair in [(0.65, 0.65), (0.3, 0.3), (0.5, 0.75), (0.9, 0.75)]:
@@ -104,7 +103,7 @@ def test_l1_target_matches_nlp_oracle(which: str) -> None:
 
 
 def test_the_l1_target_meets_two_references_and_beats_least_squares_on_the_metric() -> None:
-    from convexmpc.reference_targets import least_squares_target
+    from convexmpc.targets.references import least_squares_target
 
     xr, ur = MODEL.steady_state(0.5, 0.75)
     xr = xr + np.array([0.012, -0.014, 0.02, -0.01])
@@ -131,7 +130,7 @@ def test_offset_free_l1_mode_runs_and_targets_steady_states(make) -> None:  # ty
 
 def test_warm_start_certificate_gives_the_enumerated_optimum() -> None:
     """With an L1Memo the last optimal vertex is taken when certified; the optimum never changes."""
-    from convexmpc.l1_lp import L1Memo
+    from convexmpc.targets.l1_lp import L1Memo
 
     rng = np.random.default_rng(5)
     M = rng.normal(0.0, 1.0, (4, 2))
@@ -142,13 +141,13 @@ def test_warm_start_certificate_gives_the_enumerated_optimum() -> None:
     for _ in range(300):  # a slowly moving problem, as from one control step to the next
         m = m + rng.normal(0.0, 0.02, 4)
         r = r + rng.normal(0.0, 0.02, 4)
-        before = memo.pair
+        before = memo.active
         u_warm = l1_box(M, m, r, w, box, memo=memo)
         u_cold = l1_box(M, m, r, w, box)
         assert u_warm is not None and u_cold is not None
         jw, jc = float(np.abs(M @ u_warm + m - r) @ w), float(np.abs(M @ u_cold + m - r) @ w)
         assert jw == pytest.approx(jc, rel=1e-12, abs=1e-12)
-        certified += before is not None and memo.pair == before
+        certified += before is not None and memo.active == before
     assert certified > 150, certified
 
 
@@ -165,14 +164,16 @@ def test_one_input_uses_linprog_and_lmpc_l1_target_works() -> None:
     """nu != 2: no vertex enumeration (review finding: the cached geometry assumed two inputs)."""
     from types import SimpleNamespace
 
-    from convexmpc.offset_free import AffinePredictor
-    from plants.linearization import AffineModel
+    from convexmpc.model.derived import AffineStepModel
+    from convexmpc.model.linearization import AffineModel
+    from convexmpc.targets.affine import AffineTargets
+    from convexmpc.targets.steady import Controlled
 
     A = np.diag([0.9, 0.8, 0.7])
     B = np.array([[0.1], [0.2], [0.05]])
     lin = AffineModel(A=A, B=B, c=np.zeros(3), x_lin=np.zeros(3), u_lin=np.zeros(1), dt=1.0)
     bounds = SimpleNamespace(nx=3, nu=1, dt=1.0, x_min=np.full(3, -10.0), x_max=np.full(3, 10.0), u_min=[-1.0], u_max=[1.0])
-    pred = AffinePredictor(lin, bounds)
+    pred = AffineTargets(AffineStepModel(lin, bounds), Controlled.of(None, 3))  # type: ignore[arg-type]
     xr = np.array([0.5, 1.0, 0.1])
     xs, us, ok = pred.l1_target(xr, np.zeros(3), np.ones(3))
     assert ok and -1.0 <= us[0] <= 1.0

@@ -2,7 +2,7 @@
 
 Oracles used here, none of them the code under test:
 
-- the CVXPY formulation (``convexmpc.cvxpy_formulation.CvxpyMPC``) solved by Clarabel with
+- the CVXPY formulation (``convexmpc.control.cvxpy_formulation.CvxpyMPC``) solved by Clarabel with
   tight tolerances;
 - a dense QP written in this file from the problem statement alone (its own variable
   ordering, ``z = (x_0, u_0, x_1, u_1, ..., x_N)``) and solved by the qpsolvers backends;
@@ -21,12 +21,12 @@ import qpsolvers
 import scipy.sparse as sp
 
 from convexmpc import LMPC, BoundsError, ConfigurationError, MPCProblem, SolverError, SolveStatus
-from convexmpc.cvxpy_formulation import CvxpyMPC, CvxpySolution
-from convexmpc.layout import SparseLayout
-from convexmpc.metrics import steady_state_error
-from convexmpc.problem import SoftConstraints
-from convexmpc.schedule import Schedule
-from convexmpc.simulation import simulate
+from convexmpc.control.cvxpy_formulation import CvxpyMPC, CvxpySolution
+from convexmpc.control.problem import SoftConstraints
+from convexmpc.qp.sparse import SparseLayout
+from convexmpc.sim.closed_loop import simulate
+from convexmpc.sim.metrics import steady_state_error
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule, schedule_from_levels
 from plants import QuadrupleTank
 from plants.quadruple_tank import TankParameters
 
@@ -345,21 +345,22 @@ def test_layout_qp_data_is_the_written_out_qp(plant: QuadrupleTank) -> None:
     x_ref, u_ref = plant.steady_state(0.5, 0.75)
     ctrl.step(x, x_ref, u_ref)
     qp = dense_mpc_qp(ctrl.problem, lin.A, lin.B, lin.c, ctrl.terminal_weight, x, x_ref, u_ref)
-    lay = ctrl.layout
+    lay = ctrl.qp.layout
+    data = ctrl.qp.data()
     # order[i] = position in the layout's z of my variable i
     order = np.empty(qp.g.size, dtype=int)
     for k in range(N + 1):
         order[qp.x_index[k]] = k * nx + np.arange(nx)
     for k in range(N):
         order[qp.u_index[k]] = (N + 1) * nx + k * nu + np.arange(nu)
-    P = sp.csc_matrix((ctrl._Px, lay.P_pattern.indices, lay.P_pattern.indptr), shape=lay.P_pattern.shape).toarray()
+    P = data.P.toarray()
     assert np.all(np.tril(P, -1) == 0), "P must be upper triangular for OSQP"
     P_full = P + P.T - np.diag(np.diag(P))
     np.testing.assert_allclose(2.0 * P_full[np.ix_(order, order)], qp.H, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(2.0 * ctrl._q[order], qp.g, rtol=1e-12, atol=1e-12)
-    A = sp.csc_matrix((ctrl._Ax, lay.A_pattern.indices, lay.A_pattern.indptr), shape=lay.A_pattern.shape).toarray()
+    np.testing.assert_allclose(2.0 * data.q[order], qp.g, rtol=1e-12, atol=1e-12)
+    A = data.A.toarray()
     n_eq = (N + 1) * nx
-    lo, hi = ctrl._l, ctrl._u
+    lo, hi = data.l, data.u
     np.testing.assert_array_equal(A[:n_eq][:, order], qp.Aeq)
     np.testing.assert_allclose(lo[:n_eq], qp.beq, rtol=0, atol=1e-15)
     np.testing.assert_allclose(hi[:n_eq], qp.beq, rtol=0, atol=1e-15)
@@ -406,8 +407,8 @@ def test_updated_controller_equals_fresh_controller(plant: QuadrupleTank, warm_s
 # 4. warm start
 # ---------------------------------------------------------------------------------------
 def test_shift_warm_start_saves_iterations(plant: QuadrupleTank) -> None:
-    schedule = Schedule.from_levels(plant, [(250.0, 0.65, 0.65), (500.0, 0.5, 0.75)])  # 100 steps, one set-point change
-    runs = {ws: simulate(plant, LMPC(plant, warm_start=ws), schedule) for ws in ("shift", "previous", "none")}
+    schedule = schedule_from_levels(plant, [(250.0, 0.65, 0.65), (500.0, 0.5, 0.75)])  # 100 steps, one set-point change
+    runs = {ws: simulate(plant, LMPC(plant, warm_start=ws), schedule, PAPER_X0) for ws in ("shift", "previous", "none")}
     total = {ws: int(tr.iterations.sum()) for ws, tr in runs.items()}
     for ws, tr in runs.items():
         assert len(tr.status) == 100
@@ -540,8 +541,8 @@ def test_layout_cost_and_bounds_vectors() -> None:
 # 6. closed loop on the Torricelli plant, paper schedule
 # ---------------------------------------------------------------------------------------
 def test_closed_loop_paper_schedule(plant: QuadrupleTank, record_property) -> None:
-    schedule = Schedule.paper(plant)
-    traj = simulate(plant, LMPC(plant), schedule)
+    schedule = paper_schedule(plant)
+    traj = simulate(plant, LMPC(plant), schedule, PAPER_X0)
     err = steady_state_error(traj, schedule)
     offsets = [round(float(v), 4) for v in err.per_segment_mm]
     record_property("lmpc_torricelli_segment_offsets_mm", offsets)

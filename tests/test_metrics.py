@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from convexmpc.control.solution import SolveStatus
 from convexmpc.errors import ConfigurationError, ConvexMPCError, DimensionError
-from convexmpc.metrics import steady_state_error, step_time_stats
-from convexmpc.schedule import PAPER_LEVELS, Schedule, Segment
-from convexmpc.simulation import Trajectory
-from convexmpc.solution import SolveStatus
+from convexmpc.sim.closed_loop import Trajectory
+from convexmpc.sim.metrics import steady_state_error, step_time_stats
+from convexmpc.sim.schedule import Schedule, Segment
+from convexmpc.study.benchmark import PAPER_LEVELS, paper_schedule
 from plants import QuadrupleTank
 
 DT = 5.0
@@ -39,7 +40,7 @@ def plant() -> QuadrupleTank:
 
 @pytest.fixture(scope="module")
 def schedule(plant: QuadrupleTank) -> Schedule:
-    return Schedule.paper(plant)
+    return paper_schedule(plant)
 
 
 def make_traj(x: np.ndarray, step_time: np.ndarray | None = None, t: np.ndarray | None = None) -> Trajectory:

@@ -18,12 +18,13 @@ import torch
 
 from convexmpc import ConfigurationError, DimensionError, NotFiniteError, SQPController
 from convexmpc.errors import BoundsError
+from convexmpc.model import Model
+from nn.architecture_sweep import SweepResult, paper_grid, sweep
 from nn.artifact import ArtifactError, hash_arrays, load_network, read_card, save_network
 from nn.model import NetworkModel
 from nn.network import FNN, Architecture, Normalization
-from nn.sweep import SweepResult, paper_grid, sweep
-from nn.train import EpochRecord, TrainResult, TrainSettings, open_arrays, train
-from plants import Model, QuadrupleTank
+from nn.training import EpochRecord, TrainResult, TrainSettings, open_arrays, train
+from plants import QuadrupleTank
 
 PLANT = QuadrupleTank()
 FAST = TrainSettings(epochs=3, progress=False)

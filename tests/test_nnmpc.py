@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from convexmpc import NNMPC, Schedule, SolveStatus, simulate
+from convexmpc import NNMPC, SolveStatus, simulate
 from convexmpc.errors import ConfigurationError
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule, schedule_from_levels
+from convexmpc.study.identify import data_simulator, load_shipped_model, shipped_model_path
 from nn import Architecture, NetworkModel, TrainSettings, train
 from nn.artifact import read_card
-from nn.identify import data_simulator, load_shipped_model, shipped_model_path
 from plants import FinePlant, QuadrupleTank
 
 N = 5
@@ -115,7 +116,7 @@ def test_terminal_weight_is_dlyap_of_the_network_jacobian(small_model: NetworkMo
 
 def test_model_target_is_the_networks_equilibrium(small_model: NetworkModel, tank: QuadrupleTank) -> None:
     xr, ur = tank.steady_state(0.5, 0.75)
-    ctrl = NNMPC(small_model, target="model")
+    ctrl = NNMPC(small_model, target="model", controlled=(0, 1))
     xs, us = ctrl.model_target(xr, ur)
     assert xs[:2] == pytest.approx(xr[:2], abs=1e-15)
     np.testing.assert_allclose(small_model.step(xs, us), xs, atol=1e-10)
@@ -136,8 +137,8 @@ def test_shipped_model_card_matches_the_current_fine_plant() -> None:
 def test_nnmpc_closed_loop_on_the_fine_plant_stays_in_bounds() -> None:
     model = load_shipped_model()
     plant = FinePlant()
-    sched = Schedule.paper(plant)
-    traj = simulate(plant, NNMPC(model), sched)
+    sched = paper_schedule(plant)
+    traj = simulate(plant, NNMPC(model), sched, PAPER_X0)
     assert traj.fallbacks == 0
     assert np.isfinite(traj.x).all()
     assert (traj.u >= plant.u_min - 1e-12).all() and (traj.u <= plant.u_max + 1e-12).all()
@@ -148,7 +149,7 @@ def test_nnmpc_closed_loop_on_the_fine_plant_stays_in_bounds() -> None:
 def test_model_target_never_fails_mid_run() -> None:
     """The shipped network has no exact equilibrium at some set-points: the closest one in the bounds is used."""
     model = load_shipped_model()
-    sched = Schedule.from_levels(QuadrupleTank(), [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
-    traj = simulate(FinePlant(), NNMPC(model, target="model"), sched)
+    sched = schedule_from_levels(QuadrupleTank(), [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    traj = simulate(FinePlant(), NNMPC(model, target="model", controlled=(0, 1)), sched, PAPER_X0)
     assert np.isfinite(traj.x).all()
     assert (traj.u >= model.u_min).all() and (traj.u <= model.u_max).all()

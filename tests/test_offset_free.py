@@ -7,14 +7,25 @@ import pytest
 
 from convexmpc import LMPC, LTVMPC, NLMPC, Schedule, simulate
 from convexmpc.errors import ConfigurationError, NotFiniteError
-from convexmpc.estimation import DisturbanceEKF, EstimatorSettings
-from convexmpc.metrics import steady_state_error
-from convexmpc.offset_free import AffinePredictor, OffsetFreeMPC, ZOHPredictor, predictor_of, steady_target
-from convexmpc.reference_targets import affine_references_target
-from convexmpc.targets import affine_setpoint_target, within_bounds
+from convexmpc.estimation.kalman import DisturbanceEKF, EstimatorSettings
+from convexmpc.estimation.offset_free import OffsetFreeMPC
+from convexmpc.model.derived import AffineStepModel, ZOHStepModel
+from convexmpc.sim.metrics import steady_state_error
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule, schedule_from_levels
+from convexmpc.targets.affine import AffineTargets
+from convexmpc.targets.references import affine_references_target
+from convexmpc.targets.setpoint import affine_setpoint_target
+from convexmpc.targets.setpoint import steady_target as _steady_target
+from convexmpc.targets.steady import Controlled, within_bounds
 from plants import FineEffects, FinePlant, QuadrupleTank
 
 MODEL = QuadrupleTank()
+LEVELS = Controlled.of((0, 1), 4)  # the set-points h1, h2
+
+
+def steady_target(model, r, d, guess):  # type: ignore[no-untyped-def]
+    """The set-point target on h1, h2."""
+    return _steady_target(model, LEVELS, r, d, guess)
 
 
 class BiasedPumps:
@@ -39,18 +50,18 @@ class BiasedPumps:
 @pytest.mark.parametrize("make", [LMPC, LTVMPC, NLMPC], ids=["LMPC", "LTV-MPC", "NLMPC"])
 def test_input_bias_is_removed(make) -> None:  # type: ignore[no-untyped-def]
     plant = BiasedPumps()
-    sched = Schedule.paper(MODEL)
-    plain = steady_state_error(simulate(plant, make(MODEL), sched), sched)
-    of = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL)), sched), sched)
+    sched = paper_schedule(MODEL)
+    plain = steady_state_error(simulate(plant, make(MODEL), sched, PAPER_X0), sched)
+    of = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL), controlled=(0, 1)), sched, PAPER_X0), sched)
     assert plain.sse_mm > 1.0, "the bias must cause an offset without integral action"
     assert of.sse_mm < 0.01, f"offset-free sse_mm = {of.sse_mm:.4g} mm (plain {plain.sse_mm:.3f})"
 
 
 def test_disturbance_estimate_converges_to_the_model_residual() -> None:
     plant = BiasedPumps()
-    ctrl = OffsetFreeMPC(LMPC(MODEL))
+    ctrl = OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1))
     x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
-    traj = simulate(plant, ctrl, Schedule.constant(x_ref, u_ref, 4000.0))
+    traj = simulate(plant, ctrl, Schedule.constant(x_ref, u_ref, 4000.0), PAPER_X0)
     # at steady state the disturbance is what the predictor misses: y+ - f(y, u)
     f = ctrl.predictor.step(traj.x[-2], traj.u[-1])
     np.testing.assert_allclose(ctrl.d_hat, traj.x[-1] - f, atol=1e-9)
@@ -62,36 +73,36 @@ def test_disturbance_estimate_converges_to_the_model_residual() -> None:
 def test_fine_plant_controlled_levels_are_offset_free() -> None:
     """h1, h2 reach their set-points; h3, h4 keep the plant's own steady-state difference."""
     plant = FinePlant()
-    sched = Schedule.from_levels(MODEL, [(3000.0, 0.65, 0.65), (6000.0, 0.5, 0.75)])
+    sched = schedule_from_levels(MODEL, [(3000.0, 0.65, 0.65), (6000.0, 0.5, 0.75)])
     for make in (LMPC, NLMPC):
-        err = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL)), sched), sched)
-        plain = steady_state_error(simulate(plant, make(MODEL), sched), sched)
+        err = steady_state_error(simulate(plant, OffsetFreeMPC(make(MODEL), controlled=(0, 1)), sched, PAPER_X0), sched)
+        plain = steady_state_error(simulate(plant, make(MODEL), sched, PAPER_X0), sched)
         assert (err.per_segment_tank_mm[:, :2] < 0.1).all(), err.per_segment_tank_mm
         assert (plain.per_segment_tank_mm[:, :2] > 1.0).all()
 
 
 def test_noisy_runs_are_reproducible_and_better_on_h1_h2() -> None:
     plant = FinePlant(effects=FineEffects.all_on())
-    sched = Schedule.from_levels(MODEL, [(3000.0, 0.65, 0.65)])
-    a = simulate(plant, OffsetFreeMPC(LMPC(MODEL)), sched, seed=4)
-    b = simulate(plant, OffsetFreeMPC(LMPC(MODEL)), sched, seed=4)
+    sched = schedule_from_levels(MODEL, [(3000.0, 0.65, 0.65)])
+    a = simulate(plant, OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1)), sched, PAPER_X0, seed=4)
+    b = simulate(plant, OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1)), sched, PAPER_X0, seed=4)
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
     of = steady_state_error(a, sched).per_tank_mm
-    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched, seed=4), sched).per_tank_mm
+    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched, PAPER_X0, seed=4), sched).per_tank_mm
     assert (of[:2] < plain[:2]).all(), (of, plain)
 
 
 def test_predictors_match_the_controllers_models() -> None:
     lmpc, ltv, nl = LMPC(MODEL), LTVMPC(MODEL), NLMPC(MODEL)
-    assert isinstance(predictor_of(lmpc), AffinePredictor)
-    assert isinstance(predictor_of(ltv), ZOHPredictor)
-    assert predictor_of(nl) is MODEL
+    assert isinstance(lmpc.prediction_model(), AffineStepModel)
+    assert isinstance(ltv.prediction_model(), ZOHStepModel)
+    assert nl.prediction_model() is MODEL
     x, u = np.array([0.4, 0.9, 0.5, 0.7]), np.array([1.2, 2.1])
     lin = lmpc.linear_model
-    np.testing.assert_allclose(predictor_of(lmpc).step(x, u), lin.A @ x + lin.B @ u + lin.c, atol=1e-15)
+    np.testing.assert_allclose(lmpc.prediction_model().step(x, u), lin.A @ x + lin.B @ u + lin.c, atol=1e-15)
     # the ZOH predictor is LTV-MPC's one-step prediction at its own linearisation point
     ltv.step(x, MODEL.steady_state(0.5, 0.5)[0], MODEL.steady_state(0.5, 0.5)[1])
-    zp = ZOHPredictor(MODEL).step(x, u)
+    zp = ZOHStepModel(MODEL).step(x, u)
     np.testing.assert_allclose(zp, MODEL.step(x, u), atol=1e-5)  # close to the RK4 flow, not equal
 
 
@@ -124,7 +135,7 @@ def test_estimator_settings_and_errors() -> None:
 class _NotMarkedAffine:
     """An affine predictor without the ``affine`` flag: the filter runs the time-varying recursion."""
 
-    def __init__(self, inner: AffinePredictor) -> None:
+    def __init__(self, inner: AffineStepModel) -> None:
         self.inner = inner
         self.nx, self.nu, self.dt = inner.nx, inner.nu, inner.dt
 
@@ -137,8 +148,8 @@ class _NotMarkedAffine:
 
 def test_affine_filter_is_the_limit_of_the_time_varying_kalman_filter() -> None:
     """LMPC's filter uses the DARE gain; the time-varying Kalman filter on the same model converges to it."""
-    pred = predictor_of(LMPC(MODEL))
-    assert isinstance(pred, AffinePredictor)
+    pred = LMPC(MODEL).prediction_model()
+    assert isinstance(pred, AffineStepModel)
     fast = DisturbanceEKF(pred)
     slow = DisturbanceEKF(_NotMarkedAffine(pred))
     assert fast.steady_state and not slow.steady_state
@@ -189,15 +200,16 @@ def _slsqp_setpoint_fallback(model, r, d):  # type: ignore[no-untyped-def]
 
 def test_affine_target_equals_the_general_method() -> None:
     """Closed form (cached inverse) and its BVLS fallback against Newton and scipy's nonlinear least squares."""
-    pred = predictor_of(LMPC(MODEL))
-    assert isinstance(pred, AffinePredictor)
+    pred = LMPC(MODEL).prediction_model()
+    assert isinstance(pred, AffineStepModel)
+    targets = AffineTargets(pred, LEVELS)
     rng = np.random.default_rng(9)
     kinds = set()
     for _ in range(40):
         h = rng.uniform(0.3, 0.8)
         r = np.array([h, h + rng.uniform(-0.1, 0.1)])
         d = rng.normal(0.0, 1e-3, 4)
-        xs, us, exact = pred.target(r, d)
+        xs, us, exact = targets.target(r, d)
         xn, un, exact_n = steady_target(pred, r, d, MODEL.steady_state(0.5, 0.5))
         assert exact == exact_n
         kinds.add(exact)
@@ -217,7 +229,7 @@ def test_affine_target_equals_the_general_method() -> None:
 def test_ltv_target_is_the_steady_state_of_this_steps_linearisation(refs: bool) -> None:
     """LTV-MPC+OF: the target is a steady state of the model the QP predicts with, and the filter uses it too."""
     plant = BiasedPumps()
-    ctrl = OffsetFreeMPC(LTVMPC(MODEL), target="references" if refs else "setpoints")
+    ctrl = OffsetFreeMPC(LTVMPC(MODEL), target="references" if refs else "setpoints", controlled=(0, 1))
     x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
     W = ctrl.controller.problem.Q
     x = np.full(4, 0.6)
@@ -231,7 +243,11 @@ def test_ltv_target_is_the_steady_state_of_this_steps_linearisation(refs: bool) 
         assert within_bounds(MODEL, xs, us)
         if ctrl.target_exact:
             np.testing.assert_allclose(lin.predict(xs, us) + d, xs, rtol=0, atol=1e-12)
-        again = affine_references_target(lin, x_ref, d, W, MODEL) if refs else affine_setpoint_target(lin, x_ref[:2], d, MODEL)
+        again = (
+            affine_references_target(lin, x_ref, d, W, MODEL)
+            if refs
+            else affine_setpoint_target(lin, LEVELS, x_ref[:2], d, MODEL)
+        )
         np.testing.assert_allclose(np.r_[xs, us], np.r_[again[0], again[1]], rtol=0, atol=1e-12)
         # the filter predicted with the same model and the applied input
         np.testing.assert_allclose(ctrl.x_hat, lin.predict(sol.X[0], sol.u) + d, rtol=0, atol=1e-15)
@@ -243,7 +259,7 @@ def test_ltv_target_is_the_steady_state_of_this_steps_linearisation(refs: bool) 
 # --------------------------------------------------------------------------------------
 @pytest.mark.parametrize("affine", [True, False], ids=["steady-state KF", "EKF"])
 def test_filter_skips_missing_readings(affine: bool) -> None:
-    pred = predictor_of(LMPC(MODEL)) if affine else MODEL
+    pred = LMPC(MODEL).prediction_model() if affine else MODEL
     ekf = DisturbanceEKF(pred)
     with pytest.raises(NotFiniteError, match="first measurement"):
         ekf.correct([np.nan, 0.6, 0.6, 0.6])
@@ -266,7 +282,7 @@ def test_offset_free_rides_through_a_sensor_dropout() -> None:
 
     class HoldLast:  # the same controller without the missing-reading capability: simulate holds the last value
         def __init__(self) -> None:
-            self.inner = OffsetFreeMPC(LMPC(MODEL))
+            self.inner = OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1))
 
         def step(self, y, x_ref, u_ref):  # type: ignore[no-untyped-def]
             return self.inner.step(y, x_ref, u_ref)
@@ -274,10 +290,10 @@ def test_offset_free_rides_through_a_sensor_dropout() -> None:
         def reset(self) -> None:
             self.inner.reset()
 
-    sched = Schedule.paper(MODEL)
+    sched = paper_schedule(MODEL)
     fault = SensorDropout(sensors=(1,), start=3000.0, stop=3600.0)
     runs = {}
-    for name, ctrl in (("predict", OffsetFreeMPC(LMPC(MODEL))), ("hold", HoldLast())):
+    for name, ctrl in (("predict", OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1))), ("hold", HoldLast())):
         plant = FaultyPlant(FinePlant(effects=FineEffects.noise_free()), (fault,))
         runs[name] = simulate(plant, ctrl, sched, np.full(4, 0.6))
     for traj in runs.values():
@@ -288,22 +304,18 @@ def test_offset_free_rides_through_a_sensor_dropout() -> None:
 
 
 def test_zoh_target_equals_the_exact_steady_state_of_the_zoh_predictor() -> None:
-    """LTV-MPC's target (Newton on f with E held within E_REFRESH) meets x = step(x, u) + d to 1e-9."""
-    pred = ZOHPredictor(MODEL)
+    """LTV-MPC's target on its ZOH predictor (relinearised along the plan) meets x = step(x, u) + d to 1e-9."""
+    pred = ZOHStepModel(MODEL)
     rng = np.random.default_rng(4)
     guess = MODEL.steady_state(0.5, 0.75)
     for _ in range(10):
         h = rng.uniform(0.4, 0.8)
         r = np.array([h, h + rng.uniform(-0.1, 0.1)])
         d = rng.normal(0.0, 5e-4, 4)
-        got = pred.target(r, d, guess)
-        assert got is not None
-        xs, us = got
+        xs, us, exact = steady_target(pred, r, d, guess)
+        assert exact
         np.testing.assert_array_equal(xs[:2], r)
         assert np.abs(pred.step(xs, us) + d - xs).max() < 1e-9
-        xn, un, exact = steady_target(pred, r, d, guess)
-        assert exact
-        np.testing.assert_allclose(np.r_[xs, us], np.r_[xn, un], rtol=0, atol=1e-7)
         guess = (xs, us)
 
 
@@ -338,9 +350,9 @@ def _slsqp_target(model, xr, d, guess, W):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize("which", ["affine", "rk4"])
 def test_least_squares_target_matches_nlp_oracle(which: str) -> None:
-    from convexmpc.reference_targets import least_squares_target
+    from convexmpc.targets.references import least_squares_target
 
-    model = predictor_of(LMPC(MODEL)) if which == "affine" else MODEL
+    model = LMPC(MODEL).prediction_model() if which == "affine" else MODEL
     W = np.eye(4)
     rng = np.random.default_rng(11)
     for xr_pair in [(0.65, 0.65), (0.3, 0.3), (0.5, 0.75), (0.9, 0.75)]:
@@ -364,10 +376,11 @@ def test_least_squares_target_matches_nlp_oracle(which: str) -> None:
 
 def test_offset_free_references_target_beats_the_plain_controller_on_the_four_tank_metric() -> None:
     plant = FinePlant(effects=FineEffects.noise_free())
-    sched = Schedule.paper(MODEL)
-    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched), sched).sse_mm
+    sched = paper_schedule(MODEL)
+    plain = steady_state_error(simulate(plant, LMPC(MODEL), sched, PAPER_X0), sched).sse_mm
     of4 = steady_state_error(
-        simulate(FinePlant(effects=FineEffects.noise_free()), OffsetFreeMPC(LMPC(MODEL), target="references"), sched), sched
+        simulate(FinePlant(effects=FineEffects.noise_free()), OffsetFreeMPC(LMPC(MODEL), target="references"), sched, PAPER_X0),
+        sched,
     ).sse_mm
     assert of4 < 0.8 * plain, (of4, plain)  # 7.5 vs 11.7 mm when written
 
@@ -379,7 +392,7 @@ def test_offset_free_target_option_is_validated() -> None:
 
 def test_least_squares_target_is_always_a_steady_state() -> None:
     """A weight too weak to fix the inputs (rank 1 < 2 inputs) falls back to the set-point target, never to the guess."""
-    from convexmpc.reference_targets import least_squares_target
+    from convexmpc.targets.references import least_squares_target
 
     xr, ur = MODEL.steady_state(0.5, 0.75)
     xr = xr + np.array([0.0, 0.0, 0.1, -0.3])
@@ -398,14 +411,14 @@ def test_ltv_linearization_is_reused_only_for_the_same_state_and_last_input() ->
     ctrl = LTVMPC(MODEL)
     x_ref, u_ref = MODEL.steady_state(0.5, 0.75)
     x0 = np.full(4, 0.6)
-    ctrl.linearization(x0, [0.5, 0.5])  # a seed input other than the one step() is given
+    ctrl.step_linearization(x0, [0.5, 0.5])  # a seed input other than the one step() is given
     ctrl.step(x0, x_ref, u_ref)
     np.testing.assert_array_equal(ctrl.linear_model.u_lin, u_ref)  # linearised at step()'s own last input
-    lin = ctrl.linearization(x0 + 0.01, u_ref)  # now the last input is step()'s: reused
+    lin = ctrl.step_linearization(x0 + 0.01, u_ref)  # now the last input is step()'s: reused
     ctrl.step(x0 + 0.01, x_ref, u_ref)
     assert ctrl.linear_model is lin
     # a seed outside the input box is clipped, not refused (step() checks its own u_ref)
-    OffsetFreeMPC(LTVMPC(MODEL)).step(x0, x_ref, MODEL.u_max + 1.0)
+    OffsetFreeMPC(LTVMPC(MODEL), controlled=(0, 1)).step(x0, x_ref, MODEL.u_max + 1.0)
 
 
 def test_nonlinear_setpoint_fallback_is_the_closest_steady_state() -> None:

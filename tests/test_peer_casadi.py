@@ -18,15 +18,16 @@ if str(_BENCHMARKS) not in sys.path:
 from peers.casadi_nmpc import CasadiNMPC  # noqa: E402
 
 from convexmpc import NLMPC, SolveStatus, simulate  # noqa: E402
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule  # noqa: E402
 from plants import QuadrupleTank  # noqa: E402
 
 
 def test_nlmpc_matches_casadi_ipopt_closed_loop() -> None:
     """Whole paper schedule (2,400 steps) on the Torricelli plant: same levels to 0.1 mm."""
     plant = QuadrupleTank()
-    ours = simulate(plant, NLMPC(plant))
+    ours = simulate(plant, NLMPC(plant), paper_schedule(plant), PAPER_X0)
     t0 = time.perf_counter()
-    peer = simulate(plant, CasadiNMPC(plant))
+    peer = simulate(plant, CasadiNMPC(plant), paper_schedule(plant), PAPER_X0)
     t_peer = time.perf_counter() - t0
     assert ours.x.shape == peer.x.shape == (2401, 4)
     assert all(s is SolveStatus.SOLVED for s in peer.status), "Ipopt did not solve every step"

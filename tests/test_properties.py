@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, OffsetFreeMPC, SolveStatus
-from nn.identify import load_shipped_model
+from convexmpc.study.identify import load_shipped_model
 from plants import QuadrupleTank
 
 MODEL = QuadrupleTank()
@@ -58,8 +58,8 @@ def test_random_weights_keep_inputs_in_bounds(q: list[float], r: list[float], x:
 
 
 OFFSET_FREE = {
-    "LMPC+OF": lambda: OffsetFreeMPC(LMPC(MODEL)),
-    "LTV-MPC+OF": lambda: OffsetFreeMPC(LTVMPC(MODEL)),
+    "LMPC+OF": lambda: OffsetFreeMPC(LMPC(MODEL), controlled=(0, 1)),
+    "LTV-MPC+OF": lambda: OffsetFreeMPC(LTVMPC(MODEL), controlled=(0, 1)),
     "NLMPC+OF4": lambda: OffsetFreeMPC(NLMPC(MODEL), target="references"),
     "LMPC+OF-L1": lambda: OffsetFreeMPC(LMPC(MODEL), target="references-l1"),
     "LTV-MPC+OF-L1": lambda: OffsetFreeMPC(LTVMPC(MODEL), target="references-l1"),

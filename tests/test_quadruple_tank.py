@@ -1,4 +1,4 @@
-"""Tests of plants.QuadrupleTank and plants.linearization against independent oracles.
+"""Tests of plants.QuadrupleTank and convexmpc.model.linearization against independent oracles.
 
 The oracles are the paper's equations (10-13) with the Table 1 numbers written out again
 here, the paper's Table 3, the figures in /work/shared/reference/qtp-facts.md, finite
@@ -27,10 +27,10 @@ from convexmpc.errors import (
     SolverError,
     WeightError,
 )
+from convexmpc.model.linearization import AffineModel, linearize_step, linearize_zoh, steady_input, zoh
+from convexmpc.model.protocol import ContinuousModel, Model
+from convexmpc.model.protocol import step_and_jacobians as protocol_step_and_jacobians
 from plants import NOMINAL_LEVELS, QuadrupleTank, TankParameters
-from plants.linearization import AffineModel, linearize_step, linearize_zoh, steady_input, zoh
-from plants.protocol import ContinuousModel, Model
-from plants.protocol import step_and_jacobians as protocol_step_and_jacobians
 
 # --------------------------------------------------------------------------------------
 # Independent oracle: paper eqs. (10)-(13) with Table 1 numbers, written out by hand.

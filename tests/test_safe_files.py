@@ -35,15 +35,16 @@ import pytest
 import torch
 
 import convexmpc.io as cio
-from convexmpc import LMPC, Schedule, simulate
-from convexmpc.compare import ControllerResult
+from convexmpc import LMPC, simulate
 from convexmpc.errors import ConfigurationError, ConvexMPCError
-from convexmpc.metrics import steady_state_error, step_time_stats
-from convexmpc.report import write_report, write_trajectory_csv
+from convexmpc.sim.metrics import steady_state_error, step_time_stats
+from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
+from convexmpc.study.compare import ControllerResult
+from convexmpc.study.identify import run_identify
+from convexmpc.study.report import write_report, write_trajectory_csv
 from nn.artifact import ArtifactError, load_network, save_network
 from nn.dataset import DataSet, generate_dataset, load_dataset
 from nn.excitation import ExcitationSettings
-from nn.identify import run_identify
 from nn.network import FNN, Architecture, Normalization
 from plants import BatchSimulator, FineEffects, QuadrupleTank
 from plants.fmu.export import export_fmu
@@ -95,8 +96,8 @@ def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def result() -> ControllerResult:
     model = QuadrupleTank()
-    schedule = Schedule.from_levels(model, [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
-    traj = simulate(model, LMPC(model), schedule)
+    schedule = schedule_from_levels(model, [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    traj = simulate(model, LMPC(model), schedule, PAPER_X0)
     return ControllerResult("LMPC", traj, steady_state_error(traj, schedule), step_time_stats(traj))
 
 
@@ -322,7 +323,7 @@ def test_summarize_exits_2_naming_the_bad_file(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_worker_reopening_a_truncated_array_says_so(tmp_path: Path) -> None:
-    from nn.sweep import _ArrayRef
+    from nn.architecture_sweep import _ArrayRef
 
     path = tmp_path / "inputs.npy"
     np.save(path, np.zeros((100, 6), dtype=np.float32))
@@ -413,7 +414,7 @@ def test_report_refuses_a_folder_with_report_files_before_writing(result: Contro
     out = tmp_path / "run"
     out.mkdir()
     (out / "trajectory_lmpc.csv").write_text("my own measurements\n", encoding="utf-8")  # no report.md
-    schedule = Schedule.from_levels(QuadrupleTank(), [(600.0, 0.65, 0.65)])
+    schedule = schedule_from_levels(QuadrupleTank(), [(600.0, 0.65, 0.65)])
     with pytest.raises(ConfigurationError, match=r"trajectory_lmpc\.csv"):
         write_report([result], schedule, out, plant_name="torricelli", table="-")
     assert snapshot(out) == {"trajectory_lmpc.csv": b"my own measurements\n"}

@@ -34,8 +34,8 @@ from convexmpc import (
     simulate,
 )
 from convexmpc.errors import BoundsError
-from convexmpc.metrics import steady_state_error
-from convexmpc.simulation import PAPER_X0
+from convexmpc.sim.metrics import steady_state_error
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from plants import QuadrupleTank
 
 N = 5
@@ -383,7 +383,7 @@ def _casadi_soft_solver(P: np.ndarray, l1: float, quad: float):
 def test_nlmpc_soft_bounds_match_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur: np.ndarray) -> None:
     """NLMPC's default soft state bounds equal the soft NLP solved by Ipopt, also from states the hard NLP cannot handle."""
     pytest.importorskip("casadi")
-    from convexmpc.problem import SoftConstraints
+    from convexmpc.control.problem import SoftConstraints
 
     soft = SoftConstraints()
     ctrl = NLMPC(PLANT)  # soft by default
@@ -449,7 +449,7 @@ def test_cap_equal_to_qps_needed_keeps_status(x: np.ndarray, xr: np.ndarray, ur:
 
 @pytest.fixture(scope="module")
 def schedule() -> Schedule:
-    return Schedule.paper(PLANT)
+    return paper_schedule(PLANT)
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The least steady error two pumps allow (plants.steady_bound), against the plant itself."""
+"""The least steady error two pumps allow (convexmpc.study.steady_bound), against the plant itself."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from convexmpc.errors import ConfigurationError, DimensionError
+from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
+from convexmpc.study.steady_bound import _torricelli_levels, schedule_references, steady_error_bound
 from plants import FineEffects, FinePlant, QuadrupleTank
 from plants.fine_tank import BatchSimulator
-from plants.steady_bound import _torricelli_levels, schedule_references, steady_error_bound
 
 COARSE = {"grid": (10, 12), "zooms": 1, "points": 9}
 
@@ -65,8 +66,8 @@ def test_cli_prints_and_writes_the_bound(tmp_path, monkeypatch, capsys) -> None:
     import functools
     import json
 
-    import plants.steady_bound as sb
-    from convexmpc.cli import main
+    import convexmpc.study.steady_bound as sb
+    from convexmpc.study.cli import main
 
     monkeypatch.setattr(sb, "steady_error_bound", functools.partial(sb.steady_error_bound, **COARSE))
     out = tmp_path / "bound.json"
@@ -80,14 +81,19 @@ def test_cli_prints_and_writes_the_bound(tmp_path, monkeypatch, capsys) -> None:
 
 def test_offset_free_l1_reaches_the_bound_and_least_squares_does_not(bound) -> None:  # type: ignore[no-untyped-def]
     """On the fine plant the L1 target brings the paper's metric down to the plant's own limit."""
-    from convexmpc import LMPC, OffsetFreeMPC, Schedule, simulate
-    from convexmpc.metrics import steady_state_error
+    from convexmpc import LMPC, OffsetFreeMPC, simulate
+    from convexmpc.sim.metrics import steady_state_error
 
     model = QuadrupleTank()
-    sched = Schedule.from_levels(model, [(3000.0, 0.5, 0.75)])
+    sched = schedule_from_levels(model, [(3000.0, 0.5, 0.75)])
     err = {}
     for target in ("references-l1", "references"):
-        traj = simulate(FinePlant(effects=FineEffects.noise_free()), OffsetFreeMPC(LMPC(model), target=target), sched)
+        traj = simulate(
+            FinePlant(effects=FineEffects.noise_free()),
+            OffsetFreeMPC(LMPC(model), target=target, controlled=(0, 1)),
+            sched,
+            PAPER_X0,
+        )
         err[target] = steady_state_error(traj, sched).sse_mm
     assert err["references-l1"] == pytest.approx(bound.mean_abs_mm[0], abs=0.01), err
     assert err["references"] > bound.mean_abs_mm[0] + 0.5, err

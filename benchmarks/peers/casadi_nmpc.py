@@ -25,8 +25,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.solution import Solution, SolveStatus
-from convexmpc.terminal import dlyap_terminal
+from convexmpc.control.solution import Solution, SolveStatus
+from convexmpc.control.terminal import dlyap_terminal
 
 __all__ = ["IPOPT_OPTIONS", "CasadiNMPC", "rk4_step"]
 

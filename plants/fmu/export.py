@@ -7,7 +7,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, missing_extra
 from convexmpc.io import atomic_write_bytes
 
 __all__ = ["export_fmu"]
@@ -40,7 +40,10 @@ def export_fmu(dest: str | os.PathLike[str], *, overwrite: bool = False) -> Path
     ConfigurationError
         If ``dest`` does not end in ``.fmu``, or exists and ``overwrite`` is false.
     """
-    from pythonfmu.builder import FmuBuilder
+    try:
+        from pythonfmu.builder import FmuBuilder
+    except ImportError as exc:
+        raise missing_extra("pythonfmu", "fmi", "FMU export") from exc
 
     target = Path(dest)
     if target.suffix != ".fmu":

@@ -1,4 +1,4 @@
-"""Any FMI 2.0 co-simulation FMU as a :class:`plants.protocol.Plant`, stepped through fmpy.
+"""Any FMI 2.0 co-simulation FMU as a :class:`convexmpc.model.protocol.Plant`, stepped through fmpy.
 
 As in the paper (section 5.3), the FMU is paused every ``dt``: the master sets the inputs,
 calls ``doStep(t, dt)``, and reads the outputs.  Inputs and outputs are mapped by name.
@@ -17,7 +17,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, SolverError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, SolverError, missing_extra
 
 __all__ = ["FMUPlant"]
 
@@ -71,7 +71,10 @@ class FMUPlant:
         u_min: ArrayLike | None = None,
         u_max: ArrayLike | None = None,
     ) -> None:
-        from fmpy import extract, read_model_description
+        try:
+            from fmpy import extract, read_model_description
+        except ImportError as exc:
+            raise missing_extra("fmpy", "fmi", "an FMU plant") from exc
 
         self.path = Path(path)
         if not self.path.is_file():

@@ -53,9 +53,9 @@ class QuadrupleTankFMU(Fmi2Slave):
     def exit_initialization_mode(self):  # type: ignore[no-untyped-def]
         import numpy as np
 
-        from plants.fmu.factory import make_plant
+        from plants.registry import make_plant
 
-        self._sim = make_plant(str(self.plant), bool(self.noise), float(self.dt))
+        self._sim = make_plant(str(self.plant), noise=bool(self.noise), dt=float(self.dt))
         self._sim.reset(np.array([self.h1_0, self.h2_0, self.h3_0, self.h4_0]), seed=int(self.seed))
         self._publish()
 

@@ -1,0 +1,99 @@
+"""Neural-network MPC (paper implementation 4): the SQP core on the trained network."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from typing_extensions import Unpack
+
+from convexmpc.control.nlmpc import SQPController
+from convexmpc.control.options import MPCOptions
+from convexmpc.control.solution import Solution
+from convexmpc.control.sqp import SQPSettings
+from convexmpc.errors import ConfigurationError
+from convexmpc.model.protocol import Model
+from convexmpc.targets.setpoint import steady_target
+from convexmpc.targets.steady import Controlled
+
+__all__ = ["NNMPC"]
+
+FloatArray = NDArray[np.float64]
+Target = Literal["given", "model"]
+
+#: Number of references whose ``target="model"`` equilibrium :class:`NNMPC` keeps.
+TARGET_CACHE = 64
+
+
+class NNMPC(SQPController):
+    """NN-MPC: :class:`~convexmpc.SQPController` with a trained network as the prediction model.
+
+    The NLP, the SQP iterations and the terminal weight (``P - A^T P A = Q`` with ``A`` the
+    network's Jacobian at the measured state) are those of :class:`~convexmpc.NLMPC`; only
+    the model differs.  Use :class:`nn.NetworkModel` (numpy Jacobians by default) or any
+    model of the protocol.
+
+    Parameters
+    ----------
+    model
+        The network as a model (``nn.NetworkModel``).
+    horizon, sqp
+        As :class:`~convexmpc.control.nlmpc.SQPController`.
+    target
+        ``"given"`` (default, the paper): track the ``x_ref, u_ref`` passed to :meth:`step`
+        (Table 3, from the Torricelli static model).  ``"model"``: keep the set-points of the
+        controlled variables ``C x_ref`` and replace the references by the network's own
+        equilibrium (:func:`convexmpc.targets.setpoint.steady_target`: Newton on
+        ``f_NN(x, u) = x``, ``C x = C x_ref`` from the given references; where that fails or
+        leaves the bounds, the closest equilibrium within them), so a network whose steady
+        states differ from the static model's is not pulled towards the wrong ones.
+    controlled
+        The controlled variables of ``target="model"``: state indices (``(0, 1)``: h1, h2
+        of the quadruple tank) or an ``(nc, nx)`` matrix; default every state.
+    **options
+        As :class:`~convexmpc.LMPC` (:class:`~convexmpc.control.options.MPCOptions`).
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        horizon: int = 5,
+        *,
+        target: Target = "given",
+        controlled: ArrayLike | Sequence[int] | None = None,
+        sqp: SQPSettings | None = None,
+        **options: Unpack[MPCOptions],
+    ) -> None:
+        if target not in ("given", "model"):
+            raise ConfigurationError(f"target: expected 'given' or 'model', got {target!r}")
+        self.target = target
+        self._targets: OrderedDict[bytes, tuple[FloatArray, FloatArray]] = OrderedDict()
+        super().__init__(model, horizon, sqp=sqp, **options)
+        #: the controlled variables of ``target="model"``
+        self.controlled = Controlled.of(controlled, self.problem.nx)
+
+    def model_target(self, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """The network's equilibrium with ``C x = C x_ref`` (the last :data:`TARGET_CACHE` references cached)."""
+        xr = np.asarray(x_ref, dtype=np.float64)
+        ur = np.asarray(u_ref, dtype=np.float64)
+        key = xr.tobytes() + ur.tobytes()
+        hit = self._targets.get(key)
+        if hit is None:
+            C = self.controlled
+            xs, us, _exact = steady_target(self.model, C, C.matrix @ xr, np.zeros(xr.size), (xr, ur))
+            hit = (xs, us)
+            self._targets[key] = hit
+            if len(self._targets) > TARGET_CACHE:
+                self._targets.popitem(last=False)
+        else:
+            self._targets.move_to_end(key)
+        return hit
+
+    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+        """As :meth:`convexmpc.NLMPC.step`; with ``target="model"`` constant references are replaced first."""
+        if self.target == "model":
+            x_ref, u_ref = self.model_target(x_ref, u_ref)
+        return super().step(x, x_ref, u_ref)

@@ -1,0 +1,128 @@
+"""What every controller takes, validated once: :class:`ControllerConfig`.
+
+The four controllers (:class:`~convexmpc.LMPC`, :class:`~convexmpc.LTVMPC`,
+:class:`~convexmpc.NLMPC`, :class:`~convexmpc.NNMPC`) accept the keywords of
+:class:`MPCOptions` beside the model and the horizon; :meth:`ControllerConfig.build` checks
+them all in one place and names the argument that is wrong.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, TypedDict
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from convexmpc.control.problem import MPCProblem, SoftConstraints, as_weight
+from convexmpc.errors import ConfigurationError
+from convexmpc.model.check import check_model
+from convexmpc.model.protocol import Model
+from convexmpc.qp.osqp_backend import OSQPSettings
+
+__all__ = ["DEFAULT_SOFT", "ControllerConfig", "MPCOptions", "WarmStart"]
+
+FloatArray = NDArray[np.float64]
+
+#: ``"shift"``: the previous solution shifted one stage; ``"previous"``: as it was; ``"none"``: cold.
+WarmStart = Literal["shift", "previous", "none"]
+
+#: Soft state bounds unless ``soft=None`` is passed (a state outside its bounds still gets a plan).
+DEFAULT_SOFT = SoftConstraints()
+
+
+class MPCOptions(TypedDict, total=False):
+    """Keyword arguments every controller accepts.
+
+    Attributes
+    ----------
+    Q, R : array_like
+        Stage weights, symmetric positive semi-definite (``R`` definite), shapes ``(nx, nx)``
+        and ``(nu, nu)`` or their diagonals; default the paper's ``Q = I``, ``R = 0.01 I``.
+    P : array_like or None
+        Fixed terminal weight ``(nx, nx)``; None: each controller's own rule (the discrete
+        Lyapunov equation ``P - A^T P A = Q`` for its linearisation).
+    soft : SoftConstraints or None
+        Soft state bounds (default :class:`~convexmpc.control.problem.SoftConstraints`);
+        None for hard state bounds.
+    settings : OSQPSettings or None
+        Settings of the QP solver (None: the defaults).
+    warm_start : {"shift", "previous", "none"}
+        Warm start of each step's first QP.
+    """
+
+    Q: ArrayLike | None
+    R: ArrayLike | None
+    P: ArrayLike | None
+    soft: SoftConstraints | None
+    settings: OSQPSettings | None
+    warm_start: WarmStart
+
+
+_OPTION_NAMES = frozenset(MPCOptions.__annotations__)
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerConfig:
+    """The validated configuration of a controller.
+
+    Attributes
+    ----------
+    problem : MPCProblem
+        Dimensions, horizon, weights, bounds and softening.
+    P : ndarray or None
+        The fixed terminal weight, symmetrised; None for the controller's own rule.
+    settings : OSQPSettings
+        QP solver settings.
+    warm_start : str
+        ``"shift"``, ``"previous"`` or ``"none"``.
+    """
+
+    problem: MPCProblem
+    P: FloatArray | None
+    settings: OSQPSettings
+    warm_start: WarmStart
+
+    @classmethod
+    def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
+        """Check ``model`` and every option and return the configuration.
+
+        Raises
+        ------
+        ConfigurationError, DimensionError, WeightError, BoundsError
+            Naming the argument that is wrong and what was expected.
+        """
+        unknown = sorted(set(options) - _OPTION_NAMES)
+        if unknown:
+            raise ConfigurationError(
+                f"{unknown[0]}: not an option of the controllers; expected one of {', '.join(sorted(_OPTION_NAMES))}"
+            )
+        check_model(model)
+        warm_start = options.get("warm_start", "shift")
+        if warm_start not in ("shift", "previous", "none"):
+            raise ConfigurationError(f"warm_start: expected 'shift', 'previous' or 'none', got {warm_start!r}")
+        settings = options.get("settings")
+        if settings is not None and not isinstance(settings, OSQPSettings):
+            raise ConfigurationError(f"settings: expected an OSQPSettings instance or None, got {type(settings).__name__}")
+        nx, nu = int(model.nx), int(model.nu)
+        Q = options.get("Q")
+        R = options.get("R")
+        problem = MPCProblem(
+            nx=nx,
+            nu=nu,
+            horizon=horizon,
+            Q=np.eye(nx) if Q is None else as_weight("Q", Q, nx, strict=False),
+            R=0.01 * np.eye(nu) if R is None else as_weight("R", R, nu, strict=True),
+            x_min=model.x_min,
+            x_max=model.x_max,
+            u_min=model.u_min,
+            u_max=model.u_max,
+            soft=options.get("soft", DEFAULT_SOFT),
+        )
+        P = options.get("P")
+        return cls(
+            problem=problem,
+            P=None if P is None else problem.check_terminal(P),
+            settings=settings or OSQPSettings(),
+            warm_start=warm_start,
+        )

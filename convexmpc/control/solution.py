@@ -1,0 +1,88 @@
+"""What a controller step returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Solution", "SolveStatus"]
+
+FloatArray = NDArray[np.float64]
+
+
+class SolveStatus(str, Enum):
+    """Outcome of one controller step.
+
+    ``SOLVED``
+        The optimisation converged to the requested tolerances.  In real-time-iteration
+        mode (one QP per step by design, ``SQPSettings.rti()``) it means that QP solved.
+    ``SOLVED_INACCURATE``
+        The solver stopped with a usable but less accurate point (OSQP's
+        "solved inaccurate"); its first input is applied.
+    ``MAX_ITER``
+        An SQP method reached its iteration cap with a feasible QP solution; the last
+        iterate is applied.
+    ``FALLBACK``
+        The QP failed (infeasible, iteration limit, numerical trouble: see
+        :attr:`Solution.qp_status`); the input is the fallback documented by the
+        controller (the next input of the previous plan, else the clipped reference input).
+    """
+
+    SOLVED = "solved"
+    SOLVED_INACCURATE = "solved_inaccurate"
+    MAX_ITER = "max_iter"
+    FALLBACK = "fallback"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """Result of :meth:`step` of every controller.
+
+    Attributes
+    ----------
+    u : ndarray, shape (nu,)
+        First input of the plan, to apply now; always within the input bounds.
+    X : ndarray, shape (N+1, nx)
+        Predicted states, ``X[0]`` the measured state.
+    U : ndarray, shape (N, nu)
+        Planned inputs, ``U[0] == u``.
+    status : SolveStatus
+        Outcome (see :class:`SolveStatus`).
+    iterations : int
+        Solver iterations (ADMM iterations of OSQP, summed over SQP iterations).
+    solve_time : float
+        Seconds spent inside the QP solver (setup excluded), summed over SQP iterations.
+    qp_status : str
+        Raw status string of the last QP solve.
+    objective : float
+        Value of the MPC cost (paper eq. 2) at the returned plan, plus the slack penalty
+        when the state bounds are soft.
+    sqp_iterations : int
+        Number of QP subproblems solved (1 for the linear MPCs).
+    max_slack : float
+        Largest state-bound violation of the plan ``X[1:]`` (m): 0 when the plan keeps
+        the bounds; positive when soft bounds (:class:`~convexmpc.control.problem.SoftConstraints`)
+        had to give way, or in a fallback plan.
+    """
+
+    u: FloatArray
+    X: FloatArray
+    U: FloatArray
+    status: SolveStatus
+    iterations: int
+    solve_time: float
+    qp_status: str
+    objective: float
+    sqp_iterations: int = 1
+    max_slack: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        """True unless the controller had to fall back."""
+        return self.status is not SolveStatus.FALLBACK

@@ -1,0 +1,333 @@
+r"""The MPC problem written into the sparse QP: set up once, numbers written every step.
+
+:class:`SparseMPCQP` owns the QP data arrays of the layout
+(:class:`~convexmpc.qp.sparse.SparseLayout`), the OSQP solver object and the bookkeeping
+of what changed.  A controller writes the numbers of a step through its methods
+
+- :meth:`~SparseMPCQP.set_state`: the measured state, into the bounds ``l = u = x_m``;
+- :meth:`~SparseMPCQP.set_references`: the references, into the linear cost ``q``;
+- :meth:`~SparseMPCQP.set_dynamics`, :meth:`~SparseMPCQP.set_disturbance`: ``A_k, B_k``
+  into the matrix values, ``c_k + d`` into the bounds;
+- :meth:`~SparseMPCQP.set_terminal`: the terminal weight into the cost matrix and ``q``;
+
+then :meth:`~SparseMPCQP.flush` sends what changed to OSQP (vectors first, then matrix
+values: one refactorisation), :meth:`~SparseMPCQP.warm_start` sets the start of the next
+solve, and :meth:`~SparseMPCQP.solve` solves (refined by Clarabel when OSQP gives no
+polished solution, see :class:`~convexmpc.qp.osqp_backend.OSQPSettings`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from convexmpc.control.problem import MPCProblem
+from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
+from convexmpc.qp.refine import polish_active_set, solve_clarabel
+from convexmpc.qp.result import QPResult
+from convexmpc.qp.sparse import SparseLayout
+
+__all__ = ["Multipliers", "QPData", "SparseMPCQP"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class QPData:
+    """The QP as OSQP holds it: ``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` (copies).
+
+    ``P`` is upper triangular (CSC), as OSQP takes it; the cost ``J`` of the MPC is twice
+    this objective plus a constant.
+    """
+
+    P: sp.csc_matrix
+    q: FloatArray
+    A: sp.csc_matrix
+    l: FloatArray
+    u: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class Multipliers:
+    """Lagrange multipliers of a QP solution, scaled to the MPC cost (paper eq. 2).
+
+    With ``L = J + λ_0ᵀ(x_0 - x_m) + Σ λ_{k+1}ᵀ(A_k x_k + B_k u_k + c_k - x_{k+1}) + νᵀ z``
+    at a converged SQP point these are the multipliers of the nonlinear program.
+
+    Attributes
+    ----------
+    initial : ndarray, shape (nx,)
+        Of ``x_0 = x_m``.
+    dynamics : ndarray, shape (N, nx)
+        Of ``A_k x_k + B_k u_k + c_k - x_{k+1} = 0``.
+    states : ndarray, shape (N+1, nx)
+        Of the state bounds (positive: upper bound active, negative: lower).
+    inputs : ndarray, shape (N, nu)
+        Of the input bounds.
+    """
+
+    initial: FloatArray
+    dynamics: FloatArray
+    states: FloatArray
+    inputs: FloatArray
+
+
+class SparseMPCQP:
+    """One sparse MPC QP with a fixed pattern, its numbers updated in place.
+
+    Parameters
+    ----------
+    problem
+        Dimensions, weights, bounds and softening.
+    A, B, c
+        Dynamics to set the QP up with: ``(nx, nx)``/``(nx, nu)``/``(nx,)`` for every stage, or
+        one per stage (leading axis ``N``).
+    P_terminal
+        Terminal weight to set up with (symmetric PSD, checked by the problem).
+    settings
+        OSQP settings.
+
+    Notes
+    -----
+    OSQP scales the problem data once, at setup, so the dynamics given here decide the
+    scaling of every later solve; a controller sets up with a linearisation at a
+    representative point.
+    """
+
+    def __init__(
+        self, problem: MPCProblem, A: FloatArray, B: FloatArray, c: FloatArray, P_terminal: FloatArray, settings: OSQPSettings
+    ) -> None:
+        self.problem = problem
+        self.settings = settings
+        self.layout = layout = SparseLayout.build(problem)
+        nx, nu, N = problem.nx, problem.nu, problem.horizon
+        self._Ax = layout.A_pattern.data.copy()
+        layout.write_dynamics(self._Ax, A, B)
+        self._c = np.array(np.broadcast_to(c, (N, nx)))
+        self._d = np.zeros(nx)
+        self._P_terminal = problem.check_terminal(P_terminal)
+        self._Px = layout.cost_data(self._P_terminal)
+        self._q = np.zeros(layout.n)
+        # the slacks' penalty (constant) and zero references; constant references later go through the views
+        layout.linear_cost(self._q, np.zeros((N + 1, nx)), np.zeros((N, nu)), self._P_terminal)
+        self._q_stage_x, self._q_stage_u = layout.stage_cost_views(self._q)
+        x_guess = np.clip(np.zeros(nx), problem.x_min, problem.x_max)
+        self._l, self._u = layout.bounds(x_guess, self._c)
+        A_mat = layout.A_pattern.copy()
+        A_mat.data = self._Ax.copy()
+        P_mat = layout.P_pattern.copy()
+        P_mat.data = self._Px.copy()
+        self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
+        pat = layout.P_pattern
+        cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
+        self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
+        self._xr = np.zeros((N + 1, nx))
+        self._ur = np.zeros((N, nu))
+        self._ref_const = True
+        self._cost_const = 0.0
+        self._cost_const_stages = 0.0
+        self._pending_start: tuple[FloatArray, FloatArray] | None = None
+        self._damped = False
+        self._q_dirty = True
+        self._qN_dirty = True
+        self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    # ---- what a step writes --------------------------------------------------------------
+    @property
+    def terminal_weight(self) -> FloatArray:
+        """The terminal weight in the QP (read-only view; :meth:`set_terminal` replaces it)."""
+        return self._P_terminal
+
+    @property
+    def disturbance(self) -> FloatArray:
+        """The additive disturbance ``d`` of the dynamics rows (a copy)."""
+        return self._d.copy()
+
+    def set_references(self, x_ref: FloatArray, u_ref: FloatArray, *, constant: bool) -> None:
+        """References ``(N+1, nx)`` and ``(N, nu)``; ``constant``: each is one vector held over the horizon."""
+        self._xr, self._ur = x_ref, u_ref
+        self._ref_const = constant
+        self._q_dirty = True
+
+    def set_state(self, x: FloatArray) -> None:
+        """The measured state ``x_0 = x``."""
+        nx = self.problem.nx
+        self._l[:nx] = x
+        self._u[:nx] = x
+        self._lu_dirty = True
+
+    def set_dynamics(self, A: FloatArray, B: FloatArray, c: FloatArray | None) -> None:
+        """``A_k``, ``B_k`` (one for all stages or one per stage) and offsets ``c_k`` (None keeps them)."""
+        self.layout.write_dynamics(self._Ax, A, B)
+        self._Ax_dirty = True
+        self._write_offsets(c)
+
+    def set_disturbance(self, d: FloatArray) -> None:
+        """Predict with ``x_{k+1} = A_k x_k + B_k u_k + c_k + d`` (the offset-free disturbance)."""
+        self._d = d
+        self._write_offsets(None)
+
+    def set_terminal(self, P: FloatArray) -> None:
+        """A new terminal weight (values of the ``P`` matrix and the terminal part of ``q``)."""
+        self._P_terminal = P
+        self._Px[self.layout.P_idx] = P[self.layout.triu_x]
+        self._Px_dirty = True
+        self._qN_dirty = True
+
+    def _write_offsets(self, c: FloatArray | None) -> None:
+        nx, N = self.problem.nx, self.problem.horizon
+        if c is not None:
+            self._c[:] = c
+        dyn = (self._c + self._d).reshape(-1)
+        self._l[nx : nx + N * nx] = -dyn
+        self._u[nx : nx + N * nx] = -dyn
+        self._lu_dirty = True
+
+    # ---- sending, starting, solving ---------------------------------------------------------
+    def flush(self) -> None:
+        """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
+        pr = self.problem
+        N, nx = pr.horizon, pr.nx
+        backend = self._backend
+        if self._q_dirty:  # references changed: the whole linear cost
+            xr, ur = self._xr, self._ur
+            # constant of the cost (stage part), to report the MPC objective from OSQP's
+            if self._ref_const:  # one vector each, held over the horizon: write -Q x_r, -R u_r into views of q
+                x0r, u0r = xr[0], ur[0]
+                qx, qu = pr.Q @ x0r, pr.R @ u0r
+                self._q_stage_x[:] = -qx
+                self._q_stage_u[:] = -qu
+                self._cost_const_stages = N * float(x0r @ qx + u0r @ qu)
+            else:
+                self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
+                self._cost_const_stages = float(((xr[:N] @ pr.Q) * xr[:N]).sum() + ((ur @ pr.R) * ur).sum())
+            self._qN_dirty = True
+        if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only
+            xN = self._xr[N]
+            pxN = self._P_terminal @ xN
+            self._q[N * nx : (N + 1) * nx] = -pxN
+            self._cost_const = self._cost_const_stages + float(xN @ pxN)
+            self._q_dirty = True
+        if self._q_dirty or self._lu_dirty:
+            backend.update(
+                q=self._q if self._q_dirty else None,
+                l=self._l if self._lu_dirty else None,
+                u=self._u if self._lu_dirty else None,
+            )
+        if self._Px_dirty or self._Ax_dirty:
+            backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
+        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    def damp(self, weight: float, z_bar: FloatArray) -> None:
+        """Add the proximal term ``weight/2 |z - z_bar|^2`` (OSQP units) to the QP in the solver.
+
+        The data arrays keep the undamped QP; :meth:`undamp` restores it in the solver.
+        Call after :meth:`flush`.
+        """
+        Px = self._Px.copy()
+        Px[self._diag_pos] += weight
+        self._backend.update(Px=Px, q=self._q - weight * z_bar)
+        self._damped = True
+
+    def undamp(self) -> None:
+        """Remove the proximal term of :meth:`damp` (nothing if there is none)."""
+        if self._damped:
+            self._backend.update(Px=self._Px, q=self._q)
+            self._damped = False
+
+    @property
+    def damped(self) -> bool:
+        """True while the solver holds a proximal term."""
+        return self._damped
+
+    def warm_start(self, result: QPResult | None, *, shift: bool) -> None:
+        """Start the next :meth:`solve` from ``result`` (shifted one stage with ``shift``); None: no change."""
+        if result is None:
+            return
+        if shift:
+            self._pending_start = (result.x[self.layout.shift_z], result.y[self.layout.shift_y])
+        else:
+            self._pending_start = (result.x, result.y)
+
+    def cold_start(self, *, at_solve: bool = False) -> None:
+        """Start from zero (forget the previous solution): now, or with ``at_solve`` at the next :meth:`solve`."""
+        if at_solve:
+            self._pending_start = (np.zeros(self.layout.n), np.zeros(self.layout.m))
+            return
+        self._pending_start = None
+        self._backend.cold_start()
+
+    def solve(self) -> QPResult:
+        """Solve the QP in the solver (after the pending warm start), refined when OSQP is not exact."""
+        if self._pending_start is not None:
+            self._backend.warm_start(*self._pending_start)
+            self._pending_start = None
+        res = self._backend.solve()
+        if res.exact or not self.settings.refine:
+            return res
+        data = self.data()
+        ref = solve_clarabel(data.P, data.q, data.A, data.l, data.u)
+        if ref.status == "solved" and np.isfinite(ref.x).all():
+            polished = polish_active_set(data.P, data.q, data.A, data.l, data.u, ref.x, ref.y)
+            xs, ys = polished if polished is not None else (ref.x, ref.y)
+            self._backend.warm_start(xs, ys)
+            obj = float(0.5 * xs @ ((data.P + sp.triu(data.P, 1).T) @ xs) + data.q @ xs)
+            return QPResult(
+                x=xs,
+                y=ys,
+                status="solved",
+                iterations=res.iterations + ref.iterations,
+                solve_time=res.solve_time + ref.solve_time,
+                objective=obj,
+                polished=polished is not None,
+                refined=True,
+            )
+        # both failed: report OSQP's status (infeasible, ...) with the refinement's if more telling
+        return res if res.status != "solved" else ref
+
+    # ---- reading results ------------------------------------------------------------------
+    @property
+    def objective_constant(self) -> float:
+        """``J - 2 * (OSQP objective)`` at the references in the QP (the constant OSQP leaves out)."""
+        return self._cost_const
+
+    def data(self) -> QPData:
+        """The undamped QP as written (copies of the data arrays)."""
+        P = self.layout.P_pattern.copy()
+        P.data = self._Px.copy()
+        A = self.layout.A_pattern.copy()
+        A.data = self._Ax.copy()
+        return QPData(P=P, q=self._q.copy(), A=A, l=self._l.copy(), u=self._u.copy())
+
+    def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
+        return self.layout.split(z)
+
+    def slacks(self, z: FloatArray) -> FloatArray:
+        """View ``S`` (N, nx) of the slacks of a primal vector; shape ``(0, nx)`` for hard bounds."""
+        return self.layout.slacks(z)
+
+    def dynamics_duals(self, y: FloatArray) -> FloatArray:
+        """View ``(N, nx)`` of the dynamics rows' duals of ``y`` (OSQP's scaling: half the MPC's)."""
+        nx, N = self.problem.nx, self.problem.horizon
+        return y[nx : nx + N * nx].reshape(N, nx)
+
+    def multipliers(self, y: FloatArray) -> Multipliers:
+        """The multipliers of the dual vector ``y`` of a solve, scaled to the MPC cost."""
+        pr = self.problem
+        nx, nu, N = pr.nx, pr.nu, pr.horizon
+        y = 2.0 * y  # OSQP minimises J / 2
+        off = nx + N * nx
+        states = y[off : off + (N + 1) * nx].reshape(N + 1, nx).copy()
+        ns = self.layout.n_slack
+        if ns:  # soft bounds: the upper bound is a row of its own
+            states[1:] += y[y.size - ns :].reshape(N, nx)
+        return Multipliers(
+            initial=y[:nx].copy(),
+            dynamics=y[nx:off].reshape(N, nx).copy(),
+            states=states,
+            inputs=y[off + (N + 1) * nx : off + (N + 1) * nx + N * nu].reshape(N, nu).copy(),
+        )

@@ -1,0 +1,1 @@
+"""Estimation for offset-free MPC: Kalman filters with disturbance models, steady-state targets, OffsetFreeMPC."""

@@ -1,0 +1,1 @@
+"""Closed-loop simulation, reference schedules and tracking metrics."""

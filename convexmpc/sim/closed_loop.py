@@ -1,0 +1,242 @@
+"""Closed-loop simulation: controller step, plant step, repeat.
+
+The plant may differ from the controller's model (that is the point of the benchmark).
+Only ``controller.step`` is timed, never the plant.
+
+Missing measurements
+--------------------
+A reading that is NaN or infinite (a sensor dropout, :class:`plants.faults.SensorDropout`)
+never reaches the controller: :func:`simulate` replaces each non-finite entry by the last
+finite reading of that sensor (before the first one: the entry of ``x0``, the known initial
+state), keeps running, and records which entries it replaced in
+:attr:`Trajectory.dropped` (count: :attr:`Trajectory.dropouts`).  Holding the last value
+is what a PLC does with a bad-quality input; the controller sees a frozen level.
+
+A controller with an estimator that can do better says so with the class attribute
+``handles_missing_measurements = True`` (:class:`~convexmpc.OffsetFreeMPC`): it is given
+the reading with NaN in the missing entries (from the second sample on) and its filter
+predicts those levels instead of correcting them.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
+
+from convexmpc.control.solution import Solution, SolveStatus
+from convexmpc.errors import ConfigurationError, DimensionError
+from convexmpc.model.check import check_model
+from convexmpc.model.protocol import Model, ModelPlant, Plant
+from convexmpc.sim.schedule import Schedule
+from convexmpc.validation import as_vector
+
+__all__ = ["Controller", "Trajectory", "simulate"]
+
+FloatArray = NDArray[np.float64]
+
+class Controller(Protocol):
+    """What :func:`simulate` needs of a controller."""
+
+    def step(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> Solution:
+        """Return the plan from state ``x``."""
+        ...
+
+    def reset(self) -> None:
+        """Forget internal state (warm starts)."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Result of :func:`simulate`.
+
+    Attributes
+    ----------
+    t : ndarray, shape (K+1,)
+        Sample times, seconds.
+    x : ndarray, shape (K+1, nx)
+        True plant states (levels) at the sample times.
+    y : ndarray, shape (K+1, nx)
+        What the sensors read at the sample times (equal to ``x`` for an exact plant);
+        the controller was given ``y``, its non-finite entries (``dropped``) held at the
+        sensor's last finite reading.
+    u : ndarray, shape (K, nu)
+        Applied inputs (held over ``[t_k, t_{k+1})``).
+    x_ref, u_ref : ndarray, shapes (K, nx), (K, nu)
+        References given to the controller at each step.
+    step_time : ndarray, shape (K,)
+        Wall time of each ``controller.step`` call, seconds.
+    iterations : ndarray, shape (K,)
+        Solver iterations per step.
+    status : tuple of SolveStatus
+        Outcome of each step.
+    dropped : ndarray of bool, shape (K+1, nx), or None
+        Entries of ``y`` that were not finite: replaced by the sensor's last finite reading
+        before the controller saw them, or passed on as NaN to a controller that handles
+        missing readings (see the module docstring); None: not recorded.
+    """
+
+    t: FloatArray
+    x: FloatArray
+    y: FloatArray
+    u: FloatArray
+    x_ref: FloatArray
+    u_ref: FloatArray
+    step_time: FloatArray
+    iterations: NDArray[np.int64]
+    status: tuple[SolveStatus, ...]
+    dropped: NDArray[np.bool_] | None = None
+
+    @property
+    def dt(self) -> float:
+        """Sampling period, seconds."""
+        return float(self.t[1] - self.t[0])
+
+    @property
+    def fallbacks(self) -> int:
+        """Number of steps on which the controller fell back."""
+        return sum(s is SolveStatus.FALLBACK for s in self.status)
+
+    @property
+    def dropouts(self) -> int:
+        """Number of sensor readings (sample, sensor) that were missing and held at their last value."""
+        return 0 if self.dropped is None else int(self.dropped.sum())
+
+
+def simulate(
+    plant: Plant | Model,
+    controller: Controller,
+    schedule: Schedule,
+    x0: ArrayLike,
+    *,
+    duration: float | None = None,
+    seed: int | None = None,
+    progress: bool = False,
+    blas_threads: int | None = 1,
+) -> Trajectory:
+    """Run the closed loop: measure, ``controller.step``, ``plant.advance``; repeat.
+
+    The three lines of every step::
+
+        sol = controller.step(plant.measure(), x_ref, u_ref)
+        plant.advance(sol.u)
+        # record plant.true_state()
+
+    A non-finite reading is replaced by that sensor's last finite one before the controller
+    sees it (see the module docstring); no NaN is passed to ``controller.step`` unless the
+    controller declares ``handles_missing_measurements = True``.
+
+    Parameters
+    ----------
+    plant
+        A stateful :class:`convexmpc.model.protocol.Plant` (the fine-scale tank, an FMU), or a
+        :class:`convexmpc.model.protocol.Model`, which is wrapped in :class:`plants.ModelPlant`.
+        It need not be the controller's model.
+    controller
+        Anything with ``step(x, x_ref, u_ref) -> Solution`` and ``reset()``.
+    schedule
+        References over time.
+    x0
+        Initial state of the plant, shape ``(nx,)``.
+    duration
+        Simulated time in seconds; default: the schedule's duration.
+    seed
+        Seed of the plant's measurement noise (passed to ``plant.reset``).
+    progress
+        Show a progress bar (tqdm).
+    blas_threads
+        BLAS threads during the loop (None: leave as is).  The matrices of an MPC step are
+        tiny; OpenBLAS's thread pool only adds overhead, and with another busy process on
+        the machine it can make a step 20x slower, so the default is one thread.
+
+    Returns
+    -------
+    Trajectory
+    """
+    sim: Plant
+    if isinstance(plant, Plant):
+        sim = plant
+    else:
+        check_model(plant, "plant")
+        sim = ModelPlant(plant)
+    nx, nu, dt = int(sim.nx), int(sim.nu), float(sim.dt)
+    if not isinstance(schedule, Schedule):
+        raise ConfigurationError(f"schedule: expected a Schedule, got {type(schedule).__name__}")
+    x = as_vector("x0", x0, nx)
+    last = x.copy()  # last finite reading of each sensor (x0 before the first)
+    t_end = schedule.duration if duration is None else float(duration)
+    if not (np.isfinite(t_end) and t_end >= dt):
+        raise ConfigurationError(f"duration: expected at least one sampling period ({dt} s), got {t_end}")
+    steps = round(t_end / dt)
+    seg0 = schedule.segments[0]
+    if seg0.x_ref.shape != (nx,) or seg0.u_ref.shape != (nu,):
+        raise DimensionError(
+            f"schedule: expected references of shapes ({nx},) and ({nu},), got {seg0.x_ref.shape} and {seg0.u_ref.shape}"
+        )
+
+    xs = np.empty((steps + 1, nx))
+    ys = np.empty((steps + 1, nx))
+    us = np.empty((steps, nu))
+    xr = np.empty((steps, nx))
+    ur = np.empty((steps, nu))
+    times = np.empty(steps)
+    iters = np.empty(steps, dtype=np.int64)
+    status: list[SolveStatus] = []
+    dropped = np.zeros((steps + 1, nx), dtype=bool)
+    sim.reset(x, seed=seed)
+    xs[0] = sim.true_state()
+    ys[0] = sim.measure()
+    y_k = _hold_last(ys[0], last, dropped[0])
+    pass_missing = bool(getattr(controller, "handles_missing_measurements", False))
+    controller.reset()
+    rng = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        rng = tqdm(rng, desc=type(controller).__name__, unit="step", leave=False)
+    limiter = threadpool_limits(limits=blas_threads, user_api="blas") if blas_threads is not None else nullcontext()
+    with limiter:
+        for k in rng:
+            x_ref, u_ref = schedule.at(k * dt)
+            t0 = time.perf_counter()
+            sol = controller.step(y_k, x_ref, u_ref)
+            times[k] = time.perf_counter() - t0
+            sim.advance(sol.u)
+            xs[k + 1] = sim.true_state()
+            ys[k + 1] = sim.measure()
+            y_k = _hold_last(ys[k + 1], last, dropped[k + 1])
+            if pass_missing and dropped[k + 1].any():
+                y_k = np.where(dropped[k + 1], np.nan, y_k)
+            us[k] = sol.u
+            xr[k] = x_ref
+            ur[k] = u_ref
+            iters[k] = sol.iterations
+            status.append(sol.status)
+    return Trajectory(
+        t=np.arange(steps + 1, dtype=np.float64) * dt,
+        x=xs,
+        y=ys,
+        u=us,
+        x_ref=xr,
+        u_ref=ur,
+        step_time=times,
+        iterations=iters,
+        status=tuple(status),
+        dropped=dropped,
+    )
+
+
+def _hold_last(y: FloatArray, last: FloatArray, dropped: NDArray[np.bool_]) -> FloatArray:
+    """``y`` with non-finite entries replaced by ``last`` (marked in ``dropped``); ``last`` updated in place."""
+    bad = ~np.isfinite(y)
+    if bad.any():
+        dropped[:] = bad
+        y = np.where(bad, last, y)
+    last[:] = y
+    return y

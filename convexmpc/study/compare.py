@@ -1,0 +1,94 @@
+"""The four-MPC comparison (paper Table 5): run controllers on a plant, collect the metrics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from convexmpc.errors import ConfigurationError
+from convexmpc.sim.closed_loop import Trajectory, simulate
+from convexmpc.sim.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
+from convexmpc.sim.schedule import Schedule
+from convexmpc.study.benchmark import PAPER_TABLE5, PAPER_X0, paper_schedule
+from convexmpc.study.registry import CONTROLLERS, make_plant, prediction_model
+
+__all__ = ["ControllerResult", "format_table", "result_to_json", "run_comparison"]
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerResult:
+    """Closed-loop result of one controller."""
+
+    name: str
+    trajectory: Trajectory
+    error: TrackingError
+    timing: TimingStats
+
+
+def run_comparison(
+    controllers: Sequence[str],
+    plant_key: str = "fine",
+    *,
+    horizon: int = 5,
+    noise: bool = False,
+    seed: int | None = 0,
+    progress: bool = False,
+) -> tuple[object, Schedule, list[ControllerResult]]:
+    """Run each controller on the paper's schedule and collect its metrics.
+
+    The references come from the Torricelli static model (paper Table 3) whatever the
+    plant; the controllers' prediction models are the Torricelli model (LMPC, LTV-MPC,
+    NLMPC) and the shipped network (NN-MPC); the simulated plant is ``plant_key``.
+    """
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown:
+        raise ConfigurationError(f"controllers: unknown {unknown}; expected some of {sorted(CONTROLLERS)}")
+    if not controllers:
+        raise ConfigurationError("controllers: expected at least one controller")
+    plant = make_plant(plant_key, noise=noise)
+    model = prediction_model()
+    schedule = paper_schedule(model)
+    results = []
+    for key in controllers:
+        name, factory = CONTROLLERS[key]
+        ctrl = factory(model, horizon)
+        traj = simulate(plant, ctrl, schedule, PAPER_X0, seed=seed, progress=progress)
+        results.append(ControllerResult(name, traj, steady_state_error(traj, schedule), step_time_stats(traj)))
+    return plant, schedule, results
+
+
+def format_table(results: Sequence[ControllerResult]) -> str:
+    """Plain-text table: our sse_mm and step times beside the paper's Table 5 (errors in mm, 3 decimals)."""
+    width = max([10, *(len(r.name) for r in results)])
+    head = (
+        f"{'controller':<{width}} {'sse_mm':>8} {'h1':>8} {'h2':>8} {'h3':>8} {'h4':>8} "
+        f"{'mean ms':>8} {'median ms':>9} {'p95 ms':>7} {'fallbacks':>9} {'paper sse_mm':>12} {'paper s':>8}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in results:
+        paper = PAPER_TABLE5.get(r.name)
+        tanks = " ".join(f"{v:8.3f}" for v in r.error.per_tank_mm)
+        lines.append(
+            f"{r.name:<{width}} {r.error.sse_mm:8.3f} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
+            f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} "
+            f"{(f'{paper.sse_mm:.3f}' if paper else '-'):>12} {(f'{paper.step_s:.3f}' if paper else '-'):>8}"
+        )
+    return "\n".join(lines)
+
+
+def result_to_json(r: ControllerResult) -> dict[str, object]:
+    """The DESIGN.md keys (``sse_mm``, ``step_ms_mean``, ``step_ms_median``) and more."""
+    paper = PAPER_TABLE5.get(r.name)
+    return {
+        "sse_mm": r.error.sse_mm,
+        "sse_mm_per_tank": r.error.per_tank_mm.tolist(),
+        "sse_mm_per_segment": r.error.per_segment_mm.tolist(),
+        "step_ms_mean": r.timing.mean_ms,
+        "step_ms_median": r.timing.median_ms,
+        "step_ms_p95": r.timing.p95_ms,
+        "step_ms_max": r.timing.max_ms,
+        "steps": r.timing.count,
+        "fallbacks": r.trajectory.fallbacks,
+        "paper_sse_mm": paper.sse_mm if paper else None,
+        "paper_step_s": paper.step_s if paper else None,
+    }

@@ -1,0 +1,1 @@
+"""Steady-state targets: steady states of a model, within its bounds, closest to references."""
