@@ -24,6 +24,7 @@ from convexmpc._lazy import lazy_exports
 from convexmpc.errors import (
     BoundsError,
     ConfigurationError,
+    ConvergenceWarning,
     ConvexMPCError,
     DimensionError,
     MissingDependencyError,
@@ -76,6 +77,7 @@ __all__ = [
     "NNMPC",
     "BoundsError",
     "ConfigurationError",
+    "ConvergenceWarning",
     "ConvexMPCError",
     "DimensionError",
     "DisturbanceEKF",

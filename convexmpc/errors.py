@@ -12,6 +12,7 @@ __all__ = [
     "EXTRAS",
     "BoundsError",
     "ConfigurationError",
+    "ConvergenceWarning",
     "ConvexMPCError",
     "DimensionError",
     "MissingDependencyError",
@@ -48,6 +49,15 @@ class ConfigurationError(ConvexMPCError, ValueError):
 
 class SolverError(ConvexMPCError, RuntimeError):
     """A solver could not be set up or failed in a way the caller must handle."""
+
+
+class ConvergenceWarning(UserWarning):
+    """An iterative method (the SQP of NLMPC and NN-MPC) stopped before it converged.
+
+    The step still returns a plan within the bounds (the best iterate), and its status says
+    ``MAX_ITER``; the warning is issued once per controller and run, and can be filtered with
+    :mod:`warnings` (``warnings.simplefilter("ignore", ConvergenceWarning)``).
+    """
 
 
 class MissingDependencyError(ConvexMPCError, ImportError):
