@@ -1,36 +1,59 @@
 """The controller base: the QP lifecycle of one step, shared by every controller.
 
-:class:`MPCController` validates the step's arguments, lets the subclass write the numbers
-that changed (:meth:`MPCController._prepare`), warm-starts the QP from the shifted
-previous solution, solves it, and turns the solution into a
-:class:`~convexmpc.control.solution.Solution` whose input is always within the bounds; a
-failed QP gives the documented fallback plan.  The QP itself is a
+:class:`MPCController` reads the step's arguments (the measured state, the references, a
+measured disturbance), lets the subclass write the numbers that changed
+(:meth:`MPCController._prepare`), computes the steady target when no input reference is
+given, warm-starts the QP from the shifted previous solution, solves it, and turns the
+solution into a :class:`~convexmpc.control.solution.Solution` whose input is always within
+the bounds; a failed QP gives the documented fallback plan.  The QP itself is a
 :class:`~convexmpc.control.sparse_qp.SparseMPCQP`.
+
+References.  Finite references of the right shape are accepted wherever they lie: a
+reference outside the bounds is tracked as closely as the bounds allow and flagged in the
+Solution (``reference_outside``), as an operator's set-point must not raise inside a control
+loop.  Non-finite references and wrong shapes are refused, naming the argument.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.control.options import ControllerConfig
+from convexmpc.control.problem import References
 from convexmpc.control.solution import Solution, SolveStatus
 from convexmpc.control.sparse_qp import SparseMPCQP
 from convexmpc.control.terminal import dlyap_terminal, is_definite, terminal_weight_for
-from convexmpc.errors import BoundsError
+from convexmpc.errors import BoundsError, DimensionError
 from convexmpc.model.linearization import AffineModel, steady_input
 from convexmpc.model.protocol import Model
 from convexmpc.qp.result import QPResult
-from convexmpc.validation import as_trajectory, as_vector, check_in_box
+from convexmpc.validation import as_trajectory, as_vector
 
-__all__ = ["MPCController"]
+__all__ = ["MPCController", "Target"]
 
 FloatArray = NDArray[np.float64]
 
 #: ``(A, B, c, P)``: the dynamics and terminal weight a controller sets its QP up with.
 Setup = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+#: ``(x_s, u_s, exact)``: a steady target and whether it meets the output reference.
+Target = tuple[FloatArray, FloatArray, bool]
+
+
+def _tie_needed(A: FloatArray, B: FloatArray, C: FloatArray) -> bool:
+    """True if ``C (I - A)^{-1} B`` does not have full column rank (or ``I - A`` is singular)."""
+    nx, nu = B.shape
+    if C.shape[0] < nu:
+        return True
+    try:
+        G = C @ np.linalg.solve(np.eye(nx) - A, B)
+    except np.linalg.LinAlgError:
+        return True
+    return bool(np.linalg.matrix_rank(G) < nu)
 
 
 class MPCController:
@@ -44,35 +67,47 @@ class MPCController:
         The validated configuration (:meth:`ControllerConfig.build`).
     setup
         ``(A, B, c, P)`` to set the QP up with (shapes ``(nx, nx)`` or ``(N, nx, nx)``, ...).
+    spec
+        The constructor's own arguments (beyond ``model`` and the options), kept so that
+        the controller can be saved, loaded and pickled.
 
     Notes
     -----
     Subclasses override :meth:`_prepare` to write the numbers of a step (dynamics,
-    terminal weight) before the solve, and may override :meth:`prediction_model` and
-    :meth:`step_linearization`, through which an estimator and a target calculation
-    (:class:`~convexmpc.OffsetFreeMPC`) use the controller's own predictor.
+    terminal weight) before the solve and :meth:`_steady_target` to compute the target of
+    their model, and may override :meth:`prediction_model` and :meth:`step_linearization`,
+    through which an estimator and a target calculation (:class:`~convexmpc.OffsetFreeMPC`)
+    use the controller's own predictor.
     """
 
-    def __init__(self, model: Model, config: ControllerConfig, setup: Setup) -> None:
+    def __init__(self, model: Model, config: ControllerConfig, setup: Setup, spec: dict[str, Any] | None = None) -> None:
         self.model = model
         self.config = config
         self.problem = pr = config.problem
         self.settings = config.settings
         self.warm_start_mode = config.warm_start
         self.horizon = pr.horizon
-        self._q_definite = is_definite(pr.Q)
+        self._spec = dict(spec or {})
+        self._q_definite = is_definite(pr.state_weight)
         A, B, c, P = setup
         self.qp = SparseMPCQP(pr, A, B, c, P, config.settings)
+        #: the outputs do not fix the steady input (fewer outputs than inputs, or a rank-deficient
+        #: steady-state gain at the setup point): the target then depends on the last input
+        self._tie_needed = _tie_needed(A if np.ndim(A) == 2 else A[0], B if np.ndim(B) == 2 else B[0], pr.C)
         self._last: QPResult | None = None
         self._last_U: FloatArray | None = None
         self._last_X: FloatArray | None = None
+        self._u_prev: FloatArray | None = None
         self._ref_key: tuple[object, ...] | None = None
         # one comparison per bound for a (x_ref, u_ref) pair of vectors; NaN fails it, and so
-        # does inf as long as the bounds are finite (else the full validation runs)
+        # does inf as long as the bounds are finite (else the full check runs)
         self._ref_box = (pr.x_min - 1e-9, pr.x_max + 1e-9, pr.u_min - 1e-9, pr.u_max + 1e-9)
         self._ref_box_finite = all(np.isfinite(b).all() for b in self._ref_box)
-        self._xr = np.zeros((self.horizon + 1, pr.nx))
-        self._ur = np.zeros((self.horizon, pr.nu))
+        self._uses_prev = pr.du_weight is not None or pr.rate_limited
+        self._refs_in: tuple[FloatArray, FloatArray | None, bool, bool] = (np.zeros((pr.horizon + 1, pr.ny)), None, True, False)
+        self._refs: References | None = None  # the references in the QP, until an input of them changes
+        self._target: Target | None = None
+        self._target_at: bytes = b""
 
     # ---- setup helpers -------------------------------------------------------------------
     @staticmethod
@@ -90,18 +125,26 @@ class MPCController:
         x0 = np.asarray(getattr(model, "nominal_state", mid), dtype=np.float64)
         u0 = steady_input(model, x0)
         lin = linearize(x0, u0)
-        P = terminal_weight_for(lin.A, lin.B, pr.Q, pr.R) if config.P is None else config.P
+        P = terminal_weight_for(lin.A, lin.B, pr.state_weight, pr.R) if config.P is None else config.P
         return lin.A, lin.B, lin.c, P
 
     # ---- hooks ---------------------------------------------------------------------------
-    def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> None:
-        """Write step-dependent numbers (dynamics, terminal weight) before the solve."""
+    def _prepare(self, x: FloatArray, u_seed: FloatArray) -> None:
+        """Write step-dependent numbers (dynamics, terminal weight) before the solve.
+
+        ``u_seed`` is the last applied input, or before the first step the first input
+        reference (else the input that best holds ``x`` at rest).
+        """
+
+    def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
+        """The steady target ``(x_s, u_s, exact)`` of the model with disturbance ``d`` for the output reference ``y_ref``."""
+        raise NotImplementedError
 
     def prediction_model(self) -> Model:
         """The one-step model this controller predicts with (its own model unless a subclass says otherwise)."""
         return self.model
 
-    def step_linearization(self, x: ArrayLike, u_ref: ArrayLike) -> AffineModel | None:
+    def step_linearization(self, x: ArrayLike, u_ref: ArrayLike | None) -> AffineModel | None:
         """The affine model the next :meth:`step` from ``x`` will predict with, if one model serves every stage.
 
         None for controllers whose prediction is not one affine model chosen at the
@@ -111,12 +154,27 @@ class MPCController:
         return None
 
     # ---- public API ------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Forget the previous solution: the next step starts cold."""
+    def reset(self, u_prev: ArrayLike | None = None) -> None:
+        """Forget the previous solution (the next step starts cold) and set the last applied input.
+
+        Parameters
+        ----------
+        u_prev
+            ``u_{-1}``, the input applied before the next step (the rate terms of its first
+            stage use it); None: none (no rate term or limit at stage 0 until a step returns).
+        """
         self._last = None
         self._last_U = None
         self._last_X = None
+        self._target = None
+        self._refs = None
+        self._u_prev = None if u_prev is None else as_vector("u_prev", u_prev, self.problem.nu).copy()
         self.qp.cold_start()
+
+    @property
+    def last_input(self) -> FloatArray | None:
+        """``u_{-1}``: the input this controller returned last (or set by :meth:`reset`); None before."""
+        return None if self._u_prev is None else self._u_prev.copy()
 
     @property
     def disturbance(self) -> FloatArray:
@@ -125,38 +183,47 @@ class MPCController:
 
     def set_disturbance(self, d: ArrayLike) -> None:
         """Predict with ``x_{k+1} = f(x_k, u_k) + d`` from now on (offset-free MPC); ``d`` shape ``(nx,)``."""
-        self.qp.set_disturbance(as_vector("d", d, self.problem.nx).copy())
+        self.qp.set_disturbance(as_vector("d", d, self.problem.nx).copy(), self.qp._d_preview)
 
     @property
     def terminal_weight(self) -> FloatArray:
         """The terminal weight ``P`` currently in the QP (a copy)."""
         return self.qp.terminal_weight.copy()
 
-    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
         """Solve the MPC problem from the measured state ``x``.
 
         Parameters
         ----------
         x
             Measured state, shape ``(nx,)``; may lie outside the state bounds.
-        x_ref
-            State reference, shape ``(nx,)`` (constant) or ``(N+1, nx)`` (preview); within
-            the state bounds.
+        y_ref
+            Reference of the tracked outputs (the states by default), shape ``(ny,)``
+            (constant) or ``(N+1, ny)`` (a preview over the horizon).
         u_ref
-            Input reference, shape ``(nu,)`` or ``(N, nu)``; within the input bounds.
+            Input reference, shape ``(nu,)`` or ``(N, nu)``.  None: the controller computes
+            the steady state and input that reach ``y_ref`` (its last row) within the bounds
+            (least squares in ``Q`` where it cannot be reached exactly, reported in the
+            Solution) and tracks them.
+        d
+            Measured disturbance in the prediction ``x_{k+1} = f(x_k, u_k) + d_k``, shape
+            ``(nx,)`` (constant) or ``(N, nx)``; None: none.
 
         Returns
         -------
         Solution
             The plan; ``u`` is within the input bounds whatever the solver did.
         """
-        xv, xr, ur = self._read_inputs(x, x_ref, u_ref)
-        self._prepare(xv, xr, ur)
+        xv = self._read_step(x, y_ref, u_ref, d)
         qp = self.qp
+        self._prepare(xv, self._u_seed(xv))
+        refs = self._references(xv)
         qp.set_state(xv)
         qp.flush()
         self._start_qp()
-        return self._finish(qp.solve(), xv, xr, ur)
+        sol = self._finish(qp.solve(), xv, refs)
+        self._u_prev = sol.u
+        return sol
 
     def _start_qp(self) -> None:
         """Warm start of a step's first QP, by ``warm_start``."""
@@ -166,53 +233,117 @@ class MPCController:
             self.qp.cold_start(at_solve=True)
 
     # ---- arguments -------------------------------------------------------------------------
-    def _read_inputs(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Validate the step's arguments; references are re-checked only when they change."""
+    def _read_step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None, d: ArrayLike | None) -> FloatArray:
+        """Check the step's arguments; references are checked again only when they change."""
         pr = self.problem
         N = self.horizon
         xv = as_vector("x", x, pr.nx)
-        xr_in = np.asarray(x_ref, dtype=np.float64)
-        ur_in = np.asarray(u_ref, dtype=np.float64)
-        key = (xr_in.shape, xr_in.tobytes(), ur_in.shape, ur_in.tobytes())
+        yr_in = np.asarray(y_ref, dtype=np.float64)
+        ur_in = None if u_ref is None else np.asarray(u_ref, dtype=np.float64)
+        key = (yr_in.shape, yr_in.tobytes(), None if ur_in is None else (ur_in.shape, ur_in.tobytes()))
         if key != self._ref_key:
-            xlo, xhi, ulo, uhi = self._ref_box
-            if (
-                self._ref_box_finite
-                and xr_in.shape == (pr.nx,)
-                and ur_in.shape == (pr.nu,)
-                and (xr_in >= xlo).all()
-                and (xr_in <= xhi).all()
-                and (ur_in >= ulo).all()
-                and (ur_in <= uhi).all()
-            ):  # the usual case (offset-free MPC's new target every step): two vectors inside the box
-                xr = np.empty((N + 1, pr.nx))
-                xr[:] = xr_in
-                ur = np.empty((N, pr.nu))
-                ur[:] = ur_in
-            else:  # bounds are checked on the given arrays (a constant reference is one vector)
-                xr = as_trajectory("x_ref", xr_in, N + 1, pr.nx)
-                ur = as_trajectory("u_ref", ur_in, N, pr.nu)
-                check_in_box("x_ref", xr_in, pr.x_min, pr.x_max)
-                check_in_box("u_ref", ur_in, pr.u_min, pr.u_max)
-            self._xr, self._ur = xr, ur
+            if ur_in is not None and pr.identity_outputs and self._ref_box_finite and yr_in.shape == (pr.nx,):
+                xlo, xhi, ulo, uhi = self._ref_box
+                fast = ur_in.shape == (pr.nu,) and (
+                    (yr_in >= xlo).all() and (yr_in <= xhi).all() and (ur_in >= ulo).all() and (ur_in <= uhi).all()
+                )
+            else:
+                fast = False
+            if fast:  # the usual case (offset-free MPC's new target every step): two vectors inside the box
+                yr = np.empty((N + 1, pr.nx))
+                yr[:] = yr_in
+                assert ur_in is not None
+                ur: FloatArray | None = np.empty((N, pr.nu))
+                ur[:] = ur_in  # type: ignore[index]
+                outside = False
+            else:
+                yr = as_trajectory("y_ref", yr_in, N + 1, pr.ny)
+                ur = None if ur_in is None else as_trajectory("u_ref", ur_in, N, pr.nu)
+                outside = self._outside_bounds(yr, ur)
+            constant = yr_in.ndim == 1 and (ur_in is None or ur_in.ndim == 1)
+            self._refs_in = (yr, ur, constant, outside)
             self._ref_key = key
-            self.qp.set_references(xr, ur, constant=xr_in.ndim == 1 and ur_in.ndim == 1)
-        return xv, self._xr, self._ur
+            self._target = None
+            self._refs = None
+        dv = None if d is None else as_trajectory("d", d, N, pr.nx)
+        self.qp.set_measured_disturbance(dv)
+        return xv
+
+    def _outside_bounds(self, yr: FloatArray, ur: FloatArray | None) -> bool:
+        """True if a state reference (every state tracked) or an input reference leaves its bounds."""
+        pr = self.problem
+        tol = 1e-9
+        out = False
+        if pr.identity_outputs:
+            out = bool((yr < pr.x_min - tol).any() or (yr > pr.x_max + tol).any())
+        if ur is not None:
+            out = out or bool((ur < pr.u_min - tol).any() or (ur > pr.u_max + tol).any())
+        return out
+
+    def _u_seed(self, x: FloatArray) -> FloatArray:
+        """The last applied input, else the first input reference (clipped), else the input that best holds ``x``."""
+        if self._u_prev is not None:
+            return self._u_prev
+        pr = self.problem
+        ur = self._refs_in[1]
+        if ur is not None:
+            return np.clip(ur[0], pr.u_min, pr.u_max)
+        return steady_input(self.model, np.clip(x, pr.x_min, pr.x_max))
+
+    def _references(self, x: FloatArray) -> References:
+        """The references of this step, with the steady target when no input reference was given."""
+        pr = self.problem
+        yr, ur, constant, _ = self._refs_in
+        u_prev = self._u_prev if self._uses_prev else None
+        if ur is None or not pr.identity_outputs:
+            key = self._target_key(x)
+            if self._target is None or key != self._target_at:
+                d = self.qp.disturbance
+                if self.qp._d_preview is not None:
+                    d = d + self.qp._d_preview[-1]
+                self._target = self._steady_target(yr[-1], d, x, self._u_seed(x))
+                self._target_at = key
+                self._refs = None
+        refs = self._refs
+        if refs is None or (u_prev is not None and (refs.u_prev is None or not np.array_equal(refs.u_prev, u_prev))):
+            if ur is None:
+                assert self._target is not None
+                xs, us, _ = self._target
+                u_rows = np.empty((pr.horizon, pr.nu))
+                u_rows[:] = us
+                refs = References(yr, u_rows, xs, u_prev, constant)
+            elif pr.identity_outputs:
+                refs = References(yr, ur, yr[pr.horizon], u_prev, constant)
+            else:
+                assert self._target is not None
+                refs = References(yr, ur, self._target[0], u_prev, constant)
+            self._refs = refs
+            self.qp.set_references(refs)
+        return refs
+
+    def _target_key(self, x: FloatArray) -> bytes:
+        """What the steady target depends on besides the references: the disturbance and the last input."""
+        key = self.qp._d.tobytes()
+        if self.qp._d_preview is not None:
+            key += self.qp._d_preview[-1].tobytes()
+        if self._u_prev is not None and self._tie_needed:
+            key += self._u_prev.tobytes()
+        return key
 
     def _lyapunov_or_keep(self, A: FloatArray) -> FloatArray:
-        """``P - A^T P A = Q`` for this step's ``A``; the weight in use if ``A`` is not Schur stable.
+        """``P - A^T P A = C^T Q C`` for this step's ``A``; the weight in use if ``A`` is not Schur stable.
 
         A model linearised far from its data (a network outside its training range) can
         have an unstable Jacobian; the controller then keeps its previous terminal weight
         rather than fail mid-run.
         """
         try:
-            return dlyap_terminal(A, self.problem.Q, q_definite=self._q_definite)
+            return dlyap_terminal(A, self.problem.state_weight, q_definite=self._q_definite)
         except BoundsError:
             return self.qp.terminal_weight
 
     # ---- results ---------------------------------------------------------------------------
-    def _finish(self, res: QPResult, x: FloatArray, xr: FloatArray, ur: FloatArray) -> Solution:
+    def _finish(self, res: QPResult, x: FloatArray, refs: References) -> Solution:
         pr = self.problem
         qp = self.qp
         if res.acceptable:
@@ -223,25 +354,46 @@ class MPCController:
             status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
             self._last = res
             self._last_U, self._last_X = U, X
-            slack = float(np.maximum(qp.slacks(res.x), 0.0).max(initial=0.0))
+            slack = float(np.maximum(qp.slacks(res.x), 0.0).max(initial=0.0)) if pr.n_row_slack == 0 else pr.max_violation(X, U)
             obj = 2.0 * res.objective + qp.objective_constant  # OSQP minimises half the cost without its constant
         else:
-            X, U = self._fallback_plan(x, ur)
+            X, U = self._fallback_plan(x, refs.u)
             status = SolveStatus.FALLBACK
             self._last = None
             qp.cold_start()
-            slack = float(pr.violation(X).max(initial=0.0))
-            obj = pr.cost(X, U, xr, ur, qp.terminal_weight).value
+            slack = pr.max_violation(X, U)
+            obj = pr.cost(X, U, refs, qp.terminal_weight).value
+        return self._solution(X, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack)
+
+    def _solution(
+        self,
+        X: FloatArray,
+        U: FloatArray,
+        status: SolveStatus,
+        iterations: int,
+        solve_time: float,
+        qp_status: str,
+        objective: float,
+        sqp_iterations: int,
+        max_slack: float,
+    ) -> Solution:
+        target = self._target if self._refs_in[1] is None else None
         return Solution(
             u=U[0].copy(),
             X=X,
             U=U,
             status=status,
-            iterations=res.iterations,
-            solve_time=res.solve_time,
-            qp_status=res.description,
-            objective=obj,
-            max_slack=slack,
+            iterations=iterations,
+            solve_time=solve_time,
+            qp_status=qp_status,
+            objective=objective,
+            sqp_iterations=sqp_iterations,
+            max_slack=max_slack,
+            x_target=None if target is None else target[0],
+            u_target=None if target is None else target[1],
+            target_exact=True if target is None else target[2],
+            reference_outside=self._refs_in[3] or (target is not None and not target[2]),
+            rate_conflict=self.qp.rate_conflict,
         )
 
     def _fallback_plan(self, x: FloatArray, ur: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -258,9 +410,36 @@ class MPCController:
             U = np.array(ur, dtype=np.float64)
         U = np.clip(U, pr.u_min, pr.u_max)
         d = self.qp.disturbance
+        preview = self.qp._d_preview
         X = np.empty((N + 1, pr.nx))
         X[0] = x
         for k in range(N):
-            X[k + 1] = self.model.step(X[k], U[k]) + d
+            X[k + 1] = self.model.step(X[k], U[k]) + d + (0.0 if preview is None else preview[k])
         self._last_U, self._last_X = U, X
         return X, U
+
+    # ---- saving, loading, pickling ----------------------------------------------------------
+    @property
+    def spec(self) -> dict[str, Any]:
+        """The constructor arguments of this controller beyond the model (a copy)."""
+        return dict(self._spec)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        """Pickle the constructor arguments and the model; the solver is rebuilt on unpickling."""
+        from convexmpc.control.persistence import rebuild
+
+        return rebuild, (type(self), self.model, self.spec)
+
+    def save(self, path: str) -> None:
+        """Write a JSON description of this controller (problem, settings, model identity) to ``path``.
+
+        Load it with :func:`convexmpc.load_controller` and the same model.  The solver's
+        memory (warm start, last input) is not saved.
+        """
+        from convexmpc.control.persistence import save_controller
+
+        save_controller(self, path)
+
+    def _check_dims(self, name: str, value: FloatArray, shape: tuple[int, ...]) -> None:
+        if value.shape != shape:
+            raise DimensionError(f"{name}: expected shape {shape}, got {value.shape}")

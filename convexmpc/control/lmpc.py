@@ -6,13 +6,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from typing_extensions import Unpack
 
-from convexmpc.control.controller import MPCController
+from convexmpc.control.controller import MPCController, Target
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.terminal import dlyap_terminal
 from convexmpc.errors import ConfigurationError
 from convexmpc.model.derived import AffineStepModel
 from convexmpc.model.linearization import AffineModel, choose_discretization, linearize, steady_input
 from convexmpc.model.protocol import Model
+from convexmpc.targets.setpoint import affine_setpoint_target
+from convexmpc.targets.steady import Controlled
 from convexmpc.validation import as_vector
 
 __all__ = ["LMPC"]
@@ -84,9 +86,16 @@ class LMPC(MPCController):
         lin = linearize(model, choose_discretization(model, discretization), x0, u0)
         #: the affine model ``x+ = A x + B u + c`` every step predicts with
         self.linear_model: AffineModel = lin
-        P = dlyap_terminal(lin.A, config.problem.Q) if config.P is None else config.P
-        super().__init__(model, config, (lin.A, lin.B, lin.c, P))
+        P = dlyap_terminal(lin.A, config.problem.state_weight) if config.P is None else config.P
+        spec = {"horizon": horizon, "x_lin": x_lin, "u_lin": u_lin, "discretization": discretization, **options}
+        super().__init__(model, config, (lin.A, lin.B, lin.c, P), spec)
+        self._controlled = Controlled.of(self.problem.C, self.problem.nx, 'outputs')
 
     def prediction_model(self) -> Model:
         """The affine model of every step as a model (its Jacobians are constant)."""
         return AffineStepModel(self.linear_model, self.model)
+
+    def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
+        """The steady state of the affine model with ``C x_s = y_ref``, else the closest in the bounds (in ``Q``)."""
+        pr = self.qp.problem
+        return affine_setpoint_target(self.linear_model, self._controlled, y_ref, d, pr, weight=pr.Q, tie=(u_seed, pr.R))

@@ -8,13 +8,21 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from typing_extensions import Unpack
 
-from convexmpc.control.controller import MPCController
+from convexmpc.control.controller import MPCController, Target
 from convexmpc.control.options import ControllerConfig, MPCOptions
-from convexmpc.control.solution import Solution
 from convexmpc.errors import ConfigurationError
 from convexmpc.model.derived import ZOHStepModel
-from convexmpc.model.linearization import AffineModel, choose_discretization, linearize_step, linearize_zoh, linearize_zoh_batch
+from convexmpc.model.linearization import (
+    AffineModel,
+    choose_discretization,
+    linearize_step,
+    linearize_zoh,
+    linearize_zoh_batch,
+    steady_input,
+)
 from convexmpc.model.protocol import ContinuousModel, Model, as_continuous, step_and_jacobians
+from convexmpc.targets.setpoint import affine_setpoint_target
+from convexmpc.targets.steady import Controlled
 from convexmpc.validation import as_trajectory, as_vector
 
 __all__ = ["LTVMPC"]
@@ -76,15 +84,16 @@ class LTVMPC(MPCController):
             raise ConfigurationError(f"relinearize: expected 'state' or 'trajectory', got {relinearize!r}")
         self.relinearize: Relinearize = relinearize
         self.discretization = choose_discretization(model, discretization)
+        spec = {"horizon": horizon, "relinearize": relinearize, "discretization": discretization, **options}
         #: the model's continuous dynamics, used by the ZOH discretisation (None: the discrete step is linearised)
         self._continuous: ContinuousModel | None = as_continuous(model) if self.discretization == "zoh" else None
-        self._u_prev: FloatArray | None = None
         #: the affine model of the last step (stage 0 along the plan with ``relinearize="trajectory"``)
         self.linear_model: AffineModel | None = None
         self._pending: tuple[bytes, AffineModel] | None = None  # from step_linearization(), for the next step
         self._model = model  # the base sets self.model; the setup linearisation needs it before
-        super().__init__(model, config, self.setup_at(model, config, self._linearize))
+        super().__init__(model, config, self.setup_at(model, config, self._linearize), spec)
         self._P_fixed = config.P
+        self._controlled = Controlled.of(self.problem.C, self.problem.nx, "outputs")
 
     def _linearize(self, x: FloatArray, u: FloatArray) -> AffineModel:
         """ZOH of the continuous linearisation at ``(x, u)``, or the Taylor model of the step."""
@@ -98,21 +107,20 @@ class LTVMPC(MPCController):
             return ZOHStepModel(self._continuous)
         return self.model
 
-    def reset(self) -> None:
-        """Forget the previous solution and the last applied input."""
-        super().reset()
-        self._u_prev = None
+    def reset(self, u_prev: ArrayLike | None = None) -> None:
+        """As :meth:`convexmpc.LMPC.reset`; the next step linearises afresh."""
+        super().reset(u_prev)
         self._pending = None
 
-    def step_linearization(self, x: ArrayLike, u_ref: ArrayLike) -> AffineModel | None:
+    def step_linearization(self, x: ArrayLike, u_ref: ArrayLike | None) -> AffineModel | None:
         """The affine model the next :meth:`step` from state ``x`` will predict with (``relinearize="state"``).
 
         The linearisation at ``x`` and the last applied input (before the first step,
-        ``u_ref[0]`` clipped into the input box stands in for it; ``u_ref`` has shape
-        ``(nu,)`` or ``(N, nu)``).  The next ``step`` from the same ``x`` and the same last
-        input reuses it instead of linearising again, so a caller that needs the model first
-        (the steady-state target of :class:`~convexmpc.OffsetFreeMPC`) costs no second
-        matrix exponential.
+        ``u_ref[0]`` clipped into the input box stands in for it, ``u_ref`` of shape ``(nu,)``
+        or ``(N, nu)``; without ``u_ref``, the input that best holds ``x`` at rest).  The next
+        ``step`` from the same ``x`` and the same last input reuses it instead of linearising
+        again, so a caller that needs the model first (the steady-state target of
+        :class:`~convexmpc.OffsetFreeMPC`) costs no second matrix exponential.
         """
         if self.relinearize != "state":
             return None
@@ -120,14 +128,16 @@ class LTVMPC(MPCController):
         xv = as_vector("x", x, pr.nx)
         if self._u_prev is not None:
             u_last = self._u_prev
-        else:  # a seed only: clipped into the box (step() checks the u_ref it is given)
+        elif u_ref is not None:  # a seed only: clipped into the box (step() checks the u_ref it is given)
             u_last = np.clip(as_trajectory("u_ref", u_ref, self.horizon, pr.nu)[0], pr.u_min, pr.u_max)
+        else:
+            u_last = steady_input(self.model, np.clip(xv, pr.x_min, pr.x_max))
         lin = self._linearize(xv, u_last)
         self._pending = (xv.tobytes() + np.asarray(u_last, dtype=np.float64).tobytes(), lin)
         return lin
 
-    def _prepare(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> None:
-        u_last = u_ref[0] if self._u_prev is None else self._u_prev
+    def _prepare(self, x: FloatArray, u_seed: FloatArray) -> None:
+        u_last = u_seed
         pending, self._pending = self._pending, None
         if self.relinearize == "state" or self._last_X is None or self._last_U is None:
             key = x.tobytes() + np.asarray(u_last, dtype=np.float64).tobytes()
@@ -149,8 +159,13 @@ class LTVMPC(MPCController):
             self.linear_model = AffineModel(A=A[0], B=B[0], c=c[0], x_lin=x.copy(), u_lin=us[0].copy(), dt=float(self.model.dt))
         self.qp.set_terminal(self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A_term))
 
-    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
-        """As :meth:`convexmpc.LMPC.step`; the model is relinearised first (see the class docstring)."""
-        sol = super().step(x, x_ref, u_ref)
-        self._u_prev = sol.u
-        return sol
+    def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
+        """The steady state of this step's affine model with ``C x_s = y_ref``, else the closest in the bounds."""
+        pr = self.qp.problem
+        assert self.linear_model is not None
+        return affine_setpoint_target(self.linear_model, self._controlled, y_ref, d, pr, weight=pr.Q, tie=(u_seed, pr.R))
+
+    def _target_key(self, x: FloatArray) -> bytes:
+        """The target is the steady state of this step's model: it depends on where the model was linearised."""
+        assert self.linear_model is not None
+        return super()._target_key(x) + self.linear_model.x_lin.tobytes() + self.linear_model.u_lin.tobytes()

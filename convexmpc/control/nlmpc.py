@@ -6,7 +6,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from typing_extensions import Unpack
 
-from convexmpc.control.controller import MPCController
+from convexmpc.control.controller import MPCController, Target
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import Solution, SolveStatus
@@ -15,6 +15,8 @@ from convexmpc.control.sqp import Iterate, SQPSettings, solve_sqp
 from convexmpc.errors import ConfigurationError
 from convexmpc.model.linearization import AffineModel
 from convexmpc.model.protocol import Model, step_and_jacobians
+from convexmpc.targets.setpoint import steady_target
+from convexmpc.targets.steady import Controlled
 
 __all__ = ["NLMPC", "SQPController"]
 
@@ -55,8 +57,10 @@ class SQPController(MPCController):
         if sqp is not None and not isinstance(sqp, SQPSettings):
             raise ConfigurationError(f"sqp: expected an SQPSettings instance or None, got {type(sqp).__name__}")
         self.sqp_settings = sqp or SQPSettings()
-        super().__init__(model, config, self.setup_at(model, config, lambda x, u: _step_linearization(model, x, u)))
+        spec = {"horizon": horizon, "sqp": sqp, **options}
+        super().__init__(model, config, self.setup_at(model, config, lambda x, u: _step_linearization(model, x, u)), spec)
         self._P_fixed = config.P
+        self._controlled = Controlled.of(self.problem.C, self.problem.nx, "outputs")
 
     def multipliers(self) -> Multipliers | None:
         """Multipliers of the last accepted QP (None before the first step or after a fallback)."""
@@ -64,55 +68,68 @@ class SQPController(MPCController):
             return None
         return self.qp.multipliers(self._last.y)
 
-    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
+    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
         """Solve the nonlinear MPC problem from the measured state ``x`` (see :mod:`convexmpc.control.sqp`).
 
         Parameters and result as :meth:`convexmpc.LMPC.step`; ``Solution.sqp_iterations``
         counts the QPs solved, ``Solution.iterations`` their OSQP iterations.
         """
-        xv, xr, ur = self._read_inputs(x, x_ref, u_ref)
+        xv = self._read_step(x, y_ref, u_ref, d)
         pr = self.problem
         model = self.model
-        d = self.qp.disturbance
         qp = self.qp
+        refs = self._references(xv)
+        dist = qp.disturbance if qp._d_preview is None else qp.disturbance + qp._d_preview
         qp.set_state(xv)
         self._start_qp()
 
         def linearize(X: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
             f, A, B = step_and_jacobians(model, X, U)
-            return f + d, A, B  # the prediction model is f + d (d is zero unless offset-free)
+            return f + dist, A, B  # the prediction model is f + d (d is zero unless offset-free or measured)
 
         def predict(X: FloatArray, U: FloatArray) -> FloatArray:
-            return np.asarray(model.step(X, U)) + d
+            return np.asarray(model.step(X, U)) + dist
 
         def cost(X: FloatArray, U: FloatArray, S: FloatArray) -> CostEvaluation:
-            return pr.cost(X, U, xr, ur, qp.terminal_weight, S)
+            return pr.cost(X, U, refs, qp.terminal_weight, S)
 
         def terminal(A0: FloatArray) -> None:
             qp.set_terminal(self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A0))
 
-        out = solve_sqp(
-            qp, linearize, predict, cost, self._initial_guess(xv, ur), self.sqp_settings, d=d, first_linearization=terminal
-        )
+        guess = self._initial_guess(xv, refs.u)
+        out = solve_sqp(qp, linearize, predict, cost, guess, self.sqp_settings, d=dist, first_linearization=terminal)
         if out.status is SolveStatus.FALLBACK:  # the first QP failed: the documented fallback of every controller
-            return self._finish(out.last_qp, xv, xr, ur)
+            sol = self._finish(out.last_qp, xv, refs)
+            self._u_prev = sol.u
+            return sol
         self._last = out.accepted_qp
         U = np.clip(out.point.U, pr.u_min, pr.u_max)
         X = out.point.X
         self._last_X, self._last_U = X, U
         S = np.maximum(out.point.S, 0.0)
-        return Solution(
-            u=U[0].copy(),
-            X=X,
-            U=U,
-            status=out.status,
-            iterations=out.iterations,
-            solve_time=out.solve_time,
-            qp_status=out.last_qp.description,
-            objective=cost(X, U, S).value,
-            sqp_iterations=out.qps,
-            max_slack=float(pr.violation(X).max(initial=0.0)),
+        sol = self._solution(
+            X,
+            U,
+            out.status,
+            out.iterations,
+            out.solve_time,
+            out.last_qp.description,
+            cost(X, U, S).value,
+            out.qps,
+            pr.max_violation(X, U),
         )
+        self._u_prev = sol.u
+        return sol
+
+    def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
+        """The model's steady state with ``C x_s = y_ref``, else the closest in the bounds (least squares in ``Q``).
+
+        Warm-started from the previous target (else from the measured state and ``u_seed``).
+        """
+        pr = self.problem
+        prev = self._target
+        guess = (prev[0], prev[1]) if prev is not None else (np.clip(x, pr.x_min, pr.x_max), u_seed)
+        return steady_target(self.model, self._controlled, y_ref, d, guess, weight=pr.Q, tie=(u_seed, pr.R))
 
     def _initial_guess(self, x: FloatArray, u_ref: FloatArray) -> Iterate:
         """The previous plan shifted one step (multiple shooting), else ``x`` held and the reference input."""
@@ -125,9 +142,8 @@ class SQPController(MPCController):
             Xg = np.tile(x, (N + 1, 1))
             Ug = np.clip(u_ref, pr.u_min, pr.u_max).copy()
         Xg[0] = x
-        # slacks of soft bounds, feasible for the guess (none for hard bounds)
-        Sg = pr.violation(Xg) if pr.soft is not None else np.zeros((0, pr.nx))
-        return Iterate(Xg, Ug, Sg)
+        # the slacks of the softened constraints, feasible for the guess (none for hard constraints)
+        return Iterate(Xg, Ug, pr.slack_values(Xg, Ug))
 
 
 class NLMPC(SQPController):

@@ -15,9 +15,11 @@ from convexmpc.control.options import MPCOptions
 from convexmpc.control.solution import Solution
 from convexmpc.control.sqp import SQPSettings
 from convexmpc.errors import ConfigurationError
+from convexmpc.model.linearization import steady_input
 from convexmpc.model.protocol import Model
 from convexmpc.targets.setpoint import steady_target
 from convexmpc.targets.steady import Controlled
+from convexmpc.validation import as_trajectory
 
 __all__ = ["NNMPC"]
 
@@ -72,13 +74,22 @@ class NNMPC(SQPController):
         self.target = target
         self._targets: OrderedDict[bytes, tuple[FloatArray, FloatArray]] = OrderedDict()
         super().__init__(model, horizon, sqp=sqp, **options)
+        self._spec.update(target=target, controlled=controlled)
         #: the controlled variables of ``target="model"``
         self.controlled = Controlled.of(controlled, self.problem.nx)
 
-    def model_target(self, x_ref: ArrayLike, u_ref: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """The network's equilibrium with ``C x = C x_ref`` (the last :data:`TARGET_CACHE` references cached)."""
-        xr = np.asarray(x_ref, dtype=np.float64)
-        ur = np.asarray(u_ref, dtype=np.float64)
+    def model_target(self, x_ref: ArrayLike, u_ref: ArrayLike | None = None) -> tuple[FloatArray, FloatArray]:
+        """The network's equilibrium with ``C x = C x_ref`` (a preview: its last row), the last :data:`TARGET_CACHE` cached.
+
+        ``u_ref`` (its first row for a preview) seeds the search; without it, the input that
+        best holds ``x_ref`` at rest.
+        """
+        pr = self.problem
+        xr = as_trajectory("x_ref", x_ref, self.horizon + 1, pr.nx)[-1]
+        if u_ref is None:
+            ur = steady_input(self.model, np.clip(xr, pr.x_min, pr.x_max))
+        else:
+            ur = np.clip(as_trajectory("u_ref", u_ref, self.horizon, pr.nu)[0], pr.u_min, pr.u_max)
         key = xr.tobytes() + ur.tobytes()
         hit = self._targets.get(key)
         if hit is None:
@@ -92,8 +103,8 @@ class NNMPC(SQPController):
             self._targets.move_to_end(key)
         return hit
 
-    def step(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike) -> Solution:
-        """As :meth:`convexmpc.NLMPC.step`; with ``target="model"`` constant references are replaced first."""
+    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
+        """As :meth:`convexmpc.NLMPC.step`; with ``target="model"`` the references are replaced by the equilibrium first."""
         if self.target == "model":
-            x_ref, u_ref = self.model_target(x_ref, u_ref)
-        return super().step(x, x_ref, u_ref)
+            y_ref, u_ref = self.model_target(y_ref, u_ref)
+        return super().step(x, y_ref, u_ref, d=d)

@@ -8,14 +8,16 @@ them all in one place and names the argument that is wrong.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.control.problem import MPCProblem, SoftConstraints, as_weight
-from convexmpc.errors import ConfigurationError
+from convexmpc.control.constraints import LinearConstraint, SoftConstraints
+from convexmpc.control.problem import MPCProblem, as_outputs, as_weight
+from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model
 from convexmpc.qp.osqp_backend import OSQPSettings
@@ -49,6 +51,17 @@ class MPCOptions(TypedDict, total=False):
         Settings of the QP solver (None: the defaults).
     warm_start : {"shift", "previous", "none"}
         Warm start of each step's first QP.
+    outputs : array_like or None
+        ``C``, ``(ny, nx)``: the tracked outputs ``y = C x`` (default every state); ``Q`` is
+        then ``(ny, ny)`` and :meth:`step` takes output references.
+    du_weight : array_like or None
+        ``S``, ``(nu, nu)`` or a diagonal: the weight of the input rate ``u_k - u_{k-1}``.
+    du_min, du_max : array_like or None
+        Limits of the input rate (hard; ``(nu,)`` or scalars).
+    constraints : sequence of LinearConstraint
+        General linear constraints ``lower <= E x_k + F u_k <= upper``.
+    terminal : None, "equality" or LinearConstraint
+        ``x_N = x_s``, or a polytope on ``x_N``.
     """
 
     Q: ArrayLike | None
@@ -57,9 +70,25 @@ class MPCOptions(TypedDict, total=False):
     soft: SoftConstraints | None
     settings: OSQPSettings | None
     warm_start: WarmStart
+    outputs: ArrayLike | None
+    du_weight: ArrayLike | None
+    du_min: ArrayLike | None
+    du_max: ArrayLike | None
+    constraints: Sequence[LinearConstraint]
+    terminal: str | LinearConstraint | None
 
 
 _OPTION_NAMES = frozenset(MPCOptions.__annotations__)
+
+
+def _optional_vector(value: ArrayLike | None) -> FloatArray | None:
+    """``value`` as a float array (checked by the problem), None kept."""
+    if value is None:
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DimensionError(f"du_min/du_max: expected numbers, got {value!r}") from exc
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,17 +136,27 @@ class ControllerConfig:
         nx, nu = int(model.nx), int(model.nu)
         Q = options.get("Q")
         R = options.get("R")
+        outputs = options.get("outputs")
+        C = as_outputs(outputs, nx)
+        ny = C.shape[0]
+        du_weight = options.get("du_weight")
         problem = MPCProblem(
             nx=nx,
             nu=nu,
             horizon=horizon,
-            Q=np.eye(nx) if Q is None else as_weight("Q", Q, nx, strict=False),
+            Q=np.eye(ny) if Q is None else as_weight("Q", Q, ny, strict=False),
             R=0.01 * np.eye(nu) if R is None else as_weight("R", R, nu, strict=True),
             x_min=model.x_min,
             x_max=model.x_max,
             u_min=model.u_min,
             u_max=model.u_max,
             soft=options.get("soft", DEFAULT_SOFT),
+            outputs=None if outputs is None else C,
+            du_weight=None if du_weight is None else as_weight("du_weight", du_weight, nu, strict=False),
+            du_min=_optional_vector(options.get("du_min")),
+            du_max=_optional_vector(options.get("du_max")),
+            constraints=tuple(options.get("constraints", ())),
+            terminal=options.get("terminal"),
         )
         P = options.get("P")
         return cls(

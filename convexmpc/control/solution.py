@@ -66,9 +66,21 @@ class Solution:
     sqp_iterations : int
         Number of QP subproblems solved (1 for the linear MPCs).
     max_slack : float
-        Largest state-bound violation of the plan ``X[1:]`` (m): 0 when the plan keeps
-        the bounds; positive when soft bounds (:class:`~convexmpc.control.problem.SoftConstraints`)
-        had to give way, or in a fallback plan.
+        Largest violation of a softened constraint by the plan (state bounds of ``X[1:]``,
+        soft rows of :class:`~convexmpc.LinearConstraint`), in their units: 0 when the plan
+        keeps them; positive when soft constraints had to give way, or in a fallback plan.
+    x_target, u_target : ndarray or None
+        The steady state and input the step aimed at when it computed them itself (no input
+        reference given): ``x_target`` is ``x_s`` of the terminal cost; None otherwise.
+    target_exact : bool
+        False when the computed target does not meet the output reference (it is then the
+        steady state in the bounds closest to it, least squares in ``Q``).
+    reference_outside : bool
+        A reference (of the states, outputs or inputs) lay outside the bounds: it was
+        tracked as closely as the bounds allow.
+    rate_conflict : bool
+        The input bounds and the rate limits of ``u_0`` could not both hold (the bounds
+        changed online); the input bound was kept.
     """
 
     u: FloatArray
@@ -81,6 +93,11 @@ class Solution:
     objective: float
     sqp_iterations: int = 1
     max_slack: float = 0.0
+    x_target: FloatArray | None = None
+    u_target: FloatArray | None = None
+    target_exact: bool = True
+    reference_outside: bool = False
+    rate_conflict: bool = False
 
     @property
     def success(self) -> bool:

@@ -5,10 +5,12 @@ r"""The MPC problem written into the sparse QP: set up once, numbers written eve
 of what changed.  A controller writes the numbers of a step through its methods
 
 - :meth:`~SparseMPCQP.set_state`: the measured state, into the bounds ``l = u = x_m``;
-- :meth:`~SparseMPCQP.set_references`: the references, into the linear cost ``q``;
+- :meth:`~SparseMPCQP.set_references`: the references (outputs, inputs, terminal target,
+  last applied input), into the linear cost ``q`` and the bounds of ``x_N`` and ``u_0``;
 - :meth:`~SparseMPCQP.set_dynamics`, :meth:`~SparseMPCQP.set_disturbance`: ``A_k, B_k``
-  into the matrix values, ``c_k + d`` into the bounds;
+  into the matrix values, ``c_k + d_k`` into the bounds;
 - :meth:`~SparseMPCQP.set_terminal`: the terminal weight into the cost matrix and ``q``;
+- :meth:`~SparseMPCQP.set_problem`: new weights or bounds of the same structure (online);
 
 then :meth:`~SparseMPCQP.flush` sends what changed to OSQP (vectors first, then matrix
 values: one refactorisation), :meth:`~SparseMPCQP.warm_start` sets the start of the next
@@ -24,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from convexmpc.control.problem import MPCProblem
+from convexmpc.control.problem import MPCProblem, References
 from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
 from convexmpc.qp.refine import polish_active_set, solve_clarabel
 from convexmpc.qp.result import QPResult
@@ -52,7 +54,7 @@ class QPData:
 
 @dataclass(frozen=True, eq=False)
 class Multipliers:
-    """Lagrange multipliers of a QP solution, scaled to the MPC cost (paper eq. 2).
+    """Lagrange multipliers of a QP solution, scaled to the MPC cost.
 
     With ``L = J + λ_0ᵀ(x_0 - x_m) + Σ λ_{k+1}ᵀ(A_k x_k + B_k u_k + c_k - x_{k+1}) + νᵀ z``
     at a converged SQP point these are the multipliers of the nonlinear program.
@@ -81,7 +83,7 @@ class SparseMPCQP:
     Parameters
     ----------
     problem
-        Dimensions, weights, bounds and softening.
+        Dimensions, weights, bounds, constraints and softening.
     A, B, c
         Dynamics to set the QP up with: ``(nx, nx)``/``(nx, nu)``/``(nx,)`` for every stage, or
         one per stage (leading axis ``N``).
@@ -108,11 +110,12 @@ class SparseMPCQP:
         layout.write_dynamics(self._Ax, A, B)
         self._c = np.array(np.broadcast_to(c, (N, nx)))
         self._d = np.zeros(nx)
+        self._d_preview: FloatArray | None = None  # measured disturbance over the horizon (N, nx)
         self._P_terminal = problem.check_terminal(P_terminal)
         self._Px = layout.cost_data(self._P_terminal)
         self._q = np.zeros(layout.n)
         # the slacks' penalty (constant) and zero references; constant references later go through the views
-        layout.linear_cost(self._q, np.zeros((N + 1, nx)), np.zeros((N, nu)), self._P_terminal)
+        layout.linear_cost(self._q, np.zeros((N + 1, problem.ny)), np.zeros((N, nu)), self._P_terminal)
         self._q_stage_x, self._q_stage_u = layout.stage_cost_views(self._q)
         x_guess = np.clip(np.zeros(nx), problem.x_min, problem.x_max)
         self._l, self._u = layout.bounds(x_guess, self._c)
@@ -124,9 +127,10 @@ class SparseMPCQP:
         pat = layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
         self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
-        self._xr = np.zeros((N + 1, nx))
-        self._ur = np.zeros((N, nu))
-        self._ref_const = True
+        self._refs = References(np.zeros((N + 1, problem.ny)), np.zeros((N, nu)), np.zeros(nx), None, True)
+        self._with_prev = False  # the cost matrix holds the rate term of stage 0
+        self.rate_conflict = False
+        self._stage_weights()
         self._cost_const = 0.0
         self._cost_const_stages = 0.0
         self._pending_start: tuple[FloatArray, FloatArray] | None = None
@@ -134,6 +138,11 @@ class SparseMPCQP:
         self._q_dirty = True
         self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    def _stage_weights(self) -> None:
+        pr = self.problem
+        #: -C^T Q as it multiplies an output reference in q (Q itself when every state is tracked)
+        self._Wq = pr.Q if pr.identity_outputs else pr.Q @ pr.C
 
     # ---- what a step writes --------------------------------------------------------------
     @property
@@ -143,14 +152,49 @@ class SparseMPCQP:
 
     @property
     def disturbance(self) -> FloatArray:
-        """The additive disturbance ``d`` of the dynamics rows (a copy)."""
+        """The additive disturbance ``d`` of the dynamics rows (a copy; without the measured preview)."""
         return self._d.copy()
 
-    def set_references(self, x_ref: FloatArray, u_ref: FloatArray, *, constant: bool) -> None:
-        """References ``(N+1, nx)`` and ``(N, nu)``; ``constant``: each is one vector held over the horizon."""
-        self._xr, self._ur = x_ref, u_ref
-        self._ref_const = constant
+    @property
+    def references(self) -> References:
+        """The references in the QP."""
+        return self._refs
+
+    def set_references(self, refs: References) -> None:
+        """The references of this step (see :class:`~convexmpc.control.problem.References`)."""
+        pr = self.problem
+        old = self._refs
+        self._refs = refs
         self._q_dirty = True
+        if pr.terminal_equality:
+            self._lu_dirty = True
+        prev_changed = (old.u_prev is None) != (refs.u_prev is None) or (
+            refs.u_prev is not None and old.u_prev is not None and not np.array_equal(refs.u_prev, old.u_prev)
+        )
+        if prev_changed and (pr.du_weight is not None or pr.rate_limited):
+            self._write_first_input()
+
+    def _write_first_input(self) -> None:
+        """The rate terms of stage 0: the ``u_0`` block of the cost matrix and ``u_0``'s bounds."""
+        pr = self.problem
+        lay = self.layout
+        u_prev = self._refs.u_prev
+        if pr.du_weight is not None and (u_prev is not None) != self._with_prev:
+            self._with_prev = u_prev is not None
+            block = lay.input_blocks(pr.R, pr.du_weight, self._with_prev)[0]
+            self._Px[lay.R_idx[0]] = block[lay.triu_u]
+            self._Px_dirty = True
+        if pr.rate_limited:
+            nu = pr.nu
+            off = pr.nx + pr.horizon * pr.nx + lay.n_states
+            if u_prev is None:
+                lo, hi, conflict = pr.u_min, pr.u_max, False
+            else:
+                lo, hi, conflict = lay.first_input_bounds(u_prev)
+            self._l[off : off + nu] = lo
+            self._u[off : off + nu] = hi
+            self.rate_conflict = conflict
+            self._lu_dirty = True
 
     def set_state(self, x: FloatArray) -> None:
         """The measured state ``x_0 = x``."""
@@ -165,9 +209,17 @@ class SparseMPCQP:
         self._Ax_dirty = True
         self._write_offsets(c)
 
-    def set_disturbance(self, d: FloatArray) -> None:
-        """Predict with ``x_{k+1} = A_k x_k + B_k u_k + c_k + d`` (the offset-free disturbance)."""
+    def set_disturbance(self, d: FloatArray, preview: FloatArray | None = None) -> None:
+        """Predict with ``x_{k+1} = A_k x_k + B_k u_k + c_k + d + d_k`` (``d``: the offset-free estimate, ``d_k``: measured)."""
         self._d = d
+        self._d_preview = preview
+        self._write_offsets(None)
+
+    def set_measured_disturbance(self, preview: FloatArray | None) -> None:
+        """The measured disturbance ``d_k`` over the horizon, ``(N, nx)`` (None: none)."""
+        if preview is None and self._d_preview is None:
+            return
+        self._d_preview = preview
         self._write_offsets(None)
 
     def set_terminal(self, P: FloatArray) -> None:
@@ -177,13 +229,33 @@ class SparseMPCQP:
         self._Px_dirty = True
         self._qN_dirty = True
 
+    def set_problem(self, problem: MPCProblem) -> None:
+        """New weights and bounds of the same structure (online): written into the QP, the warm start kept.
+
+        The caller checks that the structure (dimensions, horizon, which features are used)
+        is the same.
+        """
+        self.problem = problem
+        lay = self.layout
+        object.__setattr__(lay, "problem", problem)
+        self._stage_weights()
+        self._Px = lay.cost_data(self._P_terminal, with_prev=self._with_prev)
+        self._Px_dirty = True
+        x0 = self._l[: problem.nx].copy()
+        self._l, self._u = lay.bounds(x0, self._c, x_terminal=self._refs.x_terminal, u_prev=self._refs.u_prev)
+        self._write_offsets(None)
+        if problem.rate_limited and self._refs.u_prev is not None:
+            self.rate_conflict = lay.first_input_bounds(self._refs.u_prev)[2]
+        self._q_dirty = True
+
     def _write_offsets(self, c: FloatArray | None) -> None:
         nx, N = self.problem.nx, self.problem.horizon
         if c is not None:
             self._c[:] = c
-        dyn = (self._c + self._d).reshape(-1)
-        self._l[nx : nx + N * nx] = -dyn
-        self._u[nx : nx + N * nx] = -dyn
+        dyn = self._c + self._d if self._d_preview is None else self._c + self._d + self._d_preview
+        flat = dyn.reshape(-1)
+        self._l[nx : nx + N * nx] = -flat
+        self._u[nx : nx + N * nx] = -flat
         self._lu_dirty = True
 
     # ---- sending, starting, solving ---------------------------------------------------------
@@ -192,25 +264,36 @@ class SparseMPCQP:
         pr = self.problem
         N, nx = pr.horizon, pr.nx
         backend = self._backend
+        refs = self._refs
         if self._q_dirty:  # references changed: the whole linear cost
-            xr, ur = self._xr, self._ur
+            yr, ur = refs.y, refs.u
             # constant of the cost (stage part), to report the MPC objective from OSQP's
-            if self._ref_const:  # one vector each, held over the horizon: write -Q x_r, -R u_r into views of q
-                x0r, u0r = xr[0], ur[0]
-                qx, qu = pr.Q @ x0r, pr.R @ u0r
+            if refs.constant:  # one vector each, held over the horizon: write -C^T Q y_r, -R u_r into views of q
+                y0, u0r = yr[0], ur[0]
+                qx, qu = self._Wq.T @ y0 if self._Wq is not pr.Q else pr.Q @ y0, pr.R @ u0r
                 self._q_stage_x[:] = -qx
                 self._q_stage_u[:] = -qu
-                self._cost_const_stages = N * float(x0r @ qx + u0r @ qu)
+                qy = qx if self._Wq is pr.Q else pr.Q @ y0
+                self._cost_const_stages = N * float(y0 @ qy + u0r @ qu)
+                if pr.du_weight is not None and refs.u_prev is not None:
+                    self._q_stage_u[0] -= pr.du_weight @ refs.u_prev
             else:
-                self.layout.linear_cost(self._q, xr, ur, self._P_terminal)
-                self._cost_const_stages = float(((xr[:N] @ pr.Q) * xr[:N]).sum() + ((ur @ pr.R) * ur).sum())
+                self.layout.linear_cost(self._q, yr, ur, self._P_terminal, x_terminal=refs.x_terminal, u_prev=refs.u_prev)
+                self._cost_const_stages = float(((yr[:N] @ pr.Q) * yr[:N]).sum() + ((ur @ pr.R) * ur).sum())
+            if pr.du_weight is not None and refs.u_prev is not None:
+                self._cost_const_stages += float(refs.u_prev @ pr.du_weight @ refs.u_prev)
             self._qN_dirty = True
         if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only
-            xN = self._xr[N]
+            xN = refs.x_terminal
             pxN = self._P_terminal @ xN
             self._q[N * nx : (N + 1) * nx] = -pxN
             self._cost_const = self._cost_const_stages + float(xN @ pxN)
             self._q_dirty = True
+            if self.layout.terminal_row >= 0:
+                t = self.layout.terminal_row
+                self._l[t : t + nx] = xN
+                self._u[t : t + nx] = xN
+                self._lu_dirty = True
         if self._q_dirty or self._lu_dirty:
             backend.update(
                 q=self._q if self._q_dirty else None,
@@ -307,7 +390,7 @@ class SparseMPCQP:
         return self.layout.split(z)
 
     def slacks(self, z: FloatArray) -> FloatArray:
-        """View ``S`` (N, nx) of the slacks of a primal vector; shape ``(0, nx)`` for hard bounds."""
+        """View of all slacks of a primal vector, shape ``(n_slack,)``."""
         return self.layout.slacks(z)
 
     def dynamics_duals(self, y: FloatArray) -> FloatArray:
@@ -322,9 +405,10 @@ class SparseMPCQP:
         y = 2.0 * y  # OSQP minimises J / 2
         off = nx + N * nx
         states = y[off : off + (N + 1) * nx].reshape(N + 1, nx).copy()
-        ns = self.layout.n_slack
-        if ns:  # soft bounds: the upper bound is a row of its own
-            states[1:] += y[y.size - ns :].reshape(N, nx)
+        ns_x = pr.n_state_slack
+        if ns_x:  # soft bounds: the upper bound is a row of its own
+            up = off + self.layout.n
+            states[1:] += y[up : up + ns_x].reshape(N, nx)
         return Multipliers(
             initial=y[:nx].copy(),
             dynamics=y[nx:off].reshape(N, nx).copy(),

@@ -19,9 +19,14 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.steady import Controlled, box_of, closest_steady_state, steady_state_of, within_bounds
 
-__all__ = ["affine_setpoint_target", "setpoint_system", "steady_target"]
+__all__ = ["affine_setpoint_target", "meets", "setpoint_system", "steady_target"]
 
 FloatArray = NDArray[np.float64]
+
+
+def meets(z: FloatArray, r: FloatArray) -> bool:
+    """True if the controlled variables ``z`` meet the set-points ``r`` to rounding (1e-9, relative)."""
+    return bool(np.abs(z - r).max(initial=0.0) <= 1e-9 * (1.0 + float(np.abs(r).max(initial=0.0))))
 
 
 def setpoint_system(A: FloatArray, B: FloatArray, controlled: Controlled) -> FloatArray | None:
@@ -82,6 +87,8 @@ def affine_setpoint_target(
     bounds: Any,
     *,
     inverse: FloatArray | None = None,
+    weight: FloatArray | None = None,
+    tie: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
     r"""Steady state of the affine model ``x+ = A x + B u + c + d`` with ``C x = r``, within bounds.
 
@@ -117,6 +124,11 @@ def affine_setpoint_target(
     inverse
         The inverse of :func:`setpoint_system`, cached by a caller whose ``A, B`` do not
         change (LMPC); None solves the system.
+    weight
+        ``W`` of the least-squares fallback ``|C x - r|_W^2`` (default the identity).
+    tie
+        ``(u_t, R)`` of :func:`~convexmpc.targets.steady.closest_on_map`: where the set-points
+        do not fix the input, the steady state nearest ``u_t``.
 
     Returns
     -------
@@ -137,9 +149,10 @@ def affine_setpoint_target(
             res = A @ z[:nx] + B @ z[nx:] - z[:nx] - rhs
             if np.abs(res).max() <= 1e-9 * max(1.0, float(np.abs(rhs).max())):
                 return z[:nx], z[nx:], True
-    closest = closest_steady_state(A, B, -rhs, controlled.matrix, np.eye(controlled.size), r, lo, hi)
+    W = np.eye(controlled.size) if weight is None else weight
+    closest = closest_steady_state(A, B, -rhs, controlled.matrix, W, r, lo, hi, tie=tie)
     if closest is not None:
-        return closest[0], closest[1], False
+        return closest[0], closest[1], meets(controlled.matrix @ closest[0], r)
     # no steady state in the bounds (or I - A singular): the least steady-state residual, then the set-points
     sel = np.concatenate([controlled.matrix, np.zeros((controlled.size, nu))], axis=1)
     Mls = np.vstack([100.0 * np.hstack([A - np.eye(nx), B]), sel])
@@ -158,6 +171,8 @@ def steady_target(
     tol: float = 1e-11,
     max_iter: int = 20,
     step_tol: float = 1e-10,
+    weight: FloatArray | None = None,
+    tie: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
     """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``C x_s = r``, within bounds.
 
@@ -170,7 +185,8 @@ def steady_target(
     bounds, the steady state in the bounds with ``C x`` closest to the set-points is computed
     by sequential quadratic programming (:func:`_closest_steady_state_slp`).  Only if that
     fails, the bounded least-squares problem ``min 1e4 |f(x, u) + d - x|^2 + |C x - r|^2`` over
-    the box gives a target that is nearly a steady state.
+    the box gives a target that is nearly a steady state.  ``weight`` (``W`` of
+    ``|C x - r|_W^2``) and ``tie`` are those of :func:`affine_setpoint_target`.
 
     Returns
     -------
@@ -186,9 +202,9 @@ def steady_target(
     lo, hi = box_of(model)
     if controlled.size == nu and _newton(model, controlled, r, dv, x, u, tol, max_iter, step_tol) and within_bounds(model, x, u):
         return x, u, True
-    closest = _closest_steady_state_slp(model, controlled, r, dv, guess, lo, hi)
+    closest = _closest_steady_state_slp(model, controlled, r, dv, guess, lo, hi, weight=weight, tie=tie)
     if closest is not None:
-        return closest[0], closest[1], False
+        return closest[0], closest[1], meets(controlled.matrix @ closest[0], r)
     # bounded least squares: nearly steady, the set-points as close as the bounds allow
     z0 = np.clip(np.r_[guess[0], guess[1]], lo, hi)
     eye = np.eye(nx)
@@ -267,6 +283,9 @@ def _closest_steady_state_slp(
     lo: FloatArray,
     hi: FloatArray,
     iterations: int = 25,
+    *,
+    weight: FloatArray | None = None,
+    tie: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, FloatArray] | None:
     """The steady state in the bounds with ``C x`` closest to ``r``, for a nonlinear model.
 
@@ -281,12 +300,12 @@ def _closest_steady_state_slp(
     """
     nx = int(model.nx)
     C = controlled.matrix
-    W = np.eye(controlled.size)
+    W = np.eye(controlled.size) if weight is None else weight
     x = np.clip(np.asarray(guess[0], dtype=np.float64), lo[:nx], hi[:nx])
     u = np.clip(np.asarray(guess[1], dtype=np.float64), lo[nx:], hi[nx:])
     for _ in range(iterations):
         f, A, B = step_and_jacobians(model, x, u)
-        got = closest_steady_state(A, B, f - A @ x - B @ u + d, C, W, r, lo, hi)
+        got = closest_steady_state(A, B, f - A @ x - B @ u + d, C, W, r, lo, hi, tie=tie)
         if got is None:
             return None
         u_new = got[1]
