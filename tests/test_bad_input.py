@@ -95,44 +95,41 @@ def test_step_not_finite(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], arg: s
 
 
 @pytest.mark.parametrize("h", [1.5, 0.1])
-def test_step_x_ref_outside_state_bounds(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
+def test_step_x_ref_outside_state_bounds_is_tracked_and_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
+    """DESIGN's reference policy: a finite reference outside the bounds is accepted, tracked within them, flagged."""
     xr, ur = refs
     bad = xr.copy()
     bad[0] = h
-    with pytest.raises(BoundsError) as ei:
-        ctrl.step(X0, bad, ur)
-    check_error(ei, BoundsError, "x_ref")
-    msg = str(ei.value)
-    assert "0.2" in msg and "1.36" in msg  # the accepted range is stated
+    sol = ctrl.step(X0, bad, ur)
+    assert sol.reference_outside
+    assert sol.success and np.all(sol.U >= ctrl.problem.u_min) and np.all(sol.U <= ctrl.problem.u_max)
+    assert sol.max_slack < 1e-6  # the plan keeps the (soft) state bounds: tracked as closely as they allow
+    assert not ctrl.step(X0, xr, ur).reference_outside
 
 
-def test_step_x_ref_preview_outside_bounds(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray]) -> None:
+def test_step_x_ref_preview_outside_bounds_is_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray]) -> None:
     xr, ur = refs
     preview = np.tile(xr, (N + 1, 1))
-    preview[N, 3] = 1.31  # tank 4 upper bound is 1.30, only the last preview point is bad
-    with pytest.raises(BoundsError) as ei:
-        ctrl.step(X0, preview, ur)
-    check_error(ei, BoundsError, "x_ref")
+    preview[N, 3] = 1.31  # tank 4 upper bound is 1.30, only the last preview point is outside
+    sol = ctrl.step(X0, preview, ur)
+    assert sol.reference_outside and sol.success
 
 
 @pytest.mark.parametrize("ua", [-0.1, 3.27, 10.0])
-def test_step_u_ref_outside_input_bounds(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], ua: float) -> None:
+def test_step_u_ref_outside_input_bounds_is_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], ua: float) -> None:
     xr, ur = refs
     bad = ur.copy()
     bad[0] = ua
-    with pytest.raises(BoundsError) as ei:
-        ctrl.step(X0, xr, bad)
-    check_error(ei, BoundsError, "u_ref")
-    assert "3.26" in str(ei.value)
+    sol = ctrl.step(X0, xr, bad)
+    assert sol.reference_outside
+    assert np.all(sol.U >= ctrl.problem.u_min) and np.all(sol.U <= ctrl.problem.u_max)
 
 
 def test_step_u_ref_pump_b_upper_bound(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray]) -> None:
     xr, ur = refs
     # 3.5 is fine for pump b (0..4) but not for pump a (0..3.26)
-    ctrl.step(X0, xr, np.array([ur[0], 3.5]))
-    with pytest.raises(BoundsError) as ei:
-        ctrl.step(X0, xr, np.array([3.5, ur[1]]))
-    check_error(ei, BoundsError, "u_ref")
+    assert not ctrl.step(X0, xr, np.array([ur[0], 3.5])).reference_outside
+    assert ctrl.step(X0, xr, np.array([3.5, ur[1]])).reference_outside
 
 
 @pytest.mark.parametrize("length", [N, N + 2, 1])
@@ -170,8 +167,6 @@ BAD_CALLS = {
     "x_shape": lambda xr, ur: (np.ones(3), xr, ur),
     "x_nan": lambda xr, ur: (np.array([0.6, np.nan, 0.6, 0.6]), xr, ur),
     "x_ref_nan": lambda xr, ur: (X0, np.array([0.6, 0.6, np.inf, 0.6]), ur),
-    "x_ref_bounds": lambda xr, ur: (X0, np.array([1.5, 0.6, 0.6, 0.6]), ur),
-    "u_ref_bounds": lambda xr, ur: (X0, xr, np.array([3.3, 1.0])),
     "u_ref_nan_new_x_ref": lambda xr, ur: (X0, np.array([0.3, 0.3, 0.3, 0.3]), np.array([np.nan, 1.0])),
     "x_ref_preview": lambda xr, ur: (X0, np.tile(xr, (N, 1)), ur),
 }

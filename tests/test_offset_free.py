@@ -138,6 +138,7 @@ class _NotMarkedAffine:
     def __init__(self, inner: AffineStepModel) -> None:
         self.inner = inner
         self.nx, self.nu, self.dt = inner.nx, inner.nu, inner.dt
+        self.x_min, self.x_max, self.u_min, self.u_max = inner.x_min, inner.x_max, inner.u_min, inner.u_max
 
     def step(self, x, u):  # type: ignore[no-untyped-def]
         return self.inner.step(x, u)

@@ -348,7 +348,7 @@ SOFT_CASES = [
 ]
 
 
-def _casadi_soft_solver(P: np.ndarray, l1: float, quad: float):
+def _casadi_soft_solver(P: np.ndarray, l1: np.ndarray, quad: np.ndarray):
     """The NLP with soft state bounds written out in CasADi: slacks s_k >= 0, x_min - s <= x <= x_max + s."""
     ca = pytest.importorskip("casadi")
     solver_hard, F, _, _ = _casadi_solver(P)
@@ -361,7 +361,7 @@ def _casadi_soft_solver(P: np.ndarray, l1: float, quad: float):
     J = 0
     g = []
     for k in range(N):
-        J += ca.sumsqr(Xall[k] - xrp) + 0.01 * ca.sumsqr(Uv[k] - urp) + l1 * ca.sum1(Sv[k]) + quad * ca.sumsqr(Sv[k])
+        J += ca.sumsqr(Xall[k] - xrp) + 0.01 * ca.sumsqr(Uv[k] - urp) + ca.dot(ca.DM(l1), Sv[k]) + ca.dot(ca.DM(quad), Sv[k] ** 2)
         g.append(Xall[k + 1] - F(Xall[k], Uv[k]))
     for k in range(N):
         g.append(Xv[k] + Sv[k])  # >= x_min
@@ -391,7 +391,10 @@ def test_nlmpc_soft_bounds_match_casadi_ipopt(x: np.ndarray, xr: np.ndarray, ur:
     sol = ctrl.step(x, xr, ur)
     assert sol.status is SolveStatus.SOLVED
     assert (sol.U >= U_MIN - 1e-9).all() and (sol.U <= U_MAX + 1e-9).all()
-    solver, lbw, ubw, lbg, ubg = _casadi_soft_solver(ctrl.terminal_weight, soft.l1, soft.quadratic)
+    # the absolute per-state weights: l1 / scale and quadratic / scale^2 (scale: the width of each state's bounds)
+    scale = X_MAX - X_MIN
+    np.testing.assert_allclose(ctrl.problem.state_l1, soft.l1 / scale, rtol=1e-15)
+    solver, lbw, ubw, lbg, ubg = _casadi_soft_solver(ctrl.terminal_weight, soft.l1 / scale, soft.quadratic / scale**2)
     viol = np.maximum(0.0, np.maximum(X_MIN - sol.X[1:], sol.X[1:] - X_MAX))
     w0 = np.concatenate([sol.X[1:].ravel(), sol.U.ravel(), viol.ravel()])
     res = solver(x0=w0 + 1e-3, p=np.concatenate([x, xr, ur]), lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)

@@ -103,6 +103,18 @@ class SoftConstraints:
                 "soft: expected l1 > 0 or quadratic > 0 (both zero leaves the bounds unenforced); pass soft=None for hard bounds"
             )
 
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, SoftConstraints):
+            return NotImplemented
+        return (
+            bool(np.array_equal(self.l1, other.l1))
+            and bool(np.array_equal(self.quadratic, other.quadratic))
+            and self.relative == other.relative
+        )
+
+    def __hash__(self) -> int:
+        return hash((np.asarray(self.l1).tobytes(), np.asarray(self.quadratic).tobytes(), self.relative))
+
     def weights(self, name: str, scale: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Absolute ``(l1, quadratic)`` weights for rows of the given bound scales (shape ``(m,)``)."""
         m = scale.size

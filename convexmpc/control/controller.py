@@ -16,6 +16,7 @@ loop.  Non-finite references and wrong shapes are refused, naming the argument.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -23,11 +24,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.control.options import ControllerConfig
-from convexmpc.control.problem import References
+from convexmpc.control.problem import References, as_weight
 from convexmpc.control.solution import Solution, SolveStatus
 from convexmpc.control.sparse_qp import SparseMPCQP
 from convexmpc.control.terminal import dlyap_terminal, is_definite, terminal_weight_for
-from convexmpc.errors import BoundsError, DimensionError
+from convexmpc.errors import BoundsError, ConfigurationError, DimensionError
 from convexmpc.model.linearization import AffineModel, steady_input
 from convexmpc.model.protocol import Model
 from convexmpc.qp.result import QPResult
@@ -190,7 +191,15 @@ class MPCController:
         """The terminal weight ``P`` currently in the QP (a copy)."""
         return self.qp.terminal_weight.copy()
 
-    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
+    def step(
+        self,
+        x: ArrayLike,
+        y_ref: ArrayLike | None = None,
+        u_ref: ArrayLike | None = None,
+        *,
+        d: ArrayLike | None = None,
+        x_ref: ArrayLike | None = None,
+    ) -> Solution:
         """Solve the MPC problem from the measured state ``x``.
 
         Parameters
@@ -199,7 +208,8 @@ class MPCController:
             Measured state, shape ``(nx,)``; may lie outside the state bounds.
         y_ref
             Reference of the tracked outputs (the states by default), shape ``(ny,)``
-            (constant) or ``(N+1, ny)`` (a preview over the horizon).
+            (constant) or ``(N+1, ny)`` (a preview over the horizon).  It may be passed as
+            ``x_ref`` when every state is tracked (the paper's full-state references).
         u_ref
             Input reference, shape ``(nu,)`` or ``(N, nu)``.  None: the controller computes
             the steady state and input that reach ``y_ref`` (its last row) within the bounds
@@ -208,13 +218,15 @@ class MPCController:
         d
             Measured disturbance in the prediction ``x_{k+1} = f(x_k, u_k) + d_k``, shape
             ``(nx,)`` (constant) or ``(N, nx)``; None: none.
+        x_ref
+            The state reference, another name of ``y_ref`` (give one of them).
 
         Returns
         -------
         Solution
             The plan; ``u`` is within the input bounds whatever the solver did.
         """
-        xv = self._read_step(x, y_ref, u_ref, d)
+        xv = self._read_step(x, y_ref, u_ref, d, x_ref)
         qp = self.qp
         self._prepare(xv, self._u_seed(xv))
         refs = self._references(xv)
@@ -233,10 +245,19 @@ class MPCController:
             self.qp.cold_start(at_solve=True)
 
     # ---- arguments -------------------------------------------------------------------------
-    def _read_step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None, d: ArrayLike | None) -> FloatArray:
+    def _read_step(
+        self, x: ArrayLike, y_ref: ArrayLike | None, u_ref: ArrayLike | None, d: ArrayLike | None, x_ref: ArrayLike | None = None
+    ) -> FloatArray:
         """Check the step's arguments; references are checked again only when they change."""
         pr = self.problem
         N = self.horizon
+        name = "x_ref" if x_ref is not None or pr.identity_outputs else "y_ref"
+        if (y_ref is None) == (x_ref is None):
+            raise ConfigurationError(f"{name}: expected one reference (y_ref, or x_ref for a state reference)")
+        if x_ref is not None:
+            if not pr.identity_outputs:
+                raise ConfigurationError("x_ref: this controller tracks outputs (outputs=); pass y_ref of shape (ny,)")
+            y_ref = x_ref
         xv = as_vector("x", x, pr.nx)
         yr_in = np.asarray(y_ref, dtype=np.float64)
         ur_in = None if u_ref is None else np.asarray(u_ref, dtype=np.float64)
@@ -257,7 +278,7 @@ class MPCController:
                 ur[:] = ur_in  # type: ignore[index]
                 outside = False
             else:
-                yr = as_trajectory("y_ref", yr_in, N + 1, pr.ny)
+                yr = as_trajectory(name, yr_in, N + 1, pr.ny)
                 ur = None if ur_in is None else as_trajectory("u_ref", ur_in, N, pr.nu)
                 outside = self._outside_bounds(yr, ur)
             constant = yr_in.ndim == 1 and (ur_in is None or ur_in.ndim == 1)
@@ -443,3 +464,86 @@ class MPCController:
     def _check_dims(self, name: str, value: FloatArray, shape: tuple[int, ...]) -> None:
         if value.shape != shape:
             raise DimensionError(f"{name}: expected shape {shape}, got {value.shape}")
+
+    # ---- online changes -----------------------------------------------------------------
+    def set_weights(self, *, Q: ArrayLike | None = None, R: ArrayLike | None = None, du_weight: ArrayLike | None = None) -> None:
+        """Change the weights online: the numbers are written into the built QP, the warm start is kept.
+
+        The result equals a controller built with the new weights (up to the solver's
+        tolerance).  A default terminal weight follows the new ``Q``.
+
+        Raises
+        ------
+        ConfigurationError
+            For ``du_weight`` on a controller built without one (the rate weight adds entries
+            to the QP's pattern: pass ``du_weight=`` at construction, zero if need be).
+        WeightError, DimensionError
+            For weights of the wrong shape or not positive (semi-)definite.
+        """
+        pr = self.problem
+        if du_weight is not None and pr.du_weight is None:
+            raise ConfigurationError(
+                "du_weight: this controller was built without an input-rate weight; pass du_weight= at construction "
+                "(a zero matrix is allowed) to change it online"
+            )
+        changes: dict[str, Any] = {}
+        if Q is not None:
+            changes["Q"] = as_weight("Q", Q, pr.ny, strict=False)
+        if R is not None:
+            changes["R"] = as_weight("R", R, pr.nu, strict=True)
+        if du_weight is not None:
+            changes["du_weight"] = as_weight("du_weight", du_weight, pr.nu, strict=False)
+        if changes:
+            self._apply(dataclasses.replace(pr, **changes), changes)
+
+    def set_bounds(
+        self,
+        *,
+        x_min: ArrayLike | None = None,
+        x_max: ArrayLike | None = None,
+        u_min: ArrayLike | None = None,
+        u_max: ArrayLike | None = None,
+        du_min: ArrayLike | None = None,
+        du_max: ArrayLike | None = None,
+    ) -> None:
+        """Change bounds online: the numbers are written into the built QP, the warm start is kept.
+
+        ``x_min``, ``x_max`` (``±inf`` allowed), ``u_min``, ``u_max`` (finite) and the rate
+        limits (only on a controller built with rate limits).  The model's own bounds are not
+        changed; the new ones apply to the plan.
+
+        Raises
+        ------
+        ConfigurationError
+            For rate limits on a controller built without them.
+        BoundsError, DimensionError
+            For bounds of the wrong shape, NaN, or lower above upper.
+        """
+        pr = self.problem
+        if (du_min is not None or du_max is not None) and not pr.rate_limited:
+            raise ConfigurationError(
+                "du_min/du_max: this controller was built without rate limits; pass du_min=/du_max= at construction "
+                "(infinite limits are allowed) to change them online"
+            )
+        given = {"x_min": x_min, "x_max": x_max, "u_min": u_min, "u_max": u_max, "du_min": du_min, "du_max": du_max}
+        changes: dict[str, Any] = {k: np.asarray(v, dtype=np.float64) for k, v in given.items() if v is not None}
+        if changes:
+            self._apply(dataclasses.replace(pr, **changes), changes)
+
+    def _apply(self, problem: Any, changes: dict[str, Any]) -> None:
+        """Write a problem of the same structure into the QP (weights, bounds)."""
+        self.problem = problem
+        self.config = dataclasses.replace(self.config, problem=problem)
+        self._spec.update(changes)
+        self._q_definite = is_definite(problem.state_weight)
+        self._ref_box = (problem.x_min - 1e-9, problem.x_max + 1e-9, problem.u_min - 1e-9, problem.u_max + 1e-9)
+        self._ref_box_finite = all(np.isfinite(b).all() for b in self._ref_box)
+        self.qp.set_problem(problem)
+        if self.config.P is None:
+            self._default_terminal_changed()
+        self._target = None
+        self._refs = None
+        self._ref_key = None  # the references' flags depend on the bounds
+
+    def _default_terminal_changed(self) -> None:
+        """The weights changed and the terminal weight is the default: recompute it where it is fixed (LMPC)."""

@@ -91,6 +91,10 @@ class LMPC(MPCController):
         super().__init__(model, config, (lin.A, lin.B, lin.c, P), spec)
         self._controlled = Controlled.of(self.problem.C, self.problem.nx, 'outputs')
 
+    def _default_terminal_changed(self) -> None:
+        """The default terminal weight solves ``P - A^T P A = C^T Q C``: recomputed for the new ``Q``."""
+        self.qp.set_terminal(dlyap_terminal(self.linear_model.A, self.problem.state_weight))
+
     def prediction_model(self) -> Model:
         """The affine model of every step as a model (its Jacobians are constant)."""
         return AffineStepModel(self.linear_model, self.model)

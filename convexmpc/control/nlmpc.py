@@ -68,13 +68,21 @@ class SQPController(MPCController):
             return None
         return self.qp.multipliers(self._last.y)
 
-    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
+    def step(
+        self,
+        x: ArrayLike,
+        y_ref: ArrayLike | None = None,
+        u_ref: ArrayLike | None = None,
+        *,
+        d: ArrayLike | None = None,
+        x_ref: ArrayLike | None = None,
+    ) -> Solution:
         """Solve the nonlinear MPC problem from the measured state ``x`` (see :mod:`convexmpc.control.sqp`).
 
         Parameters and result as :meth:`convexmpc.LMPC.step`; ``Solution.sqp_iterations``
         counts the QPs solved, ``Solution.iterations`` their OSQP iterations.
         """
-        xv = self._read_step(x, y_ref, u_ref, d)
+        xv = self._read_step(x, y_ref, u_ref, d, x_ref)
         pr = self.problem
         model = self.model
         qp = self.qp

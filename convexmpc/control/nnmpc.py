@@ -103,8 +103,17 @@ class NNMPC(SQPController):
             self._targets.move_to_end(key)
         return hit
 
-    def step(self, x: ArrayLike, y_ref: ArrayLike, u_ref: ArrayLike | None = None, *, d: ArrayLike | None = None) -> Solution:
+    def step(
+        self,
+        x: ArrayLike,
+        y_ref: ArrayLike | None = None,
+        u_ref: ArrayLike | None = None,
+        *,
+        d: ArrayLike | None = None,
+        x_ref: ArrayLike | None = None,
+    ) -> Solution:
         """As :meth:`convexmpc.NLMPC.step`; with ``target="model"`` the references are replaced by the equilibrium first."""
         if self.target == "model":
-            y_ref, u_ref = self.model_target(y_ref, u_ref)
-        return super().step(x, y_ref, u_ref, d=d)
+            y_ref, u_ref = self.model_target(x_ref if y_ref is None else y_ref, u_ref)  # type: ignore[arg-type]
+            x_ref = None
+        return super().step(x, y_ref, u_ref, d=d, x_ref=x_ref)

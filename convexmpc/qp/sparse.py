@@ -528,7 +528,7 @@ class SparseLayout:
         nx, N = self.nx, self.horizon
         W = pr.Q if pr.state_weight is pr.Q else pr.Q @ pr.C  # -C^T Q y in the stage rows
         q[: N * nx] = -(y_ref[:N] @ W).ravel()
-        xt = y_ref[N] if x_terminal is None else x_terminal
+        xt = (y_ref[N] if y_ref.shape[1] == nx else np.zeros(nx)) if x_terminal is None else x_terminal
         q[N * nx : (N + 1) * nx] = -(P_terminal @ xt)
         nxs = self.n_states
         qu = q[nxs : nxs + N * self.nu]

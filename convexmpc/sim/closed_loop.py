@@ -21,18 +21,20 @@ predicts those levels instead of correcting them.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from convexmpc.control.solution import Solution, SolveStatus
-from convexmpc.errors import ConfigurationError, DimensionError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
 from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model, ModelPlant, Plant
+from convexmpc.sim.references import ReferenceSource, StepReferences
 from convexmpc.sim.schedule import Schedule
 from convexmpc.validation import as_vector
 
@@ -41,10 +43,14 @@ __all__ = ["Controller", "Trajectory", "simulate"]
 FloatArray = NDArray[np.float64]
 
 class Controller(Protocol):
-    """What :func:`simulate` needs of a controller."""
+    """What :func:`simulate` needs of a controller: ``step(x, y_ref, u_ref)`` (and ``d=``), ``reset()``.
 
-    def step(self, x: FloatArray, x_ref: FloatArray, u_ref: FloatArray) -> Solution:
-        """Return the plan from state ``x``."""
+    A controller given previews or measured disturbances also needs ``horizon`` (its
+    number of prediction steps), and accepts ``d=`` (the measured disturbance).
+    """
+
+    def step(self, x: Any, y_ref: Any, u_ref: Any = None, /, *, d: Any = None) -> Solution:
+        """Return the plan from the measured state ``x``."""
         ...
 
     def reset(self) -> None:
@@ -68,8 +74,10 @@ class Trajectory:
         sensor's last finite reading.
     u : ndarray, shape (K, nu)
         Applied inputs (held over ``[t_k, t_{k+1})``).
-    x_ref, u_ref : ndarray, shapes (K, nx), (K, nu)
-        References given to the controller at each step.
+    x_ref, u_ref : ndarray, shapes (K, ny), (K, nu)
+        References given to the controller at each step (the first row of a preview; the
+        tracked outputs', the states' by default).  Where no input reference was given,
+        ``u_ref`` holds the controller's steady target input (NaN if it reported none).
     step_time : ndarray, shape (K,)
         Wall time of each ``controller.step`` call, seconds.
     iterations : ndarray, shape (K,)
@@ -112,7 +120,7 @@ class Trajectory:
 def simulate(
     plant: Plant | Model,
     controller: Controller,
-    schedule: Schedule,
+    references: Schedule | ReferenceSource | Callable[[float], ArrayLike],
     x0: ArrayLike,
     *,
     duration: float | None = None,
@@ -124,7 +132,7 @@ def simulate(
 
     The three lines of every step::
 
-        sol = controller.step(plant.measure(), x_ref, u_ref)
+        sol = controller.step(plant.measure(), y_ref, u_ref)
         plant.advance(sol.u)
         # record plant.true_state()
 
@@ -135,17 +143,22 @@ def simulate(
     Parameters
     ----------
     plant
-        A stateful :class:`convexmpc.model.protocol.Plant` (the fine-scale tank, an FMU), or a
-        :class:`convexmpc.model.protocol.Model`, which is wrapped in :class:`plants.ModelPlant`.
+        A stateful :class:`convexmpc.model.Plant` (the fine-scale tank, an FMU), or a
+        :class:`convexmpc.model.Model`, which is wrapped in :class:`convexmpc.model.ModelPlant`.
         It need not be the controller's model.
     controller
-        Anything with ``step(x, x_ref, u_ref) -> Solution`` and ``reset()``.
-    schedule
-        References over time.
+        Anything with ``step(x, y_ref, u_ref) -> Solution`` and ``reset()`` (see
+        :class:`Controller`).
+    references
+        References over time: a :class:`~convexmpc.sim.schedule.Schedule` (piecewise
+        constant, no preview), a :class:`~convexmpc.sim.references.ReferenceTrajectory` (or any
+        :class:`~convexmpc.sim.references.ReferenceSource`: previews, input references, measured
+        disturbances), or a function ``t -> y_ref`` (previewed over the controller's horizon;
+        the controller computes its steady target).
     x0
         Initial state of the plant, shape ``(nx,)``.
     duration
-        Simulated time in seconds; default: the schedule's duration.
+        Simulated time in seconds; default: the references' duration.
     seed
         Seed of the plant's measurement noise (passed to ``plant.reset``).
     progress
@@ -166,25 +179,29 @@ def simulate(
         check_model(plant, "plant")
         sim = ModelPlant(plant)
     nx, nu, dt = int(sim.nx), int(sim.nu), float(sim.dt)
-    if not isinstance(schedule, Schedule):
-        raise ConfigurationError(f"schedule: expected a Schedule, got {type(schedule).__name__}")
+    source = _as_source(references)
     x = as_vector("x0", x0, nx)
     last = x.copy()  # last finite reading of each sensor (x0 before the first)
-    t_end = schedule.duration if duration is None else float(duration)
+    t_end = source.duration if duration is None else float(duration)
+    if t_end is None:
+        raise ConfigurationError("duration: required for references without an end time (a function of time)")
     if not (np.isfinite(t_end) and t_end >= dt):
         raise ConfigurationError(f"duration: expected at least one sampling period ({dt} s), got {t_end}")
     steps = round(t_end / dt)
-    seg0 = schedule.segments[0]
-    if seg0.x_ref.shape != (nx,) or seg0.u_ref.shape != (nu,):
+    horizon = int(getattr(controller, "horizon", 0) or 0)
+    first = source.references(0.0, dt, horizon)
+    if isinstance(source, Schedule) and (first.y.shape != (nx,) or first.u is None or first.u.shape != (nu,)):
         raise DimensionError(
-            f"schedule: expected references of shapes ({nx},) and ({nu},), got {seg0.x_ref.shape} and {seg0.u_ref.shape}"
+            f"schedule: expected references of shapes ({nx},) and ({nu},), got {first.y.shape} and "
+            f"{None if first.u is None else first.u.shape}"
         )
+    ny = first.y.shape[-1]
 
     xs = np.empty((steps + 1, nx))
     ys = np.empty((steps + 1, nx))
     us = np.empty((steps, nu))
-    xr = np.empty((steps, nx))
-    ur = np.empty((steps, nu))
+    xr = np.empty((steps, ny))
+    ur = np.full((steps, nu), np.nan)
     times = np.empty(steps)
     iters = np.empty(steps, dtype=np.int64)
     status: list[SolveStatus] = []
@@ -203,9 +220,9 @@ def simulate(
     limiter = threadpool_limits(limits=blas_threads, user_api="blas") if blas_threads is not None else nullcontext()
     with limiter:
         for k in rng:
-            x_ref, u_ref = schedule.at(k * dt)
+            r = source.references(k * dt, dt, horizon)
             t0 = time.perf_counter()
-            sol = controller.step(y_k, x_ref, u_ref)
+            sol = controller.step(y_k, r.y, r.u) if r.d is None else controller.step(y_k, r.y, r.u, d=r.d)
             times[k] = time.perf_counter() - t0
             sim.advance(sol.u)
             xs[k + 1] = sim.true_state()
@@ -214,8 +231,11 @@ def simulate(
             if pass_missing and dropped[k + 1].any():
                 y_k = np.where(dropped[k + 1], np.nan, y_k)
             us[k] = sol.u
-            xr[k] = x_ref
-            ur[k] = u_ref
+            xr[k] = r.y if r.y.ndim == 1 else r.y[0]
+            if r.u is not None:
+                ur[k] = r.u if r.u.ndim == 1 else r.u[0]
+            elif sol.u_target is not None:
+                ur[k] = sol.u_target
             iters[k] = sol.iterations
             status.append(sol.status)
     return Trajectory(
@@ -229,6 +249,33 @@ def simulate(
         iterations=iters,
         status=tuple(status),
         dropped=dropped,
+    )
+
+
+class _Function:
+    """``t -> y_ref`` as a reference source: previewed over the horizon, no input reference."""
+
+    def __init__(self, fn: Callable[[float], ArrayLike]) -> None:
+        self.fn = fn
+
+    @property
+    def duration(self) -> float | None:
+        return None
+
+    def references(self, t: float, dt: float, horizon: int) -> StepReferences:
+        y = np.array([np.asarray(self.fn(t + k * dt), dtype=np.float64) for k in range(horizon + 1)])
+        if y.ndim != 2 or not np.isfinite(y).all():
+            raise NotFiniteError(f"references: the function must return a finite vector, got {y!r} near t = {t} s")
+        return StepReferences(y if horizon else y[0])
+
+
+def _as_source(references: object) -> ReferenceSource:
+    if isinstance(references, ReferenceSource):
+        return references
+    if callable(references):
+        return _Function(references)
+    raise ConfigurationError(
+        f"references: expected a Schedule, a ReferenceTrajectory or a function of time, got {type(references).__name__}"
     )
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import ConfigurationError, DimensionError
+from convexmpc.sim.references import StepReferences
 
 __all__ = ["Schedule", "Segment"]
 
@@ -69,6 +70,11 @@ class Schedule:
         """References ``(x_ref, u_ref)`` active at time ``t``."""
         seg = self.segments[self.index_at(t)]
         return seg.x_ref, seg.u_ref
+
+    def references(self, t: float, dt: float, horizon: int) -> StepReferences:
+        """The references of the step at ``t``: the active segment's, held over the horizon (no preview)."""
+        seg = self.segments[self.index_at(t)]
+        return StepReferences(seg.x_ref, seg.u_ref)
 
     @classmethod
     def constant(cls, x_ref: ArrayLike, u_ref: ArrayLike, duration: float) -> Schedule:
