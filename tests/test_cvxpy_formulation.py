@@ -450,6 +450,25 @@ def test_terminal_equality() -> None:
     assert sol.objective == pytest.approx(hand_cost(pr, st, sol.X, sol.U, None, []), rel=1e-9)
 
 
+@pytest.mark.parametrize("u_prev", [None, [0.15]], ids=["no-u_prev", "u_prev"])
+def test_horizon_one(u_prev) -> None:
+    """N = 1: no rate between stages, only the one at k = 0 from u_prev."""
+    row = LinearConstraint(E=[[1.0, 0.0]], F=[[1.0]], upper=0.05, soft=10.0)
+    pr = MPCProblem(
+        nx=2, nu=1, horizon=1, Q=np.eye(2), R=[1.0], x_min=-1.0, x_max=1.0, u_min=-1.0, u_max=1.0,
+        du_weight=[2.0], du_min=-0.1, du_max=0.1, constraints=[row], terminal="equality",
+    )  # fmt: skip
+    A, B = np.array([[[1.0, 0.1], [0.0, 1.0]]]), np.array([[[0.0], [0.1]]])
+    st = Step(np.zeros(2), np.array([[0.0, 0.0], [0.0, 0.01]]), np.zeros((1, 1)), A, B, np.zeros((1, 2)), np.eye(2),
+              np.array([0.0, 0.01]), None if u_prev is None else np.array(u_prev))  # fmt: skip
+    sol = st.solve(CvxpyMPC(pr))
+    assert sol.status == "optimal"
+    np.testing.assert_allclose(sol.U, [[0.1]], atol=1e-9)  # the terminal equality fixes it
+    assert sol.S_rows[0] == pytest.approx(0.05, abs=1e-8)  # x_0 + u_0 = 0.1 > 0.05: softened
+    assert infeasibilities(pr, st, sol.X, sol.U, None, sol.S_rows) == []
+    assert sol.objective == pytest.approx(hand_cost(pr, st, sol.X, sol.U, None, sol.S_rows), rel=1e-9)
+
+
 def test_arguments() -> None:
     pr = full_problem()
     ocp = CvxpyMPC(pr)

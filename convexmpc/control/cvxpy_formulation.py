@@ -14,24 +14,27 @@ With ``N`` the horizon, ``C`` the output matrix, ``x_s`` the terminal (steady) s
 
 .. math::
 
-    \min_{x, u, s}\;& (x_N - x_s)^T P (x_N - x_s)
+    \min_{x, u, s}\; (x_N - x_s)^T P (x_N - x_s)
         + \sum_{k=0}^{N-1} (C x_k - y^r_k)^T Q (C x_k - y^r_k) + (u_k - u^r_k)^T R (u_k - u^r_k)
         + \sum_{k} (u_k - u_{k-1})^T S (u_k - u_{k-1})
         + \sum_{j} \ell_{1,j} s_j + q_j s_j^2
 
-    \text{s.t.}\;& x_0 = x_m, \quad x_{k+1} = A_k x_k + B_k u_k + c_k \quad (k = 0..N-1),
+subject to
 
-    & u_{\min} \le u_k \le u_{\max} \quad (k = 0..N-1, \text{ always hard}),
+.. math::
 
-    & x_{\min} - s_k \le x_k \le x_{\max} + s_k \quad (k = 1..N;\ s_k = 0 \text{ for hard bounds}),
+    x_0 = x_m, \qquad x_{k+1} = A_k x_k + B_k u_k + c_k \quad (k = 0..N-1),
 
-    & \Delta u_{\min} \le u_k - u_{k-1} \le \Delta u_{\max},
+    u_{\min} \le u_k \le u_{\max} \quad (k = 0..N-1, \text{ always hard}),
 
-    & l_g - s_{g,k} \le E_g x_k + F_g u_k \le h_g + s_{g,k} \quad (k \in \text{stages}_g;\ s_{g,k} = 0 \text{ for hard groups}),
+    x_{\min} - s_k \le x_k \le x_{\max} + s_k \quad (k = 1..N;\ s_k = 0 \text{ for hard bounds}),
 
-    & x_N = x_s \quad (\text{only for } \texttt{terminal="equality"}),
+    \Delta u_{\min} \le u_k - u_{k-1} \le \Delta u_{\max},
 
-    & s \ge 0 .
+    l_g - s_{g,k} \le E_g x_k + F_g u_k \le h_g + s_{g,k}
+        \quad (k \in \text{stages}_g;\ s_{g,k} = 0 \text{ for hard groups}),
+
+    x_N = x_s \quad (\text{only for } \texttt{terminal="equality"}), \qquad s \ge 0 .
 
 - The rate sums (cost and limits) run over ``k = 1..N-1``, and also over ``k = 0`` when
   ``u_{-1}`` is given; the rate cost only with a rate weight ``S`` (``problem.du_weight``),
@@ -238,10 +241,10 @@ class CvxpyMPC:
 
     def _rates(self, with_prev: bool) -> Any:
         """The input rates ``u_k - u_{k-1}`` as rows: ``k = 0..N-1`` with ``u_{-1}``, else ``k = 1..N-1`` (None if none)."""
-        U = self.U
+        U, N = self.U, self.problem.horizon
         if with_prev:
-            return U - cp.vstack([self.u_prev, U[:-1]])
-        return U[1:] - U[:-1] if self.problem.horizon > 1 else None
+            return U - cp.vstack([self.u_prev, U[:-1]]) if N > 1 else U - self.u_prev
+        return U[1:] - U[:-1] if N > 1 else None
 
     def _cost(self, rates: Any) -> Any:
         pr = self.problem
