@@ -8,7 +8,7 @@ from typing_extensions import Unpack
 
 from convexmpc.control.controller import MPCController, Target
 from convexmpc.control.options import ControllerConfig, MPCOptions
-from convexmpc.control.terminal import dlyap_terminal
+from convexmpc.control.terminal import terminal_weight_for
 from convexmpc.errors import ConfigurationError
 from convexmpc.model.derived import AffineStepModel
 from convexmpc.model.linearization import AffineModel, choose_discretization, linearize, steady_input
@@ -86,14 +86,15 @@ class LMPC(MPCController):
         lin = linearize(model, choose_discretization(model, discretization), x0, u0)
         #: the affine model ``x+ = A x + B u + c`` every step predicts with
         self.linear_model: AffineModel = lin
-        P = dlyap_terminal(lin.A, config.problem.state_weight) if config.P is None else config.P
+        P = terminal_weight_for(lin.A, lin.B, config.problem.state_weight, config.problem.R) if config.P is None else config.P
         spec = {"horizon": horizon, "x_lin": x_lin, "u_lin": u_lin, "discretization": discretization, **options}
         super().__init__(model, config, (lin.A, lin.B, lin.c, P), spec)
         self._controlled = Controlled.of(self.problem.C, self.problem.nx, 'outputs')
 
     def _default_terminal_changed(self) -> None:
         """The default terminal weight solves ``P - A^T P A = C^T Q C``: recomputed for the new ``Q``."""
-        self.qp.set_terminal(dlyap_terminal(self.linear_model.A, self.problem.state_weight))
+        lin = self.linear_model
+        self.qp.set_terminal(terminal_weight_for(lin.A, lin.B, self.problem.state_weight, self.problem.R))
 
     def prediction_model(self) -> Model:
         """The affine model of every step as a model (its Jacobians are constant)."""
