@@ -5,6 +5,15 @@ adds per-call bookkeeping for its derivative feature (copies of the data, a name
 all info fields per solve) that costs more than the solve of a small MPC QP; the methods
 used here are the same ones it calls (``update_data_vec``, ``update_data_mat``,
 ``warm_start``, ``solve``).
+
+Data are checked before they reach OSQP, so its C code never prints ("ERROR in
+osqp_update_data_vec: Problem data validation", "KKT matrix is not quasidefinite"):
+:class:`OSQPBackend` refuses non-finite setup data with :class:`~convexmpc.errors.NotFiniteError`
+naming the array, and :meth:`OSQPBackend.update` keeps data OSQP would refuse (NaN or
+infinity in ``q`` or the matrix values, NaN in a bound, a lower bound above the upper one)
+out of the solver: the next :meth:`OSQPBackend.solve` returns the status
+:data:`INVALID_DATA` (not acceptable, so a controller takes its documented fallback)
+until valid data arrive.
 """
 
 from __future__ import annotations
@@ -16,10 +25,11 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from convexmpc.errors import ConfigurationError, SolverError
+from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
+from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
 
-__all__ = ["OSQPBackend", "OSQPSettings"]
+__all__ = ["INVALID_DATA", "OSQPBackend", "OSQPSettings"]
 
 FloatArray = NDArray[np.float64]
 
@@ -91,6 +101,16 @@ class OSQPBackend:
         The rest of the QP data; ``A`` is CSC with a fixed pattern.
     settings
         Solver settings.
+
+    Raises
+    ------
+    NotFiniteError
+        If ``P``, ``q`` or ``A`` holds NaN or infinity, or ``l`` or ``u`` holds NaN (infinite
+        bounds are fine); the message names the array and the entry.
+    BoundsError
+        If a lower bound exceeds its upper bound.
+    SolverError
+        If OSQP refuses the data for another reason (say, ``P`` not positive semi-definite).
     """
 
     def __init__(
@@ -104,14 +124,35 @@ class OSQPBackend:
     ) -> None:
         self.settings = settings or OSQPSettings()
         self._wrapper = osqp.OSQP()
+        infty = float(self._wrapper.constant("OSQP_INFTY"))
+        l = np.maximum(np.asarray(l, dtype=np.float64), -infty)
+        u = np.minimum(np.asarray(u, dtype=np.float64), infty)
+        for name, values in (("P", sp.csc_matrix(P).data), ("q", np.asarray(q, dtype=np.float64)), ("A", sp.csc_matrix(A).data)):
+            problem = values_problem(name, values)
+            if problem is not None:
+                raise NotFiniteError(f"{name}: OSQP needs finite data; {problem}")
+        problem = bounds_problem(l, u)
+        if problem is not None:
+            if np.isnan(l).any() or np.isnan(u).any():
+                raise NotFiniteError(f"l, u: OSQP needs bounds that are not NaN; {problem}")
+            raise BoundsError(f"l, u: OSQP needs l <= u; {problem}")
         try:
             self._wrapper.setup(P, q, A, l, u, **self.settings.to_osqp())
         except Exception as exc:  # osqp raises ValueError/OSQPException on bad data
             raise SolverError(f"OSQP setup failed: {exc}. Check that P is PSD and the data are finite.") from exc
         self._solver = self._wrapper._solver
-        self._infty = float(self._wrapper.constant("OSQP_INFTY"))
+        self._infty = infty
         self.n = int(self._wrapper.n)
         self.m = int(self._wrapper.m)
+        self._l_sent, self._u_sent = l, u
+        # data refused by update() and not yet in OSQP (name -> array), and why
+        self._held: dict[str, FloatArray] = {}
+        self._invalid: str | None = None
+
+    @property
+    def invalid(self) -> str | None:
+        """Why the data in the solver are not the last ones given (None: they are); see :meth:`update`."""
+        return self._invalid
 
     def update(
         self,
@@ -122,15 +163,55 @@ class OSQPBackend:
         Px: FloatArray | None = None,
         Ax: FloatArray | None = None,
     ) -> None:
-        """Replace vectors and/or matrix values (full data arrays, same pattern)."""
+        """Replace vectors and/or matrix values (full data arrays, same pattern).
+
+        Bounds beyond ±1e30 are clipped to OSQP's infinity.  Data OSQP would refuse (NaN or
+        infinity in ``q``, ``Px`` or ``Ax``, a NaN bound, or ``l > u``) are not sent: OSQP
+        would print an error and keep its old data.  They are held instead, :attr:`invalid`
+        says what is wrong, and :meth:`solve` returns the status :data:`INVALID_DATA`
+        without calling OSQP, until an update makes the data valid; then everything held
+        is sent.
+        """
+        given: dict[str, FloatArray] = {}
+        if q is not None:
+            given["q"] = q
         if l is not None:
-            l = np.maximum(l, -self._infty)
+            given["l"] = np.maximum(l, -self._infty)
         if u is not None:
-            u = np.minimum(u, self._infty)
-        if q is not None or l is not None or u is not None:
-            self._solver.update_data_vec(q=q, l=l, u=u)
-        if Px is not None or Ax is not None:
-            self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+            given["u"] = np.minimum(u, self._infty)
+        if Px is not None:
+            given["Px"] = Px
+        if Ax is not None:
+            given["Ax"] = Ax
+        if self._held:  # earlier refused data: still to be sent, unless replaced now
+            given = {**self._held, **given}
+        problem = self._check(given)
+        if problem is not None:
+            self._held, self._invalid = given, problem
+            return
+        self._held, self._invalid = {}, None
+        vec = [given.get(k) for k in ("q", "l", "u")]
+        if any(v is not None for v in vec):
+            if self._solver.update_data_vec(q=vec[0], l=vec[1], u=vec[2]) != 0:  # pragma: no cover - checked above
+                self._invalid = "OSQP refused the vectors q, l, u"
+            if vec[1] is not None:
+                self._l_sent = vec[1]
+            if vec[2] is not None:
+                self._u_sent = vec[2]
+        if "Px" in given or "Ax" in given:
+            if self._solver.update_data_mat(P_x=given.get("Px"), P_i=None, A_x=given.get("Ax"), A_i=None) != 0:
+                self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
+
+    def _check(self, given: dict[str, FloatArray]) -> str | None:
+        """What OSQP would refuse in ``given`` (None: nothing)."""
+        for name in ("q", "Px", "Ax"):
+            if name in given:
+                problem = values_problem(name, given[name])
+                if problem is not None:
+                    return problem
+        if "l" in given or "u" in given:
+            return bounds_problem(given.get("l", self._l_sent), given.get("u", self._u_sent))
+        return None
 
     def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
         """Start the next solve from primal ``x`` and dual ``y``."""
@@ -141,7 +222,20 @@ class OSQPBackend:
         self._solver.warm_start(np.zeros(self.n), np.zeros(self.m))
 
     def solve(self) -> QPResult:
-        """Solve and return a :class:`QPResult` (copies of the solution vectors)."""
+        """Solve and return a :class:`QPResult` (copies of the solution vectors).
+
+        While :attr:`invalid` is set, OSQP is not called: the status is :data:`INVALID_DATA`
+        followed by the reason, and the solution vectors are NaN.
+        """
+        if self._invalid is not None:
+            return QPResult(
+                x=np.full(self.n, np.nan),
+                y=np.full(self.m, np.nan),
+                status=f"{INVALID_DATA}: {self._invalid}",
+                iterations=0,
+                solve_time=0.0,
+                objective=float("nan"),
+            )
         self._solver.solve()
         info = self._solver.info
         sol = self._solver.solution

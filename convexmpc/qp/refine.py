@@ -18,6 +18,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
+from convexmpc.qp.checks import INVALID_DATA, qp_data_problem
 from convexmpc.qp.result import QPResult
 
 __all__ = ["polish_active_set", "solve_clarabel"]
@@ -52,10 +53,16 @@ def solve_clarabel(
     -------
     QPResult
         Primal ``x``, dual ``y`` in OSQP's sign convention (``Pz + q + A'y = 0``, ``y > 0``
-        on an active upper bound), status ``"solved"``, ``"primal infeasible"``, ... .
+        on an active upper bound), status ``"solved"``, ``"primal infeasible"``, ... ; for
+        data with NaN or infinity (bounds may be infinite) or ``l > u``, status
+        ``"invalid data: ..."`` without calling Clarabel (NaN vectors).
     """
     t0 = time.perf_counter()
     m = A.shape[0]
+    problem = qp_data_problem(sp.csc_matrix(P).data, np.asarray(q, dtype=np.float64), sp.csc_matrix(A).data, l, u)
+    if problem is not None:
+        nan = float("nan")
+        return QPResult(np.full(A.shape[1], nan), np.full(m, nan), f"{INVALID_DATA}: {problem}", 0, 0.0, nan)
     eq = np.isclose(l, u, rtol=0.0, atol=1e-14) & np.isfinite(l)
     up = ~eq & (u < _INF)
     lo = ~eq & (l > -_INF)

@@ -1,0 +1,125 @@
+"""Reliability (issue #19): QP data are checked before they reach OSQP, so OSQP never prints.
+
+OSQP's C code prints "ERROR in osqp_update_data_vec: Problem data validation" (a lower
+bound above the upper one, e.g. a measured level of 1e31 clipped to OSQP's infinity) or
+"KKT matrix is not quasidefinite" (NaN in the matrices) and keeps its old data.  The
+backend refuses such data itself: a clear error at setup, the status "invalid data" at
+the next solve (so a controller takes its documented fallback), OSQP's data unchanged
+until valid data arrive.  ``capfd`` sees what C code writes to the file descriptors.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from convexmpc import LMPC, NLMPC, SolveStatus
+from convexmpc.errors import BoundsError, NotFiniteError
+from convexmpc.qp.checks import INVALID_DATA
+from convexmpc.qp.osqp_backend import OSQPBackend
+from convexmpc.qp.refine import solve_clarabel
+from plants import QuadrupleTank
+
+
+def _box_qp() -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+    """min 1/2 |z|^2 + q'z, -1 <= z <= 1, with q = (3, -0.5): z = (-1, 0.5), one bound active."""
+    eye = sp.csc_matrix(sp.eye(2))
+    return sp.triu(eye, format="csc"), np.array([3.0, -0.5]), eye, -np.ones(2), np.ones(2)
+
+
+def _quiet(capfd: pytest.CaptureFixture[str]) -> None:
+    out, err = capfd.readouterr()
+    assert out == "" and err == "", f"the solver printed: {out!r} {err!r}"
+
+
+@pytest.mark.parametrize(
+    ("update", "match"),
+    [
+        ({"l": np.array([2.0, -1.0]), "u": np.ones(2)}, r"l\[0\] = 2\.0 > u\[0\] = 1\.0"),
+        ({"l": np.array([1e31, -1.0]), "u": np.array([1e31, 1.0])}, r"l\[0\] = 1e\+31 > u\[0\] = 1e\+30"),
+        ({"q": np.array([np.nan, 0.0])}, r"q\[0\] = nan is not finite"),
+        ({"l": np.array([np.nan, -1.0]), "u": np.ones(2)}, r"a bound is NaN"),
+        ({"Px": np.array([np.inf, 1.0])}, r"Px\[0\] = inf is not finite"),
+        ({"Ax": np.array([1.0, np.nan])}, r"Ax\[1\] = nan is not finite"),
+    ],
+)
+def test_invalid_update_is_held_back_and_reported_by_solve(
+    update: dict[str, np.ndarray], match: str, capfd: pytest.CaptureFixture[str]
+) -> None:
+    backend = OSQPBackend(*_box_qp())
+    good = backend.solve()
+    assert good.status == "solved"
+    backend.update(**update)
+    res = backend.solve()
+    assert res.status.startswith(INVALID_DATA) and not res.acceptable
+    assert backend.invalid is not None
+    assert re.search(match, res.status), res.status
+    # valid data again: everything held back is replaced and sent, the solver is back
+    backend.update(q=np.array([3.0, -0.5]), l=-np.ones(2), u=np.ones(2), Px=np.ones(2), Ax=np.ones(2))
+    again = backend.solve()
+    assert backend.invalid is None and again.status == "solved"
+    np.testing.assert_allclose(again.x, good.x, atol=1e-6)
+    _quiet(capfd)
+
+
+def test_setup_refuses_bad_data_naming_the_array(capfd: pytest.CaptureFixture[str]) -> None:
+    P, q, A, l, u = _box_qp()
+    with pytest.raises(NotFiniteError, match=r"^q: .*q\[1\] = inf"):
+        OSQPBackend(P, np.array([0.0, np.inf]), A, l, u)
+    with pytest.raises(NotFiniteError, match=r"^l, u: .*NaN"):
+        OSQPBackend(P, q, A, np.array([np.nan, 0.0]), u)
+    with pytest.raises(BoundsError, match=r"^l, u: .*l\[1\] = 3\.0 > u\[1\] = 1\.0"):
+        OSQPBackend(P, q, A, np.array([0.0, 3.0]), u)
+    Pbad = P.copy()
+    Pbad.data[0] = np.nan
+    with pytest.raises(NotFiniteError, match=r"^P: "):
+        OSQPBackend(Pbad, q, A, l, u)
+    _quiet(capfd)
+
+
+def test_clarabel_refinement_refuses_invalid_data_without_calling_the_solver(capfd: pytest.CaptureFixture[str]) -> None:
+    P, q, A, l, u = _box_qp()
+    res = solve_clarabel(P, np.array([np.nan, 0.0]), A, l, u)
+    assert res.status.startswith(INVALID_DATA) and not res.acceptable
+    assert solve_clarabel(P, q, A, l, u).status == "solved"
+    _quiet(capfd)
+
+
+def test_lmpc_with_an_absurd_measurement_falls_back_quietly_and_recovers(capfd: pytest.CaptureFixture[str]) -> None:
+    model = QuadrupleTank()
+    x, u = model.steady_state(0.5, 0.75)
+    ctrl = LMPC(model)
+    assert ctrl.step(x, x, u).status is SolveStatus.SOLVED
+    with np.errstate(all="ignore"):  # the fallback plan predicts from the absurd state
+        sol = ctrl.step(np.full(4, 1e31), x, u)
+    assert sol.status is SolveStatus.FALLBACK and sol.qp_status.startswith(INVALID_DATA)
+    assert np.all(sol.u >= model.u_min) and np.all(sol.u <= model.u_max)
+    assert ctrl.step(x, x, u).status is SolveStatus.SOLVED
+    _quiet(capfd)
+
+
+class _NaNJacobian(QuadrupleTank):
+    """The Torricelli model whose Jacobians turn NaN while ``broken`` (a model failing mid-run)."""
+
+    broken = False
+
+    def step_and_jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        x_next, A, B = super().step_and_jacobians(x, u)
+        return (x_next, A * np.nan, B) if self.broken else (x_next, A, B)
+
+
+def test_nlmpc_with_nan_jacobians_falls_back_quietly(capfd: pytest.CaptureFixture[str]) -> None:
+    model = _NaNJacobian()
+    x, u = model.steady_state(0.5, 0.75)
+    ctrl = NLMPC(model)
+    assert ctrl.step(x, x, u).status is SolveStatus.SOLVED
+    model.broken = True
+    sol = ctrl.step(x, x, u)
+    assert sol.status is SolveStatus.FALLBACK and INVALID_DATA in sol.qp_status
+    assert np.isfinite(sol.u).all()
+    model.broken = False
+    assert ctrl.step(x, x, u).status is SolveStatus.SOLVED
+    _quiet(capfd)
