@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import hashlib
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
 
-__all__ = ["ArrayData", "as_arrays", "chunks", "hash_arrays", "open_arrays"]
+__all__ = ["ArrayData", "Range", "as_arrays", "check_rows", "chunks", "hash_arrays", "open_arrays"]
+
+#: Plausible values per column: ``(inputs_low, inputs_high, targets_low, targets_high)``.
+Range = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
 
 
 class ArrayData(Protocol):
@@ -162,6 +165,61 @@ def chunks(
             bad = sel[~(np.isfinite(v).all(axis=1) & np.isfinite(y).all(axis=1))]
             raise NotFiniteError(f"inputs, targets: expected finite values, got NaN or inf in rows {bad[:5].tolist()}")
         yield v, y
+
+
+def check_rows(
+    inputs: NDArray[Any],
+    targets: NDArray[Any],
+    *,
+    what: str,
+    plausible: Range | None = None,
+    columns: tuple[Sequence[str], Sequence[str]] | None = None,
+    chunk_rows: int = 1 << 18,
+) -> None:
+    """Scan every row (in chunks, memory maps welcome): finite, and within ``plausible`` when given.
+
+    Parameters
+    ----------
+    inputs, targets
+        The arrays, ``(M, nu + nx)`` and ``(M, nx)``.
+    what
+        How messages name the data (say, ``"the data set /data/rig"``).
+    plausible
+        Lowest and highest plausible value of each column of ``inputs`` and ``targets``.
+    columns
+        Column names of ``inputs`` and ``targets``, for messages (default: their indices).
+    chunk_rows
+        Rows read at a time.
+
+    Raises
+    ------
+    NotFiniteError
+        For the first row holding NaN or infinity; the message names ``what``, the row, the file and the column.
+    BoundsError
+        For the first row holding a value outside ``plausible``.
+    """
+    names = columns or (tuple(str(i) for i in range(inputs.shape[1])), tuple(str(i) for i in range(targets.shape[1])))
+    for start in range(0, inputs.shape[0], chunk_rows):
+        for label, arr, cols, k in (("inputs", inputs, names[0], 0), ("targets", targets, names[1], 2)):
+            block = np.asarray(arr[start : start + chunk_rows], dtype=np.float64)
+            finite = np.isfinite(block)
+            if not finite.all():
+                r, c = np.argwhere(~finite)[0]
+                raise NotFiniteError(
+                    f"data: {what} holds a non-finite value in row {start + int(r)}: {label} column {cols[int(c)]} = "
+                    f"{block[r, c]!r}; regenerate it or drop the row"
+                )
+            if plausible is None:
+                continue
+            lo, hi = plausible[k], plausible[k + 1]
+            bad = (block < lo) | (block > hi)
+            if bad.any():
+                r, c = np.argwhere(bad)[0]
+                raise BoundsError(
+                    f"data: {what} holds an implausible value in row {start + int(r)}: {label} column {cols[int(c)]} = "
+                    f"{block[r, c]:.6g}, outside [{lo[c]:.6g}, {hi[c]:.6g}] (the plant's bounds recorded in its card, "
+                    "with a margin); regenerate it or drop the row"
+                )
 
 
 def hash_arrays(*arrays: NDArray[Any], chunk_rows: int = 1 << 18) -> str:

@@ -12,8 +12,15 @@ both staged in the same folder, then renamed, weights first, the previous pair r
 the second rename fails), and nothing is overwritten unless ``overwrite=True``.
 :func:`load_network` refuses, with :class:`ArtifactError` saying what mismatched and how
 to fix it, a card or weights file that is truncated or corrupt, weights whose sha256 or
-tensor shapes differ from the card's, and a card whose plant fingerprint, ``dt`` or
-architecture differ from what the caller expects.
+tensor shapes differ from the card's, weights holding NaN or infinity (even when the card's
+sha256 matches them), and a card whose plant fingerprint, ``dt`` or architecture differ
+from what the caller expects.  :func:`save_network` refuses a network with NaN or infinite
+weights (a training run that diverged).
+
+A save killed between its two renames leaves new weights beside the old card; the next
+save of the same stem (and ``convexmpc identify``, before it trains) completes it from the
+journal :func:`convexmpc.io.atomic_write_files` keeps (:func:`recover_artifact`), and a
+load in the meantime says so.
 """
 
 from __future__ import annotations
@@ -31,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from convexmpc.errors import ConfigurationError, missing_extra
-from convexmpc.io import atomic_write_files
+from convexmpc.errors import ConfigurationError, NotFiniteError, missing_extra
+from convexmpc.io import atomic_write_files, json_text, recover_files
 from nn.arrays import hash_arrays
 from nn.network import FNN, Architecture, Normalization
 from nn.training import TrainResult
@@ -51,6 +58,7 @@ __all__ = [
     "hash_arrays",
     "load_network",
     "read_card",
+    "recover_artifact",
     "save_network",
 ]
 
@@ -250,6 +258,9 @@ def save_network(
         if p.is_dir():
             raise ConfigurationError(f"path: {p} is a folder; expected a file path for the network's {p.suffix} file")
     tensors = {k: v.detach().cpu().to(torch.float32).contiguous() for k, v in network.state_dict().items()}
+    bad = _nonfinite_tensor(tensors)
+    if bad is not None:
+        raise NotFiniteError(f"network: tensor {bad!r} holds NaN or infinity (training diverged?); it cannot be saved")
     if _st is not None:
         blob: bytes = _st.save(tensors, metadata={"format": f"convexmpc-fnn-{CARD_FORMAT}"})
         fmt = "safetensors"
@@ -272,10 +283,41 @@ def save_network(
         weights_format=fmt,
         tensor_shapes={k: list(v.shape) for k, v in tensors.items()},
     )
-    card_bytes = (json.dumps(card.to_dict(), indent=2) + "\n").encode("utf-8")  # before any file is touched
+    card_bytes = json_text(card.to_dict(), nonfinite="null", what=f"the card {paths.card}").encode("utf-8")  # before any file
     # weights, then the card that names them: both staged first, rolled back together on failure
     atomic_write_files({paths.weights: blob, paths.card: card_bytes}, overwrite=overwrite)
     return paths
+
+
+def _nonfinite_tensor(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The name of the first tensor holding NaN or infinity (None: all finite)."""
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            return name
+    return None
+
+
+def recover_artifact(path: str | os.PathLike[str]) -> list[str]:
+    """Settle what an interrupted :func:`save_network` left beside the artifact ``path`` (see :func:`convexmpc.io.recover_files`).
+
+    Returns
+    -------
+    list of str
+        What was done (logged too); empty when nothing was left over.
+    """
+    paths = _paths(path)
+    return recover_files([paths.weights, paths.card])
+
+
+def _interrupted_save(paths: ArtifactPaths) -> str:
+    """A hint for load errors when an interrupted save left its journal beside the files."""
+    names = [n for n in os.listdir(paths.card.parent) if n.startswith(f".{paths.weights.name}.") and n.endswith(".journal")]
+    if not names:
+        return ""
+    return (
+        f" (an interrupted save left {paths.card.parent / names[0]}: nn.artifact.recover_artifact, or the next save of "
+        "this stem, completes it)"
+    )
 
 
 def read_card(path: str | os.PathLike[str]) -> ModelCard:
@@ -312,6 +354,7 @@ def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
         raise ArtifactError(
             f"path: weights file {path} has sha256 {digest[:16]}..., the card records {card.weights_sha256[:16]}...: "
             "the file was modified, truncated or belongs to another card; re-save the network"
+            + _interrupted_save(_paths(path))
         )
     try:
         if card.weights_format == "safetensors":
@@ -382,6 +425,12 @@ def load_network(
     if shapes != expected_shapes:
         raise ArtifactError(
             f"path: tensors in {weights_path} have shapes {shapes}, the card's architecture needs {expected_shapes}"
+        )
+    bad = _nonfinite_tensor(tensors)
+    if bad is not None:
+        raise ArtifactError(
+            f"path: weights file {weights_path} holds NaN or infinity in tensor {bad!r}; "
+            "the network cannot predict (retrain it, or restore the weights it was saved with)"
         )
     net = FNN(arch, card.normalization, generator=torch.Generator())  # weights replaced below
     net.load_state_dict(tensors)

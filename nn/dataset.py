@@ -3,28 +3,35 @@
 A data set is a folder holding ``inputs.npy`` (M, nu + nx) — rows ``cat(u_k, y_k)`` — and
 ``targets.npy`` (M, nx) — rows ``y_{k+1}`` — as float32, with ``y`` the *measured* levels
 (sensor noise and quantisation included when the plant has them), and ``card.json``:
-plant fingerprint, dt, seed, excitation settings, row count and a sha256 of the arrays.
+plant fingerprint, dt, seed, excitation settings, row count, a sha256 of the arrays and the
+plant's ``bounds`` (input bounds, levels from 0 to the tank rims) that make a value plausible.
 
 Generation runs the excitation through :class:`plants.fine_tank.BatchSimulator` (or any
 simulator with its ``reset``/``run``/``measure``/``fingerprint`` methods) in time chunks,
 writing rows into memory-mapped files, so the paper-size set (~8.3 M rows) never sits in
-memory.  The folder is built under a temporary name and renamed when complete; an
-existing data set is not replaced unless asked, is moved aside (not deleted) until the
-new one is in place, and a folder that is not a data set is never replaced.
+memory.  The folder is built under a hidden name and put in place when complete (see
+:mod:`nn.dataset_folders`: an existing set is swapped out in one atomic step, modes kept);
+an existing data set is not replaced unless asked, and a folder that is not a data set is
+never replaced.  What a killed generation leaves is settled by :func:`recover_dataset`,
+which :func:`generate_dataset` and ``convexmpc identify`` call first.
 
 :func:`load_dataset` refuses, with :class:`~convexmpc.errors.ConfigurationError` naming
 the file and what is wrong, a missing, empty, truncated or corrupt ``card.json`` or
 array file, a card with missing keys or values of the wrong type, arrays whose shape or
-dtype disagree with the card, and (``verify``) arrays whose sha256 differs from the card's.
+dtype disagree with the card, and (``verify``) arrays whose sha256 differs from the card's;
+and (``verify``) with :class:`~convexmpc.errors.NotFiniteError` or
+:class:`~convexmpc.errors.BoundsError` naming the data set and the first bad row, a value
+that is NaN or infinite or lies outside the card's ``bounds`` widened by
+:data:`PLAUSIBLE_MARGIN` of each column's range (:meth:`DataSet.check_values`, which
+training runs too).  A card without ``bounds`` (written before they were recorded) is
+checked for finite values only.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,18 +41,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
-from convexmpc.io import atomic_write_text, read_json
-from nn.arrays import hash_arrays
+from convexmpc.io import atomic_write_text, json_text, read_json
+from nn.arrays import Range, check_rows, hash_arrays
+from nn.dataset_folders import FILES, build_folder, keep_modes, leftovers, recover_dataset, replace_folder
 from nn.excitation import ExcitationSettings, excitation
 
-__all__ = ["CARD_VERSION", "DataSet", "generate_dataset", "load_dataset"]
+__all__ = ["CARD_VERSION", "PLAUSIBLE_MARGIN", "DataSet", "generate_dataset", "load_dataset", "recover_dataset"]
+
 
 CARD_VERSION = 1
 
-#: The files of a data-set folder; a folder holding anything else is never replaced.
-FILES: tuple[str, ...] = ("inputs.npy", "targets.npy", "card.json")
 #: Columns of ``inputs.npy`` (nu + nx) and ``targets.npy`` (nx).
 _WIDTHS = {"inputs.npy": 6, "targets.npy": 4}
+#: Plausible values lie within the card's bounds widened by this fraction of each column's range.
+PLAUSIBLE_MARGIN = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,6 +75,39 @@ class DataSet:
     def data_hash(self) -> str:
         """sha256 of the arrays (as recorded in the card)."""
         return str(self.card["data_hash"])
+
+    def plausible(self) -> Range | None:
+        """Plausible values per column: the card's ``bounds`` widened by :data:`PLAUSIBLE_MARGIN` (None: no bounds)."""
+        bounds = self.card.get("bounds")
+        if not isinstance(bounds, dict):
+            return None
+        try:
+            parts = [np.asarray(bounds[k][m], dtype=np.float64) for k in ("inputs", "targets") for m in ("min", "max")]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigurationError(f"path: {self.path / 'card.json'} has malformed 'bounds' ({exc}) (corrupt card)") from exc
+        widths = (self.inputs.shape[1], self.inputs.shape[1], self.targets.shape[1], self.targets.shape[1])
+        if any(p.shape != (w,) or not np.isfinite(p).all() for p, w in zip(parts, widths, strict=True)):
+            raise ConfigurationError(f"path: {self.path / 'card.json'} has 'bounds' of wrong shapes or not finite (corrupt card)")
+        lo_in, hi_in, lo_t, hi_t = parts
+        m_in, m_t = PLAUSIBLE_MARGIN * (hi_in - lo_in), PLAUSIBLE_MARGIN * (hi_t - lo_t)
+        return lo_in - m_in, hi_in + m_in, lo_t - m_t, hi_t + m_t
+
+    def check_values(self) -> None:
+        """Scan every row: finite, and plausible (:meth:`plausible`); the error names the data set and the row.
+
+        Raises
+        ------
+        NotFiniteError
+            For the first row holding NaN or infinity.
+        BoundsError
+            For the first row holding a value outside :meth:`plausible`.
+        """
+        cols = self.card.get("columns")
+        names = None
+        if isinstance(cols, dict) and isinstance(cols.get("inputs"), list) and isinstance(cols.get("targets"), list):
+            if len(cols["inputs"]) == self.inputs.shape[1] and len(cols["targets"]) == self.targets.shape[1]:
+                names = (tuple(map(str, cols["inputs"])), tuple(map(str, cols["targets"])))
+        check_rows(self.inputs, self.targets, what=f"the data set {self.path}", plausible=self.plausible(), columns=names)
 
 
 def generate_dataset(
@@ -117,11 +159,13 @@ def generate_dataset(
     """
     settings = settings or ExcitationSettings()
     target = Path(out)
+    recover_dataset(target)
     _check_target(target, overwrite)
     if abs(float(simulator.dt) - settings.dt) > 1e-12:
         raise ConfigurationError(f"settings.dt: {settings.dt} s differs from the simulator's dt = {simulator.dt} s")
     tank = simulator.params.tank
     u_min, u_max = np.array(tank.q_min), np.array(tank.q_max)
+    rims = [round(float(h), 9) for h in getattr(simulator.params, "tank_height", tank.h_max)]
     inputs_seq = excitation(settings, u_min, u_max, runs=runs, seed=seed)
     steps = inputs_seq.shape[0]
     rng = np.random.default_rng([seed, 1])
@@ -129,7 +173,7 @@ def generate_dataset(
     simulator.reset(x0, seed=seed)
     rows = steps * runs
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    tmp, lock = build_folder(target)
     t_start = time.perf_counter()
     try:
         inp = np.lib.format.open_memmap(tmp / "inputs.npy", mode="w+", dtype=np.float32, shape=(rows, 6))
@@ -174,16 +218,23 @@ def generate_dataset(
             "levels": "measured",
             "effects": {k: bool(v) for k, v in vars(simulator.effects).items()} if hasattr(simulator, "effects") else None,
             "excitation": settings.to_dict(),
+            "bounds": {  # what a plausible value is: the input bounds, levels from empty to the rim
+                "inputs": {"min": [*u_min.tolist(), 0.0, 0.0, 0.0, 0.0], "max": [*u_max.tolist(), *rims]},
+                "targets": {"min": [0.0] * 4, "max": rims},
+            },
             "data_hash": digest,
             "seconds": time.perf_counter() - t_start,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
-        atomic_write_text(tmp / "card.json", json.dumps(card, indent=2) + "\n")
+        atomic_write_text(tmp / "card.json", json_text(card, what=f"the card of {target}"))
         _check_target(target, overwrite)  # again: the folder may have appeared while we simulated
-        _replace_folder(tmp, target)
+        keep_modes(target, tmp)
+        replace_folder(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        os.close(lock)
     return load_dataset(target, verify=False)
 
 
@@ -203,23 +254,6 @@ def _check_target(target: Path, overwrite: bool) -> None:
         )
 
 
-def _replace_folder(new: Path, target: Path) -> None:
-    """Rename the complete folder ``new`` to ``target``; an old ``target`` is moved aside, then deleted."""
-    if not target.exists():
-        os.replace(new, target)
-        return
-    aside_root = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=target.parent))
-    aside = aside_root / target.name
-    os.replace(target, aside)
-    try:
-        os.replace(new, target)
-    except BaseException:
-        os.replace(aside, target)  # put the previous data set back
-        shutil.rmtree(aside_root, ignore_errors=True)
-        raise
-    shutil.rmtree(aside_root, ignore_errors=True)
-
-
 def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None = None, verify: bool = True) -> DataSet:
     """Open a data set (memory-mapped) and check it.
 
@@ -230,7 +264,8 @@ def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None 
     plant_fingerprint
         Expected plant fingerprint (None: not checked).
     verify
-        Recompute the sha256 of the arrays and compare it with the card's (reads every row).
+        Recompute the sha256 of the arrays and compare it with the card's, and check every
+        value (:meth:`DataSet.check_values`); both read every row.
 
     Returns
     -------
@@ -243,11 +278,23 @@ def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None 
         Missing, empty, truncated or corrupt files, a card with missing keys or wrong
         types, shapes or dtypes that disagree with the card, a hash mismatch (``verify``),
         or a plant fingerprint other than ``plant_fingerprint``.  The message names the file.
+    NotFiniteError, BoundsError
+        (``verify``) A row holding NaN or infinity, or an implausible value; the message
+        names the data set and the row.
     """
     folder = Path(path)
     if not folder.is_dir():
         what = "does not exist" if not folder.exists() else "is a file"
-        raise ConfigurationError(f"path: {folder} {what}; expected a data-set folder (inputs.npy, targets.npy, card.json)")
+        _, asides = leftovers(folder) if not folder.exists() else ([], [])
+        hint = (
+            f"; an interrupted generate-data left the previous data set in {asides[0]}: "
+            "nn.dataset.recover_dataset (or the next generate-data or identify on this path) puts it back"
+            if asides
+            else ""
+        )
+        raise ConfigurationError(
+            f"path: {folder} {what}; expected a data-set folder (inputs.npy, targets.npy, card.json){hint}"
+        )
     card_path = folder / "card.json"
     card = _read_card(card_path)
     rows = card["rows"]
@@ -263,7 +310,10 @@ def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None 
             f"path: the arrays in {folder} (inputs.npy, targets.npy) do not match the data_hash of {card_path} "
             "(modified or corrupt); regenerate the data set"
         )
-    return DataSet(path=folder, inputs=inputs, targets=targets, card=card)
+    ds = DataSet(path=folder, inputs=inputs, targets=targets, card=card)
+    if verify:
+        ds.check_values()  # a matching hash says the files are as written, not that their values make sense
+    return ds
 
 
 def _read_card(card_path: Path) -> dict[str, Any]:

@@ -51,8 +51,8 @@ class ExcitationSettings:
 
     def __post_init__(self) -> None:
         for name in ("prbs_days", "constant_days"):
-            if not getattr(self, name) >= 0:
-                raise ConfigurationError(f"{name}: expected a length >= 0 days, got {getattr(self, name)!r}")
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ConfigurationError(f"{name}: expected a finite length >= 0 days, got {getattr(self, name)!r}")
         if self.prbs_days + self.constant_days <= 0:
             raise ConfigurationError("prbs_days, constant_days: the experiment must last more than 0 days")
         for name in ("prbs_period", "hold_period", "dt"):

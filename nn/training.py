@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from convexmpc.errors import ConfigurationError, DimensionError, missing_extra
-from nn.arrays import ArrayData, as_arrays, chunks, open_arrays
+from nn.arrays import ArrayData, as_arrays, check_rows, chunks, open_arrays
 from nn.network import FNN, Architecture, Normalization
 
 try:
@@ -50,7 +50,16 @@ try:
 except ImportError as exc:  # the optional extra is not installed
     raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
 
-__all__ = ["ArrayData", "EpochRecord", "TrainResult", "TrainSettings", "as_arrays", "open_arrays", "train"]
+__all__ = [
+    "ArrayData",
+    "EpochRecord",
+    "TrainResult",
+    "TrainSettings",
+    "as_arrays",
+    "check_training_rows",
+    "open_arrays",
+    "train",
+]
 
 LRSchedule = Literal["constant", "cosine", "step"]
 
@@ -221,6 +230,22 @@ class TrainResult:
         }
 
 
+def check_training_rows(data: object, inputs: NDArray[Any], targets: NDArray[Any]) -> None:
+    """Refuse, before any training, data with a non-finite row, or (a data set with a card) an implausible one.
+
+    A :class:`nn.dataset.DataSet` is checked against the bounds its card records
+    (:meth:`~nn.dataset.DataSet.check_values`); other arrays for finite values.  The error
+    names the data (the data set's folder, or a memory-mapped file) and the first bad row.
+    """
+    check = getattr(data, "check_values", None)
+    if callable(check):
+        check()
+        return
+    where = getattr(inputs, "filename", None)
+    what = f"the training data ({where})" if where else "the training data"
+    check_rows(inputs, targets, what=what)
+
+
 @contextmanager
 def _torch_threads(n: int | None) -> Iterator[None]:
     """Use ``n`` torch threads inside the block (process-wide: threads of one process share it)."""
@@ -295,7 +320,10 @@ def train(
         If the arrays' shapes do not match each other or ``architecture``, or there are
         too few rows for the splits.
     NotFiniteError
-        If a row contains NaN or infinity.
+        If a row contains NaN or infinity (checked before training; the message names the
+        data and the row).
+    BoundsError
+        If ``data`` is a data set and a row holds a value outside the bounds its card records.
     """
     t0 = time.perf_counter()
     s = settings or TrainSettings()
@@ -304,6 +332,7 @@ def train(
     if not isinstance(architecture, Architecture):
         raise ConfigurationError(f"architecture: expected an Architecture, got {type(architecture).__name__}")
     inputs, tgt = as_arrays(data, targets)
+    check_training_rows(data, inputs, tgt)
     arch = architecture
     if inputs.shape[1] != arch.n_in or tgt.shape[1] != arch.nx:
         raise DimensionError(
