@@ -3,9 +3,22 @@
 Every network is trained on the same data with the same :class:`~nn.training.TrainSettings`
 (same seed, hence the same splits), one job per network on a
 :class:`concurrent.futures.Executor`: by default a local ``ProcessPoolExecutor`` with two
-workers (``spawn`` start method, so scripts need the usual ``if __name__ == "__main__":``
-guard); with ``address``, a Dask cluster through ``distributed.Client(address).get_executor()``
+workers that die with this process (:func:`convexmpc.processes.process_pool`; ``spawn``
+start method, so scripts need the usual ``if __name__ == "__main__":`` guard); with
+``address``, a Dask cluster through ``distributed.Client(address).get_executor()``
 (optional dependency).  Any executor can also be passed in.
+
+On a Dask cluster, a worker lost mid-sweep is not an error: the scheduler runs its job
+again on another worker, and since every job is seeded the result is the same.  A lost
+scheduler ends the sweep with :class:`~convexmpc.errors.SolverError` ("lost the Dask
+scheduler at ADDRESS"); an address that is not one, or a scheduler that cannot be
+reached, with :class:`~convexmpc.errors.ConfigurationError` naming ``address``, before
+any job is sent.
+
+A data set (:class:`nn.dataset.DataSet`) is checked before any job starts (every row
+finite and within the bounds its card records, :meth:`~nn.dataset.DataSet.check_values`).
+A network whose validation MSE is not finite (a diverged run) is never selected; if no
+network has a finite one the sweep raises :class:`~convexmpc.errors.SolverError`.
 
 Selection: the network with the lowest **validation** MSE (``TrainResult.mse_val``) is
 selected, as the paper selects "the lowest loss"; the test MSE is reported beside it but
@@ -21,10 +34,13 @@ at the same path.
 from __future__ import annotations
 
 import json
+import logging
+import math
 import mmap
-import multiprocessing
-from collections.abc import Callable, Sequence
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+import re
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import CancelledError, Executor, ProcessPoolExecutor, as_completed
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,11 +49,22 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, SolverError
+from convexmpc.processes import process_pool
 from nn.network import Architecture
 from nn.training import ArrayData, TrainResult, TrainSettings, as_arrays, train
 
-__all__ = ["PAPER_LAYERS", "PAPER_NEURONS", "PAPER_TABLE4", "SweepResult", "SweepRow", "paper_grid", "sweep"]
+__all__ = [
+    "DASK_TIMEOUT",
+    "PAPER_LAYERS",
+    "PAPER_NEURONS",
+    "PAPER_TABLE4",
+    "SweepResult",
+    "SweepRow",
+    "check_address",
+    "paper_grid",
+    "sweep",
+]
 
 PAPER_NEURONS: tuple[int, ...] = (5, 10, 15)
 PAPER_LAYERS: tuple[int, ...] = (1, 2, 3)
@@ -217,6 +244,21 @@ def _run_job(job: _Job) -> TrainResult:
     return job.trainer(job.inputs.open(), job.targets.open(), architecture=job.architecture, settings=job.settings)
 
 
+#: What a Dask scheduler address looks like: ``[protocol://]host:port``.
+_ADDRESS = re.compile(r"(?:(?:tcp|tls|inproc|ucx|ws|wss)://)?\[?[A-Za-z0-9_.:-]+\]?:\d{1,5}")
+#: Seconds to connect to a Dask scheduler (and to try again once it is lost).
+DASK_TIMEOUT = 10.0
+
+
+def check_address(address: str) -> str:
+    """``address`` if it looks like a Dask scheduler address (``tcp://host:port``), else ConfigurationError."""
+    if not isinstance(address, str) or not _ADDRESS.fullmatch(address.strip()):
+        raise ConfigurationError(
+            f"address: expected a Dask scheduler address such as tcp://127.0.0.1:8786 (protocol://host:port), got {address!r}"
+        )
+    return address.strip()
+
+
 def _dask_executor(address: str) -> tuple[Executor, Any]:
     try:
         import distributed
@@ -225,8 +267,32 @@ def _dask_executor(address: str) -> tuple[Executor, Any]:
             f"address: running the sweep on the Dask cluster at {address!r} needs the optional package 'distributed' "
             "(pip install distributed), or pass executor= / leave address=None for local processes"
         ) from exc
-    client = distributed.Client(address)
+    address = check_address(address)
+    try:
+        with _quiet_dask():
+            client = distributed.Client(address, timeout=DASK_TIMEOUT)
+    except (OSError, TimeoutError) as exc:  # refused, unreachable, no scheduler answering in time
+        raise ConfigurationError(f"address: cannot reach a Dask scheduler at {address} ({type(exc).__name__}: {exc})") from exc
     return client.get_executor(), client
+
+
+@contextmanager
+def _quiet_dask() -> Iterator[None]:
+    """Keep distributed's client-side log records (reconnection attempts, tracebacks) off stderr."""
+    loggers = [logging.getLogger(name) for name in ("distributed", "tornado")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def _lost_scheduler(client: Any) -> bool:
+    """True if the Dask ``client`` has lost its scheduler (closed, or trying to reconnect)."""
+    return str(getattr(client, "status", "")) in ("connecting", "closing", "closed")
 
 
 def sweep(
@@ -270,6 +336,17 @@ def sweep(
     -------
     SweepResult
         Rows in grid order, numbered from 1 like Table 4.
+
+    Raises
+    ------
+    ConfigurationError
+        For invalid arguments, an ``address`` that is not one or a scheduler that cannot
+        be reached (before any job is sent).
+    NotFiniteError, BoundsError
+        For a data set with a non-finite or implausible row (before any job is sent).
+    SolverError
+        If the Dask scheduler is lost during the sweep ("lost the Dask scheduler at
+        ADDRESS"), or no network reaches a finite validation MSE.
     """
     s = settings or TrainSettings()
     if not isinstance(s, TrainSettings):
@@ -279,6 +356,9 @@ def sweep(
     if isinstance(max_workers, bool) or not isinstance(max_workers, int) or max_workers < 1:
         raise ConfigurationError(f"max_workers: expected an integer >= 1, got {max_workers!r}")
     inputs, tgt = as_arrays(data, targets)
+    check = getattr(data, "check_values", None)
+    if callable(check):  # a data set: every row finite and plausible, once, before any job starts
+        check()
     nx = tgt.shape[1]
     hidden = paper_grid() if grid is None else tuple(tuple(h) for h in grid)
     if not hidden:
@@ -293,21 +373,33 @@ def sweep(
     elif address is not None:
         ex, client = _dask_executor(address)
     else:
-        ex = ProcessPoolExecutor(max_workers=max_workers, mp_context=multiprocessing.get_context("spawn"))
+        ex = process_pool(max_workers)
     results: list[TrainResult | None] = [None] * len(archs)
     try:
-        futures = {ex.submit(_run_job, _Job(ref_in, ref_tgt, a, job_settings, trainer)): i for i, a in enumerate(archs)}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", disable=not progress):
-            results[futures[fut]] = fut.result()
+        with _quiet_dask() if client is not None else nullcontext():
+            futures = {ex.submit(_run_job, _Job(ref_in, ref_tgt, a, job_settings, trainer)): i for i, a in enumerate(archs)}
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", disable=not progress):
+                results[futures[fut]] = fut.result()
+    except (CancelledError, OSError, TimeoutError) as exc:
+        if client is not None and (isinstance(exc, CancelledError) or _lost_scheduler(client)):
+            raise SolverError(f"address: lost the Dask scheduler at {address} during the sweep ({type(exc).__name__})") from exc
+        raise
     finally:
-        if isinstance(ex, ProcessPoolExecutor) and own:
-            ex.shutdown(wait=True, cancel_futures=True)
-        elif own:  # the Dask executor made here
-            ex.shutdown(wait=True)
-        if client is not None:
-            client.close()
+        with _quiet_dask() if client is not None else nullcontext():
+            if isinstance(ex, ProcessPoolExecutor) and own:
+                ex.shutdown(wait=True, cancel_futures=True)
+            elif own:  # the Dask executor made here
+                ex.shutdown(wait=True)
+            if client is not None:
+                client.close()
     done = [r for r in results if r is not None]
-    best = min(range(len(done)), key=lambda i: (done[i].mse_val, i))
+    finite = [i for i, r in enumerate(done) if math.isfinite(r.mse_val)]
+    if not finite:
+        raise SolverError(
+            f"grid: no network reached a finite validation MSE (got {[r.mse_val for r in done]}); training diverged "
+            "(check the data and the learning rate)"
+        )
+    best = min(finite, key=lambda i: (done[i].mse_val, i))
     rows = tuple(
         SweepRow(i + 1, archs[i].hidden, r.mse_train, r.mse_val, r.mse_test, r.seconds, i == best) for i, r in enumerate(done)
     )

@@ -22,7 +22,7 @@ PACKAGES = ("convexmpc", "plants", "nn")
 #: convexmpc's layers, bottom first (as in pyproject.toml's import-linter contract)
 LAYERS = (
     ("convexmpc.errors",),
-    ("convexmpc.io", "convexmpc.validation", "convexmpc._lazy"),
+    ("convexmpc.io", "convexmpc.processes", "convexmpc.validation", "convexmpc._lazy"),
     ("convexmpc.model",),
     ("convexmpc.qp",),
     ("convexmpc.targets",),

@@ -16,6 +16,13 @@ A controller with an estimator that can do better says so with the class attribu
 ``handles_missing_measurements = True`` (:class:`~convexmpc.OffsetFreeMPC`): it is given
 the reading with NaN in the missing entries (from the second sample on) and its filter
 predicts those levels instead of correcting them.
+
+Non-finite true states
+----------------------
+A true state (:meth:`Plant.true_state`: the plant's levels, an FMU's true-level outputs)
+that holds NaN or infinity is not a dropout but a broken plant: :func:`simulate` stops
+with :class:`~convexmpc.errors.NotFiniteError` naming the plant and the simulated time,
+so no metric and no file is computed from it.
 """
 
 from __future__ import annotations
@@ -30,13 +37,13 @@ from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
 from convexmpc.control.solution import Solution, SolveStatus
-from convexmpc.errors import ConfigurationError, DimensionError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
 from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model, ModelPlant, Plant
 from convexmpc.sim.schedule import Schedule
 from convexmpc.validation import as_vector
 
-__all__ = ["Controller", "Trajectory", "simulate"]
+__all__ = ["Controller", "Trajectory", "plant_name", "simulate"]
 
 FloatArray = NDArray[np.float64]
 
@@ -104,6 +111,11 @@ class Trajectory:
         return sum(s is SolveStatus.FALLBACK for s in self.status)
 
     @property
+    def unconverged(self) -> int:
+        """Number of steps on which an SQP stopped at its iteration cap (``SolveStatus.MAX_ITER``)."""
+        return sum(s is SolveStatus.MAX_ITER for s in self.status)
+
+    @property
     def dropouts(self) -> int:
         """Number of sensor readings (sample, sensor) that were missing and held at their last value."""
         return 0 if self.dropped is None else int(self.dropped.sum())
@@ -158,6 +170,12 @@ def simulate(
     Returns
     -------
     Trajectory
+
+    Raises
+    ------
+    NotFiniteError
+        If the plant's true state is NaN or infinite after :meth:`Plant.reset` or an
+        :meth:`Plant.advance`; the message names the plant and the simulated time.
     """
     sim: Plant
     if isinstance(plant, Plant):
@@ -190,7 +208,7 @@ def simulate(
     status: list[SolveStatus] = []
     dropped = np.zeros((steps + 1, nx), dtype=bool)
     sim.reset(x, seed=seed)
-    xs[0] = sim.true_state()
+    xs[0] = _checked_true_state(sim, 0.0)
     ys[0] = sim.measure()
     y_k = _hold_last(ys[0], last, dropped[0])
     pass_missing = bool(getattr(controller, "handles_missing_measurements", False))
@@ -208,7 +226,7 @@ def simulate(
             sol = controller.step(y_k, x_ref, u_ref)
             times[k] = time.perf_counter() - t0
             sim.advance(sol.u)
-            xs[k + 1] = sim.true_state()
+            xs[k + 1] = _checked_true_state(sim, (k + 1) * dt)
             ys[k + 1] = sim.measure()
             y_k = _hold_last(ys[k + 1], last, dropped[k + 1])
             if pass_missing and dropped[k + 1].any():
@@ -230,6 +248,27 @@ def simulate(
         status=tuple(status),
         dropped=dropped,
     )
+
+
+def plant_name(plant: object) -> str:
+    """How errors name a plant: its ``name`` attribute when it has one (an FMU's file), else its class."""
+    name = getattr(plant, "name", None)
+    if isinstance(name, str) and name:
+        return name
+    if isinstance(plant, ModelPlant):
+        return f"{type(plant.model).__name__} (a model as plant)"
+    return type(plant).__name__
+
+
+def _checked_true_state(sim: Plant, t: float) -> FloatArray:
+    """``sim.true_state()``; :class:`NotFiniteError` naming the plant and ``t`` if it is not finite."""
+    x = np.asarray(sim.true_state(), dtype=np.float64)
+    if not np.isfinite(x).all():
+        raise NotFiniteError(
+            f"plant: {plant_name(sim)} produced a non-finite true state at t = {t:g} s "
+            f"(x = {np.array2string(x, precision=4, separator=', ')}); the simulation stops there"
+        )
+    return x
 
 
 def _hold_last(y: FloatArray, last: FloatArray, dropped: NDArray[np.bool_]) -> FloatArray:

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from convexmpc.errors import ConfigurationError, ConvexMPCError
+from convexmpc.study.cli_checks import OneLineParser, check_count, check_days, check_seed, check_writable, install_notes
 
 __all__ = ["build_parser", "main"]
 
@@ -18,7 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     from convexmpc.study.registry import CONTROLLERS, DEFAULT_CONTROLLERS, PLANT_KEYS
     from convexmpc.study.scenarios import FAULT_PLANTS, FAULT_SCENARIOS
 
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="convexmpc",
         description="Model predictive control on sparse QPs (OSQP): the four-MPC quadruple-tank comparison.",
     )
@@ -102,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     flt.add_argument("--force", action="store_true", help="allow --json and --markdown to replace existing files")
     flt.add_argument("--progress", action="store_true", help="show a progress bar per run")
+    flt.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local processes running the (scenario, controller) pairs side by side (default 1: one after another; "
+        "parallel runs share the cores, so their step times are not comparable)",
+    )
 
     bnd = sub.add_parser(
         "steady-bound",
@@ -189,7 +197,11 @@ def _compare(args: argparse.Namespace) -> int:
     from convexmpc.study.compare import format_table, result_to_json, run_comparison
 
     keys = _names("controllers", args.controllers)
+    check_count("--horizon", args.horizon)
+    check_seed("--seed", args.seed)
     _refuse_existing("--json", args.json, args.force)
+    check_writable("--json", args.json)
+    check_writable("--out", args.out, folder=True)
     if args.out and not args.force:
         from convexmpc.study.report import existing_report_files
 
@@ -243,6 +255,7 @@ def _faults(args: argparse.Namespace) -> int:
     from convexmpc.study.registry import DEFAULT_CONTROLLERS
     from convexmpc.study.scenarios import (
         FAULT_SCENARIOS,
+        check_markdown,
         format_table,
         render_markdown,
         results_to_json,
@@ -252,9 +265,24 @@ def _faults(args: argparse.Namespace) -> int:
 
     controllers = _names("controllers", args.controllers)
     scenarios = _names("scenarios", args.scenarios)
+    check_count("--horizon", args.horizon)
+    check_seed("--seed", args.seed)
+    check_count("--workers", args.workers)
     _refuse_existing("--json", args.json, args.force)
     _refuse_existing("--markdown", args.markdown, args.force)
-    results = run_faults(controllers, scenarios, args.plant, horizon=args.horizon, seed=args.seed, progress=args.progress)
+    check_writable("--json", args.json)
+    check_writable("--markdown", args.markdown)
+    if args.markdown:
+        check_markdown(args.markdown, overwrite=args.force, option="--markdown")
+    results = run_faults(
+        controllers,
+        scenarios,
+        args.plant,
+        horizon=args.horizon,
+        seed=args.seed,
+        progress=args.progress,
+        workers=args.workers,
+    )
     duration = float(results[0].trajectory.t[-1])
     print(f"plant: {args.plant}   schedule: paper Table 3, {duration:.0f} s, dt = 5 s, N = {args.horizon}")
     print(format_table(results))
@@ -274,6 +302,7 @@ def _faults(args: argparse.Namespace) -> int:
             "--plant": args.plant if args.plant != "fine" else None,
             "--horizon": str(args.horizon) if args.horizon != 5 else None,
             "--seed": str(args.seed) if args.seed != 0 else None,
+            "--workers": str(args.workers) if args.workers != 1 else None,
             "--markdown": args.markdown,
             "--json": args.json,
         }
@@ -289,6 +318,7 @@ def _steady_bound(args: argparse.Namespace) -> int:
     from convexmpc.study.steady_bound import schedule_references, steady_error_bound
 
     _refuse_existing("--json", args.json, args.force)
+    check_writable("--json", args.json)
     bound = steady_error_bound(schedule_references(TABLE3_SETPOINTS))
     print("least steady-state error at constant inputs, noise-free fine plant, paper Table 3 references:")
     print(bound.table())
@@ -313,6 +343,11 @@ def _steady_bound(args: argparse.Namespace) -> int:
 def _generate(args: argparse.Namespace) -> int:
     from convexmpc.study.identify import run_generate
 
+    check_count("--runs", args.runs)
+    check_seed("--seed", args.seed)
+    check_days("--prbs-days", args.prbs_days)
+    check_days("--constant-days", args.constant_days)
+    check_writable("--out", args.out, folder=True)
     ds = run_generate(
         args.out,
         profile=args.profile,
@@ -333,13 +368,24 @@ def _generate(args: argparse.Namespace) -> int:
 
 def _identify(args: argparse.Namespace) -> int:
     from convexmpc.study.identify import run_identify
+    from nn.architecture_sweep import check_address
 
+    check_count("--epochs", args.epochs)
+    check_count("--workers", args.workers)
+    check_seed("--seed", args.seed)
+    if args.dask is not None:
+        try:
+            check_address(args.dask)
+        except ConfigurationError as exc:
+            raise ConfigurationError(str(exc).replace("address: ", "--dask: ", 1)) from exc
+    check_writable("--out", args.out)
+    grid = None if args.hidden is None else [_hidden(h) for h in args.hidden]
     result, card = run_identify(
         args.data,
         args.out,
         profile=args.profile,
         epochs=args.epochs,
-        grid=None if args.hidden is None else [_hidden(h) for h in args.hidden],
+        grid=grid,
         lr_schedule=args.lr_schedule,
         seed=args.seed,
         workers=args.workers,
@@ -366,6 +412,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``convexmpc`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    install_notes()
     try:
         if args.command == "compare":
             return _compare(args)
@@ -380,13 +427,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "export-fmu":
             from plants.fmu.export import export_fmu
 
+            check_writable("--out", args.out)
             print(f"wrote {export_fmu(args.out, overwrite=args.force)}")
             return 0
     except ConvexMPCError as exc:
-        print(f"convexmpc: error: {exc}", file=sys.stderr)
+        message = " ".join(str(exc).split())  # one line
+        if args.command == "identify" and message.startswith("address: "):
+            message = "--dask: " + message[len("address: ") :]
+        print(f"convexmpc: error: {message}", file=sys.stderr)
         return 2
     except OSError as exc:  # disk full, permission denied, a folder where a file is expected, ...
-        print(f"convexmpc: error: {exc}", file=sys.stderr)
+        print(f"convexmpc: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     parser.error(f"unknown command {args.command}")  # pragma: no cover
     return 2  # pragma: no cover

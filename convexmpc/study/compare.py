@@ -58,11 +58,15 @@ def run_comparison(
 
 
 def format_table(results: Sequence[ControllerResult]) -> str:
-    """Plain-text table: our sse_mm and step times beside the paper's Table 5 (errors in mm, 3 decimals)."""
+    """Plain-text table: our sse_mm and step times beside the paper's Table 5 (errors in mm, 3 decimals).
+
+    ``fallbacks`` counts the steps whose QP failed, ``unconverged`` those on which an SQP
+    stopped at its iteration cap (``SolveStatus.MAX_ITER``).
+    """
     width = max([10, *(len(r.name) for r in results)])
     head = (
         f"{'controller':<{width}} {'sse_mm':>8} {'h1':>8} {'h2':>8} {'h3':>8} {'h4':>8} "
-        f"{'mean ms':>8} {'median ms':>9} {'p95 ms':>7} {'fallbacks':>9} {'paper sse_mm':>12} {'paper s':>8}"
+        f"{'mean ms':>8} {'median ms':>9} {'p95 ms':>7} {'fallbacks':>9} {'unconverged':>11} {'paper sse_mm':>12} {'paper s':>8}"
     )
     lines = [head, "-" * len(head)]
     for r in results:
@@ -70,7 +74,7 @@ def format_table(results: Sequence[ControllerResult]) -> str:
         tanks = " ".join(f"{v:8.3f}" for v in r.error.per_tank_mm)
         lines.append(
             f"{r.name:<{width}} {r.error.sse_mm:8.3f} {tanks} {r.timing.mean_ms:8.3f} {r.timing.median_ms:9.3f} "
-            f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} "
+            f"{r.timing.p95_ms:7.3f} {r.trajectory.fallbacks:9d} {r.trajectory.unconverged:11d} "
             f"{(f'{paper.sse_mm:.3f}' if paper else '-'):>12} {(f'{paper.step_s:.3f}' if paper else '-'):>8}"
         )
     return "\n".join(lines)
@@ -89,6 +93,7 @@ def result_to_json(r: ControllerResult) -> dict[str, object]:
         "step_ms_max": r.timing.max_ms,
         "steps": r.timing.count,
         "fallbacks": r.trajectory.fallbacks,
+        "unconverged": r.trajectory.unconverged,
         "paper_sse_mm": paper.sse_mm if paper else None,
         "paper_step_s": paper.step_s if paper else None,
     }

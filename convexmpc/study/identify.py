@@ -4,11 +4,16 @@
 (30 + 450 days of excitation, 100 epochs for each of the 9 networks).  The network that
 ships with the package (:func:`shipped_model_path`) was produced by
 ``convexmpc identify`` with the settings recorded in its card.
+
+Both workflows check their arguments before any long work (lengths finite, counts >= 1, no
+silent fallback to the profile for 0), settle what an interrupted earlier run left at
+their destinations (:func:`nn.dataset.recover_dataset`, :func:`nn.artifact.recover_artifact`,
+:func:`convexmpc.io.recover_files`), and name the data set in errors about it.
 """
 
 from __future__ import annotations
 
-import json
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -16,8 +21,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from convexmpc.errors import ConfigurationError
-from convexmpc.io import atomic_write_text
+from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.io import atomic_write_text, json_text, recover_files
 from nn.excitation import ExcitationSettings
 from nn.training import LRSchedule, TrainSettings
 from plants.fine_params import FineEffects
@@ -90,6 +95,29 @@ def _profile(name: str) -> Profile:
     return PROFILES[name]
 
 
+def _count(name: str, value: object, default: int) -> int:
+    """``value`` as an integer >= 1 (``default`` when None; 0 is an error, not "the default")."""
+    if value is None:
+        return default
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigurationError(f"{name}: expected an integer >= 1, got {value!r}")
+    return value
+
+
+def _seed(value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ConfigurationError(f"seed: expected an integer >= 0, got {value!r}")
+    return value
+
+
+def _days(name: str, value: object) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+        raise ConfigurationError(f"{name}: expected a finite length >= 0 days, got {value!r}")
+    return float(value)
+
+
 def run_generate(
     out: str | os.PathLike[str],
     *,
@@ -101,16 +129,27 @@ def run_generate(
     overwrite: bool = False,
     progress: bool = True,
 ) -> Any:
-    """Generate the identification data set of ``profile`` (lengths overridable) into the folder ``out``."""
+    """Generate the identification data set of ``profile`` (lengths overridable) into the folder ``out``.
+
+    Raises
+    ------
+    ConfigurationError
+        For an unknown profile, ``runs`` < 1, a negative ``seed``, a length that is not a
+        finite number of days >= 0 (all before any simulation), or an ``out`` that exists
+        (without ``overwrite``) or is not a data set.
+    """
     from nn.dataset import generate_dataset
 
     prof = _profile(profile)
+    n_runs = _count("runs", runs, prof.runs)
+    seed = _seed(seed)
+    prbs_days, constant_days = _days("prbs_days", prbs_days), _days("constant_days", constant_days)
     exc = prof.excitation
     if prbs_days is not None:
         exc = replace(exc, prbs_days=prbs_days)
     if constant_days is not None:
         exc = replace(exc, constant_days=constant_days)
-    return generate_dataset(data_simulator(), out, exc, runs=runs or prof.runs, seed=seed, overwrite=overwrite, progress=progress)
+    return generate_dataset(data_simulator(), out, exc, runs=n_runs, seed=seed, overwrite=overwrite, progress=progress)
 
 
 def run_identify(
@@ -133,27 +172,45 @@ def run_identify(
 
     Writes ``<out>.safetensors``, ``<out>.json`` (the card, with the profile and the sweep
     table) and ``<out>.sweep.json``.  Returns the sweep result and the card path.
+
+    Before any training: the settings are checked (``epochs`` and ``workers`` >= 1, no
+    silent fallback to the profile for 0), an interrupted earlier save at ``out`` is
+    completed and a data set an interrupted ``generate-data`` left aside is put back (both
+    logged), existing model files are refused without ``overwrite``, and the data set is
+    loaded and checked (hash, every row finite and plausible).  Errors about the data name
+    the data set.
     """
-    from nn.architecture_sweep import sweep
-    from nn.artifact import artifact_paths, save_network
-    from nn.dataset import load_dataset
+    from nn.architecture_sweep import check_address, sweep
+    from nn.artifact import artifact_paths, recover_artifact, save_network
+    from nn.dataset import load_dataset, recover_dataset
 
     prof = _profile(profile)
+    settings = replace(prof.train, seed=_seed(seed), epochs=_count("epochs", epochs, prof.train.epochs))
+    if lr_schedule is not None:
+        settings = replace(settings, lr_schedule=lr_schedule)
+    workers = _count("workers", workers, 2)
+    if address is not None:
+        address = check_address(address)
     stem = Path(out)
     paths = artifact_paths(stem)
     sweep_path = paths.card.with_name(paths.card.stem + ".sweep.json")
+    recover_artifact(stem)
+    recover_files([sweep_path])
+    recover_dataset(data)
     # before the (long) data check and sweep: every file this run would write
     existing = [p for p in (paths.weights, paths.card, sweep_path) if p.exists()]
     if existing and not overwrite:
         raise ConfigurationError(f"out: {existing[0]} exists ({stem} already holds a model); pass --force to replace it")
     sim = data_simulator()
     ds = load_dataset(data, plant_fingerprint=sim.fingerprint())
-    settings = replace(prof.train, seed=seed, epochs=epochs or prof.train.epochs)
-    if lr_schedule is not None:
-        settings = replace(settings, lr_schedule=lr_schedule)
-    result = sweep(
-        ds, grid=grid, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress
-    )
+    try:
+        result = sweep(
+            ds, grid=grid, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress
+        )
+    except (DimensionError, NotFiniteError, BoundsError) as exc:
+        if str(ds.path) in str(exc):
+            raise
+        raise type(exc)(f"data: the data set {ds.path}: {exc}") from exc
     best = result.selected
     saved = save_network(
         stem,
@@ -168,7 +225,8 @@ def run_identify(
         "profile": prof.name,
         "data": {"path": str(Path(data)), "rows": ds.rows, "hash": ds.data_hash, "excitation": ds.card.get("excitation")},
         "train_settings": {k: v for k, v in vars(settings).items()},
-        "sweep": json.loads(result.to_json()),
+        "sweep": result.to_dict(),
     }
-    atomic_write_text(sweep_path, json.dumps(record, indent=2, default=str) + "\n", overwrite=overwrite)
+    text = json_text(record, nonfinite="null", default=str, what=f"the sweep record {sweep_path}")
+    atomic_write_text(sweep_path, text, overwrite=overwrite)
     return result, saved.card

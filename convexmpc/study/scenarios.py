@@ -3,8 +3,10 @@
 Each named scenario of :data:`FAULT_SCENARIOS` puts faults (:mod:`plants.faults`) on the
 simulated plant over the paper's 12,000 s schedule; :func:`run_faults` runs every
 controller through every scenario and reports, per pair, the tracking error, the time the
-true levels spent outside the state bounds, the fallbacks taken, the readings that were
-missing, and the checks that no input left its bounds or was not finite.
+true levels spent outside the state bounds, the fallbacks taken, the SQP steps that stopped
+unconverged, the readings that were missing, and the checks that no input left its bounds
+or was not finite.  With ``workers`` the runs go to local processes that die with this one
+(:func:`convexmpc.processes.process_pool`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.io import atomic_write_text
+from convexmpc.processes import process_pool
 from convexmpc.sim.closed_loop import Trajectory, simulate
 from convexmpc.sim.metrics import steady_state_error, step_time_stats
 from convexmpc.sim.schedule import Schedule
@@ -35,6 +38,7 @@ __all__ = [
     "MARKERS",
     "FaultResult",
     "FaultScenario",
+    "check_markdown",
     "format_table",
     "make_fault_plant",
     "render_markdown",
@@ -148,6 +152,8 @@ class FaultResult:
         than :data:`BOUND_TOLERANCE` (samples after the first, ``dt`` each).
     fallbacks : int
         Steps on which the controller fell back (``SolveStatus.FALLBACK``).
+    unconverged : int
+        Steps on which an SQP stopped at its iteration cap (``SolveStatus.MAX_ITER``).
     dropouts : int
         Missing readings (sample, sensor) held at their last value by the loop.
     max_u_violation : float
@@ -168,6 +174,7 @@ class FaultResult:
     mean_error_mm: float
     outside_s: float
     fallbacks: int
+    unconverged: int
     dropouts: int
     max_u_violation: float
     nonfinite_inputs: int
@@ -214,6 +221,7 @@ def _run_one(
         mean_error_mm=float(np.abs(traj.x[1:] - traj.x_ref).mean()) * 1e3,
         outside_s=float(outside.sum()) * traj.dt,
         fallbacks=traj.fallbacks,
+        unconverged=traj.unconverged,
         dropouts=traj.dropouts,
         max_u_violation=float(excess[finite].max(initial=0.0)),
         nonfinite_inputs=int((~finite).sum()),
@@ -233,6 +241,7 @@ def run_faults(
     seed: int | None = 0,
     progress: bool = False,
     executor: Executor | None = None,
+    workers: int = 1,
 ) -> list[FaultResult]:
     """Run every controller through every scenario; one :class:`FaultResult` per pair, scenario by scenario.
 
@@ -254,24 +263,43 @@ def run_faults(
     progress
         Progress bar per run (serial runs only).
     executor
-        Runs the pairs in parallel (a process pool, a Dask client's executor); None: one after
-        another here.  Parallel runs share the cores, so their step times are not comparable.
+        Runs the pairs in parallel (a process pool, a Dask client's executor); None: as
+        ``workers`` says.  Parallel runs share the cores, so their step times are not comparable.
+    workers
+        Without ``executor``: 1 runs the pairs one after another here; more start that many
+        local processes that die with this one (:func:`convexmpc.processes.process_pool`).
 
     Raises
     ------
     ConfigurationError
-        For an unknown controller, scenario or plant.
+        For an unknown controller, scenario or plant, or ``workers`` < 1.
     """
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown or not controllers:
         raise ConfigurationError(f"controllers: unknown {unknown or 'none given'}; expected some of {sorted(CONTROLLERS)}")
     if plant_key not in FAULT_PLANTS:
         raise ConfigurationError(f"plant: unknown {plant_key!r} for the fault suite; expected one of {list(FAULT_PLANTS)}")
-    tasks = [(s, c, plant_key, horizon, schedule, seed) for s in _resolve(scenarios) for c in controllers]
-    if executor is None:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigurationError(f"workers: expected an integer >= 1, got {workers!r}")
+    tasks: list[_Task] = [(s, c, plant_key, horizon, schedule, seed) for s in _resolve(scenarios) for c in controllers]
+    if executor is None and workers == 1:
         return [_run_one(*t, progress) for t in tasks]
+    if executor is not None:
+        return _run_on(executor, tasks)
+    with process_pool(min(workers, len(tasks))) as pool:
+        return _run_on(pool, tasks)
+
+
+_Task = tuple[FaultScenario, str, str, int, Schedule | None, int | None]
+
+
+def _run_on(executor: Executor, tasks: Sequence[_Task]) -> list[FaultResult]:
     futures = [executor.submit(_run_one, *t, False) for t in tasks]
-    return [f.result() for f in futures]
+    try:
+        return [f.result() for f in futures]
+    finally:
+        for f in futures:  # an error in one run: the others that have not started are not started
+            f.cancel()
 
 
 _COLUMNS = (
@@ -281,6 +309,7 @@ _COLUMNS = (
     "mean err mm",
     "outside bounds s",
     "fallbacks",
+    "unconverged",
     "dropouts",
     "max u violation",
     "non-finite u",
@@ -299,6 +328,7 @@ def format_table(results: Sequence[FaultResult]) -> str:
             f"{r.mean_error_mm:.2f}",
             f"{r.outside_s:.0f}",
             str(r.fallbacks),
+            str(r.unconverged),
             str(r.dropouts),
             f"{r.max_u_violation:.3g}",
             str(r.nonfinite_inputs),
@@ -328,6 +358,7 @@ def results_to_json(results: Sequence[FaultResult]) -> list[dict[str, object]]:
             "mean_error_mm": r.mean_error_mm,
             "outside_bounds_s": r.outside_s,
             "fallbacks": r.fallbacks,
+            "unconverged": r.unconverged,
             "dropouts": r.dropouts,
             "max_u_violation": r.max_u_violation,
             "nonfinite_inputs": r.nonfinite_inputs,
@@ -358,20 +389,58 @@ def render_markdown(results: Sequence[FaultResult], *, command: str, plant_key: 
     return "\n".join(lines) + "\n"
 
 
+def check_markdown(path: str | Path, *, overwrite: bool = False, option: str = "path") -> None:
+    """Refuse, before any run, a markdown target :func:`write_markdown` would not write.
+
+    Raises
+    ------
+    ConfigurationError
+        If ``path`` exists and ``overwrite`` is false, cannot be read as UTF-8 text, or holds
+        the :data:`MARKERS` unpaired (one without the other, the end before the start, or
+        either twice): the generated block's place is ambiguous, and replacing the whole file
+        would lose its hand-written text.  The message names ``option`` and the file.
+    """
+    target = Path(path)
+    if not target.exists():
+        return
+    if not overwrite:
+        raise ConfigurationError(f"{option}: {target} exists; pass overwrite=True (--force on the command line) to replace it")
+    _markers(target, option)
+
+
+def _markers(target: Path, option: str) -> tuple[str, int, int] | None:
+    """The text of ``target`` and the positions of its two markers; None if it holds neither."""
+    try:
+        old = target.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigurationError(f"{option}: {target} cannot be read as UTF-8 text ({exc})") from exc
+    counts = [old.count(m) for m in MARKERS]
+    if counts == [0, 0]:
+        return None
+    start, end = old.find(MARKERS[0]), old.find(MARKERS[1])
+    if counts != [1, 1] or not start < end:
+        raise ConfigurationError(
+            f"{option}: {target} holds {counts[0]} '{MARKERS[0]}' and {counts[1]} '{MARKERS[1]}'"
+            f"{' (the end first)' if counts == [1, 1] else ''}; expected one of each, start first, around the "
+            "generated table: fix the markers (or remove them to have the whole file replaced); the file is unchanged"
+        )
+    return old, start, end
+
+
 def write_markdown(path: str | Path, block: str, *, overwrite: bool = False) -> Path:
     """Write the generated ``block`` to ``path``, atomically.
 
     A new file is the block alone.  An existing file is replaced only with ``overwrite``;
     when it holds the two :data:`MARKERS`, only the text from the first to the second is
-    replaced, so hand-written text around the table survives a refresh.
+    replaced, so hand-written text around the table survives a refresh.  A file holding
+    them unpaired is refused and left as it is (see :func:`check_markdown`).
     """
     target = Path(path)
+    check_markdown(target, overwrite=overwrite)
     if target.exists():
-        if not overwrite:
-            raise ConfigurationError(f"path: {target} exists; pass overwrite=True (--force on the command line) to replace it")
-        old = target.read_text(encoding="utf-8")
-        start, end = old.find(MARKERS[0]), old.find(MARKERS[1])
-        if 0 <= start < end:
+        found = _markers(target, "path")
+        if found is not None:
+            old, start, end = found
             tail = old[end + len(MARKERS[1]) :]
             block = old[:start] + block.rstrip("\n") + (tail if tail.startswith("\n") else "\n" + tail)
     return atomic_write_text(target, block, overwrite=True)

@@ -2,6 +2,13 @@
 
 As in the paper (section 5.3), the FMU is paused every ``dt``: the master sets the inputs,
 calls ``doStep(t, dt)``, and reads the outputs.  Inputs and outputs are mapped by name.
+
+Whatever fails inside the FMU (a binary that does not load, a slave that raises during
+instantiation, initialisation or a step, a value that cannot be read) raises a
+:mod:`convexmpc.errors` exception naming the ``.fmu`` file (never the temporary folder it
+was extracted to), with the FMU's own last error message when it logged one.  The true
+levels are returned as read; :func:`convexmpc.simulate` stops a run whose true levels are
+not finite, naming the FMU and the time.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,6 +31,30 @@ __all__ = ["FMUPlant"]
 
 FloatArray = NDArray[np.float64]
 ParamValue = float | int | bool | str
+
+#: FMI 2.0 status codes of the log messages kept for error messages (fmi2Error, fmi2Fatal).
+_ERROR_STATUS = (3, 4)
+
+
+def _collecting_callbacks(messages: list[str]) -> Any:
+    """Callbacks for fmpy whose logger keeps the FMU's error messages in ``messages`` (never prints)."""
+    import fmpy.fmi2 as fmi2
+
+    def logger(component: object, instance: bytes, status: int, category: bytes, message: bytes) -> None:
+        if status in _ERROR_STATUS and message:
+            text = message.decode("utf-8", "replace").strip()
+            messages.append(" ".join(text.split())[:400])  # one line, bounded
+
+    callbacks = fmi2.fmi2CallbackFunctions()
+    callbacks.logger = fmi2.fmi2CallbackLoggerTYPE(logger)
+    callbacks.allocateMemory = fmi2.defaultCallbacks.allocateMemory
+    callbacks.freeMemory = fmi2.defaultCallbacks.freeMemory
+    return callbacks
+
+
+def _without(text: str, folder: str) -> str:
+    """``text`` with the temporary extraction ``folder`` left out of the paths it names."""
+    return text.replace(folder + os.sep, "").replace(folder, "<fmu>") if folder else text
 
 
 class FMUPlant:
@@ -123,6 +155,8 @@ class FMUPlant:
         self._vr_meas = [self._vars[n].valueReference for n in self._measured]
         self._fmu = None
         self._unzipdir = ""
+        self._messages: list[str] = []
+        self._callbacks = _collecting_callbacks(self._messages)
         unzipdir = tempfile.mkdtemp(prefix="convexmpc_fmu_")
         try:
             extract(str(self.path), unzipdir=unzipdir)
@@ -154,6 +188,11 @@ class FMUPlant:
         return self._u_max
 
     @property
+    def name(self) -> str:
+        """How errors name this plant: ``FMU <path>``."""
+        return f"FMU {self.path}"
+
+    @property
     def time(self) -> float:
         """Simulated time since the last :meth:`reset`, seconds."""
         return self._t
@@ -168,24 +207,44 @@ class FMUPlant:
         if not np.isfinite(x0a).all():
             raise NotFiniteError("x0: expected finite values")
         self._free()
-        fmu = FMU2Slave(
-            guid=self._md.guid,
-            unzipDirectory=self._unzipdir,
-            modelIdentifier=self._md.coSimulation.modelIdentifier,
-            instanceName="convexmpc_plant",
-        )
-        fmu.instantiate()
-        self._fmu = fmu
-        fmu.setupExperiment(startTime=0.0)
+        self._messages.clear()
         values: dict[str, ParamValue] = dict(self._parameters)
         if self._initial is not None:
             values.update(zip(self._initial, (float(v) for v in x0a), strict=True))
         if self._seed_parameter is not None and seed is not None:
             values[self._seed_parameter] = int(seed)
-        for name, value in values.items():
-            self._set(name, value)
-        fmu.enterInitializationMode()
-        fmu.exitInitializationMode()
+        cwd = os.getcwd()
+        try:
+            fmu = FMU2Slave(
+                guid=self._md.guid,
+                unzipDirectory=self._unzipdir,
+                modelIdentifier=self._md.coSimulation.modelIdentifier,
+                instanceName="convexmpc_plant",
+            )
+        except Exception as exc:  # fmpy raises a bare Exception naming the extracted binary
+            os.chdir(cwd)  # fmpy changes into the binary's folder to load it, and stays there when that fails
+            raise ConfigurationError(
+                f"path: the FMU {self.path} has no binary that loads on this platform "
+                f"(corrupt, or built for another system): {_without(str(exc), self._unzipdir)}"
+            ) from exc
+        try:
+            fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+        except Exception as exc:
+            fmu.freeLibrary()
+            raise SolverError(f"FMU {self.path}: instantiation failed{self._why(exc)}") from exc
+        self._fmu = fmu
+        try:
+            fmu.setupExperiment(startTime=0.0)
+            for name, value in values.items():
+                self._set(name, value)
+            fmu.enterInitializationMode()
+            fmu.exitInitializationMode()
+        except ConfigurationError:
+            self._free()
+            raise
+        except Exception as exc:  # FMICallException: the slave raised or returned an error
+            self._free()
+            raise SolverError(f"FMU {self.path}: initialisation failed{self._why(exc)}") from exc
         self._t = 0.0
 
     def advance(self, u: ArrayLike) -> None:
@@ -194,20 +253,32 @@ class FMUPlant:
         ua = np.asarray(u, dtype=np.float64)
         if ua.shape != (self.nu,):
             raise DimensionError(f"u: expected shape ({self.nu},), got {ua.shape}")
-        fmu.setReal(self._vr_in, [float(v) for v in ua])
         try:
+            fmu.setReal(self._vr_in, [float(v) for v in ua])
             fmu.doStep(currentCommunicationPoint=self._t, communicationStepSize=self._dt)
         except Exception as exc:  # fmpy raises FMICallException on fmi2Error/fmi2Discard
-            raise SolverError(f"FMU {self.path.name}: doStep at t={self._t} s failed ({exc})") from exc
+            raise SolverError(f"FMU {self.path}: doStep at t = {self._t:g} s failed{self._why(exc)}") from exc
         self._t += self._dt
 
     def true_state(self) -> FloatArray:
         """Values of the ``outputs``."""
-        return np.array(self._require().getReal(self._vr_out), dtype=np.float64)
+        return self._read(self._vr_out, "the true-level outputs")
 
     def measure(self) -> FloatArray:
         """Values of the ``measured`` outputs."""
-        return np.array(self._require().getReal(self._vr_meas), dtype=np.float64)
+        return self._read(self._vr_meas, "the measured outputs")
+
+    def _read(self, refs: list[int], what: str) -> FloatArray:
+        fmu = self._require()
+        try:
+            return np.array(fmu.getReal(refs), dtype=np.float64)
+        except Exception as exc:
+            raise SolverError(f"FMU {self.path}: reading {what} at t = {self._t:g} s failed{self._why(exc)}") from exc
+
+    def _why(self, exc: BaseException) -> str:
+        """`` (the FMU's last error message, or the exception)`` for an error message."""
+        detail = self._messages[-1] if self._messages else str(exc)
+        return f" ({_without(detail, self._unzipdir)})" if detail else ""
 
     # ---- lifecycle ---------------------------------------------------------------------
     def close(self) -> None:
@@ -237,11 +308,13 @@ class FMUPlant:
 
     def _free(self) -> None:
         if self._fmu is not None:
+            fmu, self._fmu = self._fmu, None
             try:
-                self._fmu.terminate()
+                fmu.terminate()
+            except Exception:  # a slave that failed cannot always terminate; free it anyway
+                pass
             finally:
-                self._fmu.freeInstance()
-                self._fmu = None
+                fmu.freeInstance()
 
     def _set(self, name: str, value: ParamValue) -> None:
         fmu = self._require()
