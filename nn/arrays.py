@@ -207,7 +207,7 @@ def check_rows(
                 r, c = np.argwhere(~finite)[0]
                 raise NotFiniteError(
                     f"data: {what} holds a non-finite value in row {start + int(r)}: {label} column {cols[int(c)]} = "
-                    f"{block[r, c]!r}; regenerate it or drop the row"
+                    f"{float(block[r, c])!r}; regenerate it or drop the row"
                 )
             if plausible is None:
                 continue
