@@ -244,19 +244,33 @@ def _run_job(job: _Job) -> TrainResult:
     return job.trainer(job.inputs.open(), job.targets.open(), architecture=job.architecture, settings=job.settings)
 
 
-#: What a Dask scheduler address looks like: ``[protocol://]host:port``.
-_ADDRESS = re.compile(r"(?:(?:tcp|tls|inproc|ucx|ws|wss)://)?\[?[A-Za-z0-9_.:-]+\]?:\d{1,5}")
+#: ``host:port`` of a Dask scheduler address (a name, an IPv4 address, or an IPv6 one in brackets).
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
+#: Network schemes of distributed's comms (``inproc://`` addresses are in-process, any text after the scheme).
+_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")
 #: Seconds to connect to a Dask scheduler (and to try again once it is lost).
 DASK_TIMEOUT = 10.0
 
 
 def check_address(address: str) -> str:
-    """``address`` if it looks like a Dask scheduler address (``tcp://host:port``), else ConfigurationError."""
-    if not isinstance(address, str) or not _ADDRESS.fullmatch(address.strip()):
+    """``address`` (stripped) if it is a Dask scheduler address (``[tcp://]host:port``, ``inproc://...``).
+
+    Raises
+    ------
+    ConfigurationError
+        Naming ``address``, for anything else (``'not an address'``, a missing port, an unknown scheme).
+    """
+    text = address.strip() if isinstance(address, str) else ""
+    scheme, rest = text.split("://", 1) if "://" in text else ("tcp", text)
+    match = _HOST_PORT.fullmatch(rest)
+    ok = (scheme == "inproc" and bool(rest)) or (
+        scheme in _SCHEMES and match is not None and 0 < int(match.group(2)) <= 65535
+    )
+    if not ok:
         raise ConfigurationError(
             f"address: expected a Dask scheduler address such as tcp://127.0.0.1:8786 (protocol://host:port), got {address!r}"
         )
-    return address.strip()
+    return text
 
 
 def _dask_executor(address: str) -> tuple[Executor, Any]:

@@ -206,8 +206,8 @@ def check_rows(
             if not finite.all():
                 r, c = np.argwhere(~finite)[0]
                 raise NotFiniteError(
-                    f"data: {what} holds a non-finite value in row {start + int(r)}: {label} column {cols[int(c)]} = "
-                    f"{float(block[r, c])!r}; regenerate it or drop the row"
+                    f"data: the first of the rows of {what} with a non-finite value is row {start + int(r)}: "
+                    f"{label} column {cols[int(c)]} = {float(block[r, c])!r}; regenerate it or drop the row"
                 )
             if plausible is None:
                 continue
@@ -216,9 +216,9 @@ def check_rows(
             if bad.any():
                 r, c = np.argwhere(bad)[0]
                 raise BoundsError(
-                    f"data: {what} holds an implausible value in row {start + int(r)}: {label} column {cols[int(c)]} = "
-                    f"{block[r, c]:.6g}, outside [{lo[c]:.6g}, {hi[c]:.6g}] (the plant's bounds recorded in its card, "
-                    "with a margin); regenerate it or drop the row"
+                    f"data: the first of the rows of {what} with an implausible value is row {start + int(r)}: "
+                    f"{label} column {cols[int(c)]} = {block[r, c]:.6g}, outside [{lo[c]:.6g}, {hi[c]:.6g}] (the plant's "
+                    "bounds recorded in its card, with a margin); regenerate it or drop the row"
                 )
 
 

@@ -109,4 +109,3 @@ def install_notes() -> None:
     if _NOTES not in logger.handlers:
         logger.addHandler(_NOTES)
     logger.setLevel(logging.INFO)
-    logger.propagate = False
