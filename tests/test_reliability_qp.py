@@ -123,3 +123,16 @@ def test_nlmpc_with_nan_jacobians_falls_back_quietly(capfd: pytest.CaptureFixtur
     model.broken = False
     assert ctrl.step(x, x, u).status is SolveStatus.SOLVED
     _quiet(capfd)
+
+
+@pytest.mark.parametrize("key", ["lmpc", "ltv", "nlmpc", "nnmpc"])
+def test_a_normal_closed_loop_prints_nothing(key: str, capfd: pytest.CaptureFixture[str]) -> None:
+    from convexmpc import simulate
+    from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
+    from convexmpc.study.registry import CONTROLLERS, make_plant, prediction_model
+
+    model = prediction_model()
+    schedule = schedule_from_levels(model, [(150.0, 0.65, 0.65), (300.0, 0.5, 0.75)])
+    traj = simulate(make_plant("fine"), CONTROLLERS[key][1](model, 5), schedule, PAPER_X0)
+    assert traj.fallbacks == 0
+    _quiet(capfd)
