@@ -31,7 +31,7 @@ import re
 import secrets
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any, Literal
 
@@ -84,13 +84,16 @@ def _umask() -> int:
 
 
 def lock_fd(fd: int) -> None:
-    """Hold an exclusive :func:`fcntl.flock` on ``fd`` until it is closed (no-op without fcntl)."""
+    """Hold an exclusive :func:`fcntl.flock` on ``fd`` until it is closed (best effort: no-op without fcntl or locks)."""
     if fcntl is not None:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # a file system without locks (some NFS): recovery then sees "locked" and keeps the file
+            pass
 
 
 def is_locked(path: Path) -> bool:
-    """True if a live process holds :func:`lock_fd` on ``path`` (a file or a folder)."""
+    """True if a live process holds :func:`lock_fd` on ``path`` (a file or a folder), or locks cannot be taken there."""
     if fcntl is None:  # pragma: no cover
         return False
     try:
@@ -369,17 +372,8 @@ def atomic_write_files(files: Mapping[str | os.PathLike[str], bytes], *, overwri
 @contextmanager
 def _staged_all(items: Sequence[tuple[Path, bytes]]) -> Iterator[list[Path]]:
     """Every ``(target, data)`` staged (see :func:`_staged`), for the length of the block."""
-    staged: list[Path] = []
-    closers = []
-    try:
-        for target, data in items:
-            cm = _staged(target, data)
-            staged.append(cm.__enter__())
-            closers.append(cm)
-        yield staged
-    finally:
-        for cm in reversed(closers):
-            cm.__exit__(None, None, None)
+    with ExitStack() as stack:
+        yield [stack.enter_context(_staged(target, data)) for target, data in items]
 
 
 # ---- recovery -----------------------------------------------------------------------------------

@@ -15,6 +15,10 @@ Once the workers are gone the resource tracker reads end-of-file on its pipe and
 by itself.  The workers are started with ``spawn`` (no copy of the parent's threads and
 locks), so scripts need the usual ``if __name__ == "__main__":`` guard.
 
+The kernel's death signal follows the *thread* that started a worker (``man 2 prctl``):
+create and use a pool from one thread, which stays alive while the pool is in use (the
+toolkit's pools live inside one call: :func:`nn.architecture_sweep.sweep`, :func:`convexmpc.study.scenarios.run_faults`).
+
 Dask: the worker processes of a ``distributed.LocalCluster`` are watched by Dask itself
 (each holds a pipe to its nanny and exits when the pipe closes); the toolkit starts no
 Dask cluster of its own, it connects to one (``address``).
