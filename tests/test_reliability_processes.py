@@ -200,3 +200,17 @@ def test_identify_rerun_completes_a_save_killed_between_its_renames(
     assert err[-1].startswith("convexmpc: error: out: ") and "--force" in err[-1]
     assert sorted(os.listdir(stem.parent)) == ["fnn.json", "fnn.safetensors", "fnn.sweep.json"]
     assert load_network(stem, plant_fingerprint=fingerprint, dt=5.0)[1].data_hash == "new"
+
+
+def test_fault_suite_on_worker_processes_gives_the_serial_results() -> None:
+    from convexmpc.study.benchmark import schedule_from_levels
+    from convexmpc.study.registry import prediction_model
+    from convexmpc.study.scenarios import run_faults
+
+    schedule = schedule_from_levels(prediction_model(), [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    args = (["lmpc"], ["leak"], "torricelli")
+    serial = run_faults(*args, schedule=schedule)
+    parallel = run_faults(*args, schedule=schedule, workers=2)
+    assert [(r.scenario, r.sse_mm, r.fallbacks, r.unconverged) for r in parallel] == [
+        (r.scenario, r.sse_mm, r.fallbacks, r.unconverged) for r in serial
+    ]
