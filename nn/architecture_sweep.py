@@ -263,9 +263,7 @@ def check_address(address: str) -> str:
     text = address.strip() if isinstance(address, str) else ""
     scheme, rest = text.split("://", 1) if "://" in text else ("tcp", text)
     match = _HOST_PORT.fullmatch(rest)
-    ok = (scheme == "inproc" and bool(rest)) or (
-        scheme in _SCHEMES and match is not None and 0 < int(match.group(2)) <= 65535
-    )
+    ok = (scheme == "inproc" and bool(rest)) or (scheme in _SCHEMES and match is not None and 0 < int(match.group(2)) <= 65535)
     if not ok:
         raise ConfigurationError(
             f"address: expected a Dask scheduler address such as tcp://127.0.0.1:8786 (protocol://host:port), got {address!r}"

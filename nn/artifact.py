@@ -353,8 +353,7 @@ def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
     if digest != card.weights_sha256:
         raise ArtifactError(
             f"path: weights file {path} has sha256 {digest[:16]}..., the card records {card.weights_sha256[:16]}...: "
-            "the file was modified, truncated or belongs to another card; re-save the network"
-            + _interrupted_save(_paths(path))
+            "the file was modified, truncated or belongs to another card; re-save the network" + _interrupted_save(_paths(path))
         )
     try:
         if card.weights_format == "safetensors":

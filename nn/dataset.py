@@ -292,9 +292,7 @@ def load_dataset(path: str | os.PathLike[str], *, plant_fingerprint: str | None 
             if asides
             else ""
         )
-        raise ConfigurationError(
-            f"path: {folder} {what}; expected a data-set folder (inputs.npy, targets.npy, card.json){hint}"
-        )
+        raise ConfigurationError(f"path: {folder} {what}; expected a data-set folder (inputs.npy, targets.npy, card.json){hint}")
     card_path = folder / "card.json"
     card = _read_card(card_path)
     rows = card["rows"]
