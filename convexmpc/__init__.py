@@ -34,10 +34,12 @@ from convexmpc.errors import (
 )
 
 if TYPE_CHECKING:
+    from convexmpc.control.constraints import LinearConstraint
     from convexmpc.control.lmpc import LMPC
     from convexmpc.control.ltvmpc import LTVMPC
     from convexmpc.control.nlmpc import NLMPC, SQPController
     from convexmpc.control.nnmpc import NNMPC
+    from convexmpc.control.persistence import load_controller
     from convexmpc.control.problem import MPCProblem, SoftConstraints
     from convexmpc.control.solution import Solution, SolveStatus
     from convexmpc.control.sparse_qp import Multipliers
@@ -46,9 +48,13 @@ if TYPE_CHECKING:
     from convexmpc.estimation.offset_free import OffsetFreeMPC
     from convexmpc.qp.osqp_backend import OSQPSettings
     from convexmpc.sim.closed_loop import Trajectory, simulate
+    from convexmpc.sim.references import ReferenceTrajectory
     from convexmpc.sim.schedule import Schedule, Segment
 
 _EXPORTS = {
+    "LinearConstraint": "convexmpc.control.constraints",
+    "load_controller": "convexmpc.control.persistence",
+    "ReferenceTrajectory": "convexmpc.sim.references",
     "LMPC": "convexmpc.control.lmpc",
     "LTVMPC": "convexmpc.control.ltvmpc",
     "NLMPC": "convexmpc.control.nlmpc",
@@ -82,12 +88,14 @@ __all__ = [
     "DimensionError",
     "DisturbanceEKF",
     "EstimatorSettings",
+    "LinearConstraint",
     "MPCProblem",
     "MissingDependencyError",
     "Multipliers",
     "NotFiniteError",
     "OSQPSettings",
     "OffsetFreeMPC",
+    "ReferenceTrajectory",
     "SQPController",
     "SQPSettings",
     "Schedule",
@@ -98,6 +106,7 @@ __all__ = [
     "SolverError",
     "Trajectory",
     "WeightError",
+    "load_controller",
     "simulate",
 ]
 

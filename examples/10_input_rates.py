@@ -27,5 +27,6 @@ for name, ctrl in (
         u_last = sol.u
         x = plant.step(x, sol.u)
     print(
-        f"{name:26s} largest |du| = {largest:.3f} m³/h, total movement {moves:6.2f} m³/h, |h - h_ref| = {np.abs(x - x_ref).max() * 1e3:5.2f} mm"
+        f"{name:26s} largest |du| = {largest:.3f} m³/h, total movement {moves:6.2f} m³/h, "
+        f"|h - h_ref| = {np.abs(x - x_ref).max() * 1e3:5.2f} mm"
     )

@@ -2,7 +2,7 @@
 
 ``LinearConstraint(E, F, lower, upper, soft, stages)`` keeps ``lower <= E x_k + F u_k <= upper``
 on the horizon: here the total level of the two upper tanks stays below 1.15 m (a safety
-margin against overflow, which the set-point itself would break), first as a hard constraint,
+margin, which the set-point itself would break), first as a hard constraint,
 then softened (an exact penalty: met whenever it can be).  Then a double integrator must end
 its horizon at rest at the target (``terminal="equality"``): x_N equals the steady target.
 Run: ``python examples/11_polytopes_and_terminal_sets.py``
@@ -20,7 +20,7 @@ for name, ctrl in (
     ("hard", LMPC(plant, constraints=[upper_tanks])),
     ("soft", LMPC(plant, constraints=[LinearConstraint(E=[[1.0, 1.0, 0.0, 0.0]], upper=1.15, soft=2e3)])),
 ):
-    x, worst = np.full(4, 0.6), 0.0
+    x, worst = np.full(4, 0.5), 0.0  # h1 + h2 = 1.0 m: inside the constraint at start
     for _ in range(600):
         sol = ctrl.step(x, x_ref, u_ref)
         x = plant.step(x, sol.u)

@@ -20,6 +20,21 @@ EXPECTED = {
     "05_bring_your_own_plant.py": [r"final angle 60\.0\d deg \(target 60\), status solved"],
     "06_train_small_network.py": [r"one-step MSE: train \d\.\d\de-0[5-7]", r"network\s+open-loop MSE after 1 step"],
     "07_nn_mpc.py": [r"NN-MPC \(shipped network\)\s+sse =\s+\d+\.\d\d mm .* fallbacks 0"],
+    "09_outputs_and_targets.py": [
+        r"T set-point 330\.0 K: T = 330\.00 K.*exact True",
+        r"T set-point 500\.0 K: .*exact False, reference outside True",
+    ],
+    "10_input_rates.py": [r"\|du\| <= 0\.2\s+largest \|du\| = 0\.200 m³/h"],
+    "11_polytopes_and_terminal_sets.py": [
+        r"hard h1 \+ h2 <= 1\.15 m: largest h1 \+ h2 = 1\.1[0-4]\d\d m",
+        r"double integrator from -3 m: x_N = \[ ?-?0\. +-?0\.\]",
+    ],
+    "12_previews_disturbances_online.py": [
+        r"preview False: the pumps start to move at t = 1000 s",
+        r"preview True : the pumps start to move at t =  9\d\d s",
+        r"measured, d=\s+offset of h1, h2 after 2000 s: \[ ?-?0\.\d+ +-?0\.\d+\] mm",
+        r"Q = diag\(10, 10, 0\.1, 0\.1\).*status solved",
+    ],
     "08_offset_free.py": [
         r"target=setpoints\s+sse =\s+\d+\.\d\d mm\s+per tank \(mm\): h1\s+0\.00\s+h2\s+0\.00",
         r"target=references-l1\s+sse =\s+(?P<l1>\d+\.\d\d) mm",

@@ -298,8 +298,11 @@ class _Merit:
             while True:
                 cost_t = self.cost(Xt, Ut, St)
                 phit = cost_t.value + mu * np.abs(Xt[1:] - ft).sum()
-                if dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha:
+                finite = bool(np.isfinite(phit))  # a model evaluation that overflowed is never accepted
+                if finite and (dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha):
                     break
+                if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
+                    return _Step(point=at, alpha=0.0, prediction=lin[0], previous=lin)
                 alpha *= 0.5
                 Xt, Ut, St = Xg + alpha * dX, Ug + alpha * dU, Sg + alpha * dS
                 ft = self.predict(Xt[:-1], Ut)
@@ -341,7 +344,29 @@ def solve_sqp(
     first_linearization
         Called with ``A_0`` of the first linearisation, before the first QP is sent to the
         solver (the controller writes its terminal weight).
+
+    Notes
+    -----
+    Model evaluations at trial points that overflow (an exponential far outside the
+    operating range) give a non-finite merit: the line search shortens the step, and where
+    no point along it is finite the iteration stops at the last good iterate (``MAX_ITER``).
+    Floating-point warnings of those evaluations are silenced.
     """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _iterate(qp, linearize, predict, cost, guess, settings, d, first_linearization)
+
+
+def _iterate(
+    qp: SQPSubproblem,
+    linearize: Linearize,
+    predict: Callable[[FloatArray, FloatArray], FloatArray],
+    cost: Callable[[FloatArray, FloatArray, FloatArray], CostEvaluation],
+    guess: Iterate,
+    settings: SQPSettings,
+    d: FloatArray,
+    first_linearization: Callable[[FloatArray], None] | None,
+) -> SQPOutcome:
+    """The iterations of :func:`solve_sqp`."""
     s = settings
     Xg, Ug, Sg = guess.X, guess.U, guess.S
     total_iter = 0
@@ -376,6 +401,9 @@ def solve_sqp(
         # the full step, linearised there: needed by the merit function and by the next QP
         lin_t = linearize(Xg[:-1] + dX[:-1], Ug + dU)
         step = merit.search(Iterate(Xg, Ug, Sg), Iterate(dX, dU, dS), lin, lin_t, 2.0 * qp.dynamics_duals(res.y))
+        if step.alpha == 0.0:  # the model overflowed along the whole step: stop at the last good iterate
+            status = SolveStatus.MAX_ITER
+            break
         Xg, Ug, Sg = step.point.X, step.point.U, step.point.S
         alpha = step.alpha
         used = damping
