@@ -95,7 +95,7 @@ def test_step_not_finite(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], arg: s
 
 
 @pytest.mark.parametrize("h", [1.5, 0.1])
-def test_step_x_ref_outside_state_bounds_is_tracked_and_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
+def test_step_x_ref_outside_bounds_is_tracked_and_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
     """DESIGN's reference policy: a finite reference outside the bounds is accepted, tracked within them, flagged."""
     xr, ur = refs
     bad = xr.copy()

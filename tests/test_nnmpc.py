@@ -153,3 +153,34 @@ def test_model_target_never_fails_mid_run() -> None:
     traj = simulate(FinePlant(), NNMPC(model, target="model", controlled=(0, 1)), sched, PAPER_X0)
     assert np.isfinite(traj.x).all()
     assert (traj.u >= model.u_min).all() and (traj.u <= model.u_max).all()
+
+
+def test_nnmpc_with_outputs_rates_and_a_polytope_is_a_fixed_point_of_the_cvxpy_formulation(small_model: NetworkModel) -> None:
+    """The SQP on the network handles every feature of the problem: its plan is the QP's solution on its own linearisation."""
+    from convexmpc import LinearConstraint, SolveStatus
+    from convexmpc.control.cvxpy_formulation import CvxpyMPC
+    from convexmpc.model.protocol import step_and_jacobians
+
+    C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+    ctrl = NNMPC(
+        small_model,
+        outputs=C,
+        Q=np.eye(2),
+        du_weight=0.1 * np.eye(2),
+        du_min=-0.5,
+        du_max=0.5,
+        constraints=[LinearConstraint(E=[[1.0, 1.0, 0.0, 0.0]], upper=1.2)],
+    )
+    x = np.full(4, 0.6)
+    for _ in range(3):
+        sol = ctrl.step(x, [0.5, 0.75])
+        assert sol.status is SolveStatus.SOLVED
+        f, A, B = step_and_jacobians(small_model, sol.X[:-1], sol.U)
+        c = f - np.einsum("kij,kj->ki", A, sol.X[:-1]) - np.einsum("kij,kj->ki", B, sol.U)
+        refs = ctrl.qp.references
+        ref = CvxpyMPC(ctrl.problem).solve(
+            x, refs.y, refs.u, A, B, c, ctrl.terminal_weight, x_terminal=refs.x_terminal, u_prev=refs.u_prev
+        )
+        np.testing.assert_allclose(sol.U, ref.U, rtol=0, atol=5e-5)
+        assert (sol.X[1:, 0] + sol.X[1:, 1]).max() <= 1.2 + 1e-6
+        x = small_model.step(x, sol.u)

@@ -434,3 +434,69 @@ def test_nonlinear_setpoint_fallback_is_the_closest_steady_state() -> None:
         j = float(((xs[:2] - r) ** 2).sum())
         jo = _slsqp_setpoint_fallback(MODEL, r, d)
         assert jo - 1e-9 <= j <= jo + 1e-9, (r, j, jo)
+
+
+# --------------------------------------------------------------------------------------
+# partial measurement: y = C_m x, output matrix in the filter, disturbance models
+# --------------------------------------------------------------------------------------
+LEVELS_ONLY = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize("make", [LMPC, LTVMPC, NLMPC], ids=["LMPC", "LTV-MPC", "NLMPC"])
+def test_offset_free_with_only_h1_h2_measured_on_the_fine_plant(make) -> None:  # type: ignore[no-untyped-def]
+    """Two sensors (h1, h2), input disturbances: the levels reach their set-points on the fine plant."""
+    ctrl = OffsetFreeMPC(make(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0, 1))
+    assert ctrl.disturbance_model.kind == "input" and ctrl.target_mode == "outputs"
+    plant = FinePlant(effects=FineEffects.noise_free())
+    plant.reset(np.full(4, 0.6))
+    for _ in range(1200):  # 6000 s at one set-point
+        sol = ctrl.step(plant.measure()[:2], [0.5, 0.75])
+        plant.advance(sol.u)
+    np.testing.assert_allclose(plant.true_state()[:2], [0.5, 0.75], rtol=0, atol=1e-5)  # < 0.01 mm
+    assert sol.target_exact
+
+
+def test_partial_measurement_checks_observability() -> None:
+    with pytest.raises(ConfigurationError, match=r"not observable|disturbances"):
+        OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0,))  # one sensor, two input disturbances
+    with pytest.raises(ConfigurationError, match="state disturbance"):
+        OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0, 1), disturbance="state")
+    with pytest.raises(ConfigurationError, match="outputs"):
+        OffsetFreeMPC(LMPC(MODEL), measured=(0, 1), target="setpoints")
+
+
+def test_output_disturbance_model_is_offset_free_when_the_target_stays_inside() -> None:
+    ctrl = OffsetFreeMPC(NLMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0, 1), disturbance="output")
+    plant = BiasedPumps()
+    x = np.full(4, 0.6)
+    for _ in range(1000):
+        sol = ctrl.step(x[:2], [0.6, 0.6])
+        x = plant.step(x, sol.u)
+    assert ctrl.disturbance_model.kind == "output"
+    np.testing.assert_allclose(x[:2], [0.6, 0.6], rtol=0, atol=1e-6)
+
+
+def test_filter_with_an_output_matrix_equals_the_kalman_filter_by_hand() -> None:
+    """The EKF on an affine model with y = C_m x: one step against the textbook formulas."""
+    from convexmpc.estimation.kalman import DisturbanceModel
+
+    pred = LMPC(MODEL).prediction_model()
+    dm = DisturbanceModel.of(4, (0, 1), "output")
+    settings = EstimatorSettings(state_noise=[1e-8, 2e-8, 3e-8, 4e-8], measurement_noise=[1e-6, 4e-6], relative=False)
+    ekf = DisturbanceEKF(pred, settings, dm, x_guess=[0.6, 0.6, 0.5, 0.5])
+    ekf.correct([0.61, 0.59])
+    z0, P0 = np.r_[ekf.x_hat, ekf.d_hat], ekf.covariance
+    assert np.allclose(z0[:2], [0.61, 0.59]) and np.allclose(z0[2:4], [0.5, 0.5])  # unmeasured: from the guess
+    u = np.array([1.6, 1.9])
+    ekf.predict(u)
+    A, B = pred.A, pred.B
+    F = np.block([[A, np.zeros((4, 2))], [np.zeros((2, 4)), np.eye(2)]])
+    Qw = np.diag([1e-8, 2e-8, 3e-8, 4e-8, 1e-7, 1e-7])
+    zp = np.r_[A @ z0[:4] + B @ u + pred.c, z0[4:]]
+    Pp = F @ P0 @ F.T + Qw
+    y = np.array([0.62, 0.58])
+    ekf.correct(y)
+    H = np.hstack([LEVELS_ONLY, np.eye(2)])
+    K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + np.diag([1e-6, 4e-6]))
+    zc = zp + K @ (y - H @ zp)
+    np.testing.assert_allclose(np.r_[ekf.x_hat, ekf.d_hat], zc, rtol=0, atol=1e-12)
