@@ -228,6 +228,45 @@ class NetworkModel:
         _, a, b = self.step_and_jacobians(x, u)
         return a, b
 
+    def weighted_hessians(self, x: ArrayLike, u: ArrayLike, w: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Exact Hessian blocks ``(H_xx, H_xu, H_uu)`` of ``w^T step(x, u)``, batched (analytic).
+
+        With ``z_l`` the pre-activations, ``J_l = dz_l/d(u, x)`` (forward) and ``a_l`` the
+        adjoint of the ``l``-th hidden layer's output (backward),
+        ``H = sum_l J_l^T diag(a_l silu''(z_l)) J_l`` where
+        ``silu''(z) = s (1 - s) (2 + z (1 - 2 s))``, ``s = sigmoid(z)``.
+        """
+        v, batch = self._inputs(x, u)
+        nx, nu = self._nx, self._nu
+        wa = np.broadcast_to(np.asarray(w, dtype=np.float64), (*batch, nx)).reshape(-1, nx)
+        wt, b, ws = self._wt, self._b, self._w
+        last = len(wt) - 1
+        zs: list[FloatArray] = []
+        sig: list[FloatArray] = []
+        h = v
+        for i in range(last):
+            z = h @ wt[i] + b[i]
+            s = expit(z)
+            zs.append(z)
+            sig.append(s)
+            h = z * s
+        jac = [np.broadcast_to(ws[0], (v.shape[0], *ws[0].shape))]  # dz_0/dv
+        for i in range(1, last):
+            slope = sig[i - 1] * (1.0 + zs[i - 1] * (1.0 - sig[i - 1]))
+            jac.append(ws[i] @ (slope[:, :, None] * jac[i - 1]))
+        adj = wa @ ws[last]  # adjoint of the last hidden output
+        H = np.zeros((v.shape[0], nu + nx, nu + nx))
+        for i in range(last - 1, -1, -1):
+            z, s = zs[i], sig[i]
+            curv = adj * s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
+            H += np.einsum("nji,nj,njk->nik", jac[i], curv, jac[i])
+            if i > 0:
+                adj = (adj * s * (1.0 + z * (1.0 - s))) @ ws[i]
+        H = 0.5 * (H + np.swapaxes(H, -1, -2))
+        n_in = nu + nx
+        H = H.reshape(*batch, n_in, n_in)
+        return H[..., nu:, nu:].copy(), np.swapaxes(H[..., :nu, nu:], -1, -2).copy(), H[..., :nu, :nu].copy()
+
     def step_and_jacobians_autograd(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The autograd reference: ``vmap(jacrev)`` of the float64 torch network, one batched call."""
         v, batch = self._inputs(x, u)

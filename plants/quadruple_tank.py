@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.model.second_order import rk4_weighted_hessians
 
 __all__ = ["NOMINAL_LEVELS", "QuadrupleTank", "TankParameters"]
 
@@ -317,6 +318,38 @@ class QuadrupleTank:
         """Jacobians ``(d step/dx, d step/du)`` of the RK4 step; batched."""
         _, a, b = self.step_and_jacobians(x, u)
         return a, b
+
+    def _f_hessians(self, x: FloatArray, u: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Hessian blocks of ``w^T f(x, u)``: ``diag((M^T w) k phi''(h))``, nothing in the inputs (they enter linearly)."""
+        eps = self.params.h_reg
+        if x.min() >= eps:
+            d2 = -0.25 / (x * np.sqrt(x))
+        else:  # the regularised root: quadratic on [0, eps), linear below 0
+            root = np.sqrt(np.maximum(x, eps))
+            d2 = np.where(x >= eps, -0.25 / (np.maximum(x, eps) * root), np.where(x >= 0.0, -1.0 / eps**1.5, 0.0))
+        diag = (w @ self._m) * self._k * d2  # type: ignore[attr-defined]
+        lead = diag.shape[:-1]
+        return diag[..., :, None] * np.eye(4), np.zeros((*lead, 4, 2)), np.zeros((*lead, 2, 2))
+
+    def weighted_hessians(self, x: ArrayLike, u: ArrayLike, w: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Exact Hessian blocks ``(H_xx, H_xu, H_uu)`` of ``w^T step(x, u)`` for the RK4 step; batched.
+
+        The second-order adjoint rule of :func:`convexmpc.model.second_order.rk4_weighted_hessians`
+        with the analytic second derivative of the outflow terms.
+        """
+        xa, ua = self._check(x, u)
+        wa = np.asarray(w, dtype=np.float64)
+        bc = self._bc  # type: ignore[attr-defined]
+        bct = self._bct  # type: ignore[attr-defined]
+
+        def f(xx: FloatArray, uu: FloatArray) -> FloatArray:
+            return self._f(xx, uu @ bct)
+
+        def jac(xx: FloatArray, uu: FloatArray) -> tuple[FloatArray, FloatArray]:
+            _, a = self._f_jac(xx, uu @ bct)
+            return a, np.broadcast_to(bc, (*a.shape[:-2], 4, 2))
+
+        return rk4_weighted_hessians(f, jac, self._f_hessians, xa, ua, wa, self.dt, self.substeps)
 
     # -- steady state ------------------------------------------------------------------
     def steady_state(self, h1: float, h2: float, *, check_bounds: bool = True) -> tuple[FloatArray, FloatArray]:

@@ -71,6 +71,8 @@ class MPCController:
     spec
         The constructor's own arguments (beyond ``model`` and the options), kept so that
         the controller can be saved, loaded and pickled.
+    curvature
+        Set the QP up with the ``(x_k, u_k)`` cost blocks (exact-Hessian SQP).
 
     Notes
     -----
@@ -81,7 +83,15 @@ class MPCController:
     use the controller's own predictor.
     """
 
-    def __init__(self, model: Model, config: ControllerConfig, setup: Setup, spec: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        model: Model,
+        config: ControllerConfig,
+        setup: Setup,
+        spec: dict[str, Any] | None = None,
+        *,
+        curvature: bool = False,
+    ) -> None:
         self.model = model
         self.config = config
         self.problem = pr = config.problem
@@ -91,7 +101,7 @@ class MPCController:
         self._spec = dict(spec or {})
         self._q_definite = is_definite(pr.state_weight)
         A, B, c, P = setup
-        self.qp = SparseMPCQP(pr, A, B, c, P, config.settings)
+        self.qp = SparseMPCQP(pr, A, B, c, P, config.settings, curvature=curvature)
         #: the outputs do not fix the steady input (fewer outputs than inputs, or a rank-deficient
         #: steady-state gain at the setup point): the target then depends on the last input
         self._tie_needed = _tie_needed(A if np.ndim(A) == 2 else A[0], B if np.ndim(B) == 2 else B[0], pr.C)
@@ -112,20 +122,61 @@ class MPCController:
 
     # ---- setup helpers -------------------------------------------------------------------
     @staticmethod
+    def setup_state(model: Model, config: ControllerConfig) -> tuple[FloatArray, str] | None:
+        """Where the QP is set up, and how that point was chosen: ``x_setup``, else ``model.nominal_state``.
+
+        None when neither is given.
+        """
+        if config.x_setup is not None:
+            return config.x_setup, "x_setup"
+        nominal = getattr(model, "nominal_state", None)
+        if nominal is not None:
+            return np.asarray(nominal, dtype=np.float64), "the model's nominal_state"
+        return None
+
+    @staticmethod
     def setup_at(
-        model: Model, config: ControllerConfig, linearize: Callable[[FloatArray, FloatArray], AffineModel]
+        model: Model,
+        config: ControllerConfig,
+        linearize: Callable[[FloatArray, FloatArray], AffineModel],
+        at: tuple[FloatArray, str] | None = None,
     ) -> Setup:
         """``(A, B, c, P)`` of ``linearize`` at the setup point and its steady input.
 
-        The setup point is ``model.nominal_state`` where the model declares one, else the
-        middle of the (finite) state bounds; ``P`` is the fixed terminal weight of ``config``,
-        else :func:`~convexmpc.control.terminal.terminal_weight_for` the linearisation.
+        The setup point is ``at`` (a state and how it was chosen), else
+        :meth:`setup_state`, else the middle of the (finite) state bounds; ``P`` is the fixed
+        terminal weight of ``config``, else :func:`~convexmpc.control.terminal.terminal_weight_for`
+        the linearisation.
+
+        Raises
+        ------
+        ConfigurationError
+            If the model, its steady input or its linearisation is not finite there (an
+            exponential that overflows far from the operating range), naming the point.
         """
         pr = config.problem
-        mid = 0.5 * (np.where(np.isfinite(pr.x_min), pr.x_min, 0.0) + np.where(np.isfinite(pr.x_max), pr.x_max, 0.0))
-        x0 = np.asarray(getattr(model, "nominal_state", mid), dtype=np.float64)
-        u0 = steady_input(model, x0)
-        lin = linearize(x0, u0)
+        if at is None:
+            at = MPCController.setup_state(model, config)
+        if at is None:
+            mid = 0.5 * (np.where(np.isfinite(pr.x_min), pr.x_min, 0.0) + np.where(np.isfinite(pr.x_max), pr.x_max, 0.0))
+            at = (mid, "the middle of the state bounds")
+        x0, where = at
+        u0 = np.full(pr.nu, np.nan)
+        problem = ""
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            try:
+                u0 = steady_input(model, x0)
+                lin = linearize(x0, u0)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError, ZeroDivisionError) as exc:
+                problem = f"its evaluation failed ({exc})"
+        if not problem:
+            bad = [n for n, v in (("steady input", u0), ("A", lin.A), ("B", lin.B), ("c", lin.c)) if not np.isfinite(v).all()]
+            problem = f"non-finite {', '.join(bad)}" if bad else ""
+        if problem:
+            raise ConfigurationError(
+                f"x_setup: the setup linearisation at {where} (x = {np.array2string(x0, precision=4)}) gives {problem}; "
+                "pass x_setup= a state where the model is finite (near the operating point)"
+            )
         P = terminal_weight_for(lin.A, lin.B, pr.state_weight, pr.R) if config.P is None else config.P
         return lin.A, lin.B, lin.c, P
 

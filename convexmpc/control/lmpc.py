@@ -78,9 +78,9 @@ class LMPC(MPCController):
         config = ControllerConfig.build(model, horizon, options)
         nx, nu = config.problem.nx, config.problem.nu
         if x_lin is None:
-            x_lin = getattr(model, "nominal_state", None)
+            x_lin = config.x_setup if config.x_setup is not None else getattr(model, "nominal_state", None)
             if x_lin is None:
-                raise ConfigurationError("x_lin: required for a model without a 'nominal_state' attribute")
+                raise ConfigurationError("x_lin: required for a model without a 'nominal_state' attribute (or pass x_setup=)")
         x0 = as_vector("x_lin", x_lin, nx)
         u0 = steady_input(model, x0) if u_lin is None else as_vector("u_lin", u_lin, nu)
         lin = linearize(model, choose_discretization(model, discretization), x0, u0)
@@ -89,7 +89,7 @@ class LMPC(MPCController):
         P = terminal_weight_for(lin.A, lin.B, config.problem.state_weight, config.problem.R) if config.P is None else config.P
         spec = {"horizon": horizon, "x_lin": x_lin, "u_lin": u_lin, "discretization": discretization, **options}
         super().__init__(model, config, (lin.A, lin.B, lin.c, P), spec)
-        self._controlled = Controlled.of(self.problem.C, self.problem.nx, 'outputs')
+        self._controlled = Controlled.of(self.problem.C, self.problem.nx, "outputs")
 
     def _default_terminal_changed(self) -> None:
         """The default terminal weight solves ``P - A^T P A = C^T Q C``: recomputed for the new ``Q``."""

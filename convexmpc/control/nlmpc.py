@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import replace
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from typing_extensions import Unpack
 
-from convexmpc.control.controller import MPCController, Target
+from convexmpc.control.controller import MPCController, Target, _tie_needed
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import Solution, SolveStatus
-from convexmpc.control.sparse_qp import Multipliers
-from convexmpc.control.sqp import Iterate, SQPSettings, solve_sqp
-from convexmpc.errors import ConfigurationError
+from convexmpc.control.sparse_qp import Multipliers, SparseMPCQP
+from convexmpc.control.sqp import HessianChoice, Iterate, SQPSettings, solve_sqp
+from convexmpc.errors import ConfigurationError, ConvergenceWarning
 from convexmpc.model.linearization import AffineModel
 from convexmpc.model.protocol import Model, step_and_jacobians
+from convexmpc.model.second_order import stack_hessians, weighted_hessians
 from convexmpc.targets.setpoint import steady_target
 from convexmpc.targets.steady import Controlled
 
@@ -30,17 +34,20 @@ def _step_linearization(model: Model, x: FloatArray, u: FloatArray) -> AffineMod
 
 
 class SQPController(MPCController):
-    """Nonlinear MPC by Gauss-Newton SQP on the sparse QP (model-agnostic).
+    """Nonlinear MPC by SQP on the sparse QP (model-agnostic).
 
     Parameters
     ----------
     model
-        Any :class:`convexmpc.model.Model`; only ``step`` and ``jacobians`` are used.
+        Any :class:`convexmpc.model.Model`; ``step`` and ``jacobians`` are used, and
+        ``weighted_hessians`` with the exact Hessian where the model has it (else finite
+        differences of its Jacobians).
     horizon
         Prediction horizon N (paper: 5).
     sqp
         Iteration settings (:class:`~convexmpc.control.sqp.SQPSettings`; ``SQPSettings.rti()``
-        for one iteration per control step).
+        for one iteration per control step).  ``sqp.hessian=None`` takes the class's
+        :attr:`default_hessian`.
     **options
         As :class:`~convexmpc.LMPC` (:class:`~convexmpc.control.options.MPCOptions`).  The
         default terminal weight is recomputed every control step: ``P - A^T P A = Q`` with
@@ -50,15 +57,39 @@ class SQPController(MPCController):
         warm start applies to the first QP of a step; later QPs of the same step start from
         the previous QP's solution.  With soft state bounds the slacks are iterated with
         the states and inputs and their penalty is part of the merit function.
+
+        A step that stops unconverged (``MAX_ITER``, ``MAX_TIME``) applies the best iterate
+        and issues a :class:`~convexmpc.ConvergenceWarning` the first time after
+        construction or :meth:`reset`.
     """
+
+    #: The QP Hessian when ``sqp.hessian`` is None.
+    default_hessian: HessianChoice = "gauss-newton"
 
     def __init__(self, model: Model, horizon: int = 5, *, sqp: SQPSettings | None = None, **options: Unpack[MPCOptions]) -> None:
         config = ControllerConfig.build(model, horizon, options)
         if sqp is not None and not isinstance(sqp, SQPSettings):
             raise ConfigurationError(f"sqp: expected an SQPSettings instance or None, got {type(sqp).__name__}")
-        self.sqp_settings = sqp or SQPSettings()
+        given = sqp or SQPSettings()
+        self.sqp_settings = given if given.hessian is not None else replace(given, hessian=self.default_hessian)
+        exact = self.sqp_settings.hessian == "exact"
         spec = {"horizon": horizon, "sqp": sqp, **options}
-        super().__init__(model, config, self.setup_at(model, config, lambda x, u: _step_linearization(model, x, u)), spec)
+        given_point = self.setup_state(model, config)
+        #: the QP is set up again at the first measured state (no x_setup, no nominal_state)
+        self._setup_pending = given_point is None
+        if given_point is None:  # a placeholder QP until the first state is measured
+            nx, nu = config.problem.nx, config.problem.nu
+            P0 = np.eye(nx) if config.P is None else config.P
+            setup = (np.eye(nx), np.zeros((nx, nu)), np.zeros(nx), P0)
+        else:
+            setup = self.setup_at(model, config, lambda x, u: _step_linearization(model, x, u), given_point)
+        super().__init__(model, config, setup, spec, curvature=exact)
+        self._exact = exact
+        self._y_dyn: FloatArray | None = None  # dynamics multipliers of the last plan (solver scaling)
+        self._warned = False
+        pr = self.problem
+        width = np.where(np.isfinite(pr.x_max - pr.x_min), pr.x_max - pr.x_min, 1.0)
+        self._fd_scale = (np.maximum(width, 1e-12), np.maximum(pr.u_max - pr.u_min, 1e-12))
         self._P_fixed = config.P
         self._controlled = Controlled.of(self.problem.C, self.problem.nx, "outputs")
 
@@ -83,6 +114,8 @@ class SQPController(MPCController):
         counts the QPs solved, ``Solution.iterations`` their OSQP iterations.
         """
         xv = self._read_step(x, y_ref, u_ref, d, x_ref)
+        if self._setup_pending:
+            self._setup_again(xv)
         pr = self.problem
         model = self.model
         qp = self.qp
@@ -104,12 +137,39 @@ class SQPController(MPCController):
         def terminal(A0: FloatArray) -> None:
             qp.set_terminal(self._P_fixed if self._P_fixed is not None else self._lyapunov_or_keep(A0))
 
+        def hessian(X: FloatArray, U: FloatArray, Y: FloatArray) -> FloatArray:
+            return stack_hessians(weighted_hessians(model, X, U, Y, scale=self._fd_scale))
+
         guess = self._initial_guess(xv, refs.u)
-        out = solve_sqp(qp, linearize, predict, cost, guess, self.sqp_settings, d=dist, first_linearization=terminal)
+        y0 = None
+        if self._exact and self._y_dyn is not None:
+            y0 = np.concatenate([self._y_dyn[1:], self._y_dyn[-1:]], axis=0)  # shifted with the plan
+        out = solve_sqp(
+            qp,
+            linearize,
+            predict,
+            cost,
+            guess,
+            self.sqp_settings,
+            d=dist,
+            first_linearization=terminal,
+            hessian=hessian if self._exact else None,
+            multipliers=y0,
+        )
         if out.status is SolveStatus.FALLBACK:  # the first QP failed: the documented fallback of every controller
             sol = self._finish(out.last_qp, xv, refs)
             self._u_prev = sol.u
+            self._y_dyn = None
             return sol
+        if out.status.unconverged and not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"{type(self).__name__}: the SQP stopped unconverged ({out.status.value}, {out.qps} QPs); the best "
+                "iterate is applied (further unconverged steps are counted in the status, not warned)",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
+        self._y_dyn = out.multipliers
         self._last = out.accepted_qp
         U = np.clip(out.point.U, pr.u_min, pr.u_max)
         X = out.point.X
@@ -128,6 +188,27 @@ class SQPController(MPCController):
         )
         self._u_prev = sol.u
         return sol
+
+    def _setup_again(self, x: FloatArray) -> None:
+        """Set the QP up at the measured state ``x`` (the disturbance and the references carried over)."""
+        model = self.model
+        A, B, c, P = self.setup_at(
+            model, self.config, lambda xx, u: _step_linearization(model, xx, u), (x, "the first measured state")
+        )
+        old = self.qp
+        qp = SparseMPCQP(self.problem, A, B, c, P, self.settings, curvature=self._exact)
+        qp.set_disturbance(old.disturbance, old._d_preview)
+        self.qp = qp
+        self._refs = None
+        self._ref_key = None
+        self._tie_needed = _tie_needed(A, B, self.problem.C)
+        self._setup_pending = False
+
+    def reset(self, u_prev: ArrayLike | None = None) -> None:
+        """As :meth:`convexmpc.LMPC.reset`; the multipliers are forgotten and the convergence warning re-armed."""
+        super().reset(u_prev)
+        self._y_dyn = None
+        self._warned = False
 
     def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
         """The model's steady state with ``C x_s = y_ref``, else the closest in the bounds (least squares in ``Q``).

@@ -21,6 +21,7 @@ from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model
 from convexmpc.qp.osqp_backend import OSQPSettings
+from convexmpc.validation import as_vector
 
 __all__ = ["DEFAULT_SOFT", "ControllerConfig", "MPCOptions", "WarmStart"]
 
@@ -62,6 +63,11 @@ class MPCOptions(TypedDict, total=False):
         General linear constraints ``lower <= E x_k + F u_k <= upper``.
     terminal : None, "equality" or LinearConstraint
         ``x_N = x_s``, or a polytope on ``x_N``.
+    x_setup : array_like or None
+        The state ``(nx,)`` at which the QP is set up (its linearisation fixes OSQP's data
+        scaling; LMPC's model is this linearisation).  Default: the model's
+        ``nominal_state``; without one, the SQP controllers set up at the first measured
+        state and the others at the middle of the finite state bounds.
     """
 
     Q: ArrayLike | None
@@ -76,6 +82,7 @@ class MPCOptions(TypedDict, total=False):
     du_max: ArrayLike | None
     constraints: Sequence[LinearConstraint]
     terminal: str | LinearConstraint | None
+    x_setup: ArrayLike | None
 
 
 _OPTION_NAMES = frozenset(MPCOptions.__annotations__)
@@ -105,12 +112,15 @@ class ControllerConfig:
         QP solver settings.
     warm_start : str
         ``"shift"``, ``"previous"`` or ``"none"``.
+    x_setup : ndarray or None
+        The setup state given by the user.
     """
 
     problem: MPCProblem
     P: FloatArray | None
     settings: OSQPSettings
     warm_start: WarmStart
+    x_setup: FloatArray | None = None
 
     @classmethod
     def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
@@ -159,9 +169,13 @@ class ControllerConfig:
             terminal=options.get("terminal"),
         )
         P = options.get("P")
+        x_setup = options.get("x_setup")
+        if x_setup is not None:
+            x_setup = as_vector("x_setup", x_setup, nx).copy()
         return cls(
             problem=problem,
             P=None if P is None else problem.check_terminal(P),
             settings=settings or OSQPSettings(),
             warm_start=warm_start,
+            x_setup=x_setup,
         )

@@ -23,8 +23,11 @@ class SolveStatus(str, Enum):
         The solver stopped with a usable but less accurate point (OSQP's
         "solved inaccurate"); its first input is applied.
     ``MAX_ITER``
-        An SQP method reached its iteration cap with a feasible QP solution; the last
-        iterate is applied.
+        An SQP method reached its iteration cap unconverged; the best iterate met (within
+        the bounds) is applied.
+    ``MAX_TIME``
+        An SQP method stopped unconverged at its time budget (``SQPSettings.max_time``);
+        the best iterate met is applied.
     ``FALLBACK``
         The QP failed (infeasible, iteration limit, numerical trouble: see
         :attr:`Solution.qp_status`); the input is the fallback documented by the
@@ -34,7 +37,13 @@ class SolveStatus(str, Enum):
     SOLVED = "solved"
     SOLVED_INACCURATE = "solved_inaccurate"
     MAX_ITER = "max_iter"
+    MAX_TIME = "max_time"
     FALLBACK = "fallback"
+
+    @property
+    def unconverged(self) -> bool:
+        """True for an SQP that stopped before it converged (``MAX_ITER``, ``MAX_TIME``)."""
+        return self in (SolveStatus.MAX_ITER, SolveStatus.MAX_TIME)
 
     def __str__(self) -> str:
         return self.value

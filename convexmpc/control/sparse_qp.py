@@ -11,6 +11,8 @@ of what changed.  A controller writes the numbers of a step through its methods
   into the matrix values, ``c_k + d_k`` into the bounds;
 - :meth:`~SparseMPCQP.set_terminal`: the terminal weight into the cost matrix and ``q``;
 - :meth:`~SparseMPCQP.set_problem`: new weights or bounds of the same structure (online);
+- :meth:`~SparseMPCQP.set_curvature`: the Hessian of the dynamics' Lagrangian, convexified
+  per stage (exact-Hessian SQP; a QP set up with ``curvature=True``);
 
 then :meth:`~SparseMPCQP.flush` sends what changed to OSQP (vectors first, then matrix
 values: one refactorisation), :meth:`~SparseMPCQP.warm_start` sets the start of the next
@@ -91,6 +93,8 @@ class SparseMPCQP:
         Terminal weight to set up with (symmetric PSD, checked by the problem).
     settings
         OSQP settings.
+    curvature
+        Reserve the ``(x_k, u_k)`` blocks of the cost matrix for :meth:`set_curvature`.
 
     Notes
     -----
@@ -100,11 +104,21 @@ class SparseMPCQP:
     """
 
     def __init__(
-        self, problem: MPCProblem, A: FloatArray, B: FloatArray, c: FloatArray, P_terminal: FloatArray, settings: OSQPSettings
+        self,
+        problem: MPCProblem,
+        A: FloatArray,
+        B: FloatArray,
+        c: FloatArray,
+        P_terminal: FloatArray,
+        settings: OSQPSettings,
+        *,
+        curvature: bool = False,
     ) -> None:
         self.problem = problem
         self.settings = settings
-        self.layout = layout = SparseLayout.build(problem)
+        self.layout = layout = SparseLayout.build(problem, curvature=curvature)
+        self._Pc: FloatArray | None = None  # convexified curvature, added to the cost matrix's values
+        self._qc: FloatArray | None = None  # and its linear term
         nx, nu, N = problem.nx, problem.nu, problem.horizon
         self._Ax = layout.A_pattern.data.copy()
         layout.write_dynamics(self._Ax, A, B)
@@ -209,6 +223,10 @@ class SparseMPCQP:
         self._Ax_dirty = True
         self._write_offsets(c)
 
+    def set_offsets(self, c: FloatArray) -> None:
+        """New offsets ``c_k`` ``(N, nx)`` of the dynamics rows, the matrices kept (no refactorisation)."""
+        self._write_offsets(c)
+
     def set_disturbance(self, d: FloatArray, preview: FloatArray | None = None) -> None:
         """Predict with ``x_{k+1} = A_k x_k + B_k u_k + c_k + d + d_k`` (``d``: the offset-free estimate, ``d_k``: measured)."""
         self._d = d
@@ -296,13 +314,77 @@ class SparseMPCQP:
                 self._lu_dirty = True
         if self._q_dirty or self._lu_dirty:
             backend.update(
-                q=self._q if self._q_dirty else None,
+                q=self._q_sent() if self._q_dirty else None,
                 l=self._l if self._lu_dirty else None,
                 u=self._u if self._lu_dirty else None,
             )
         if self._Px_dirty or self._Ax_dirty:
-            backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
+            backend.update(Px=self._P_sent() if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    def _P_sent(self) -> FloatArray:
+        """The cost matrix's values with the curvature (what the solver holds undamped)."""
+        return self._Px if self._Pc is None else self._Px + self._Pc
+
+    def _q_sent(self) -> FloatArray:
+        return self._q if self._qc is None else self._q + self._qc
+
+    def set_curvature(self, H: FloatArray, z_bar: FloatArray) -> FloatArray:
+        r"""Add the stage Hessians ``H`` of the dynamics' Lagrangian around ``z_bar``, convexified.
+
+        ``H`` has shape ``(N, nx+nu, nx+nu)`` (in the solver's units: half the MPC cost's),
+        ``z_bar`` is the primal point of the linearisation.  The QP's objective gains
+        ``1/2 (w - w_bar)^T H_k (w - w_bar)`` per stage, ``w = (x_k, u_k)``, after making
+        each stage's Hessian of the Lagrangian positive semidefinite: the block
+        ``M_k = diag(C^T Q C, R) + H_k`` (its input block alone at ``k = 0``, where ``x_0``
+        is fixed) has its eigenvalues below ``1e-8 max(1, |lambda|_max)`` raised to that
+        floor, and ``M_k`` is replaced by the result.  The rest of the cost matrix
+        (terminal weight, rate terms, slacks) is PSD on its own, so the QP stays convex.
+        """
+        pr = self.problem
+        lay = self.layout
+        nx, nu = pr.nx, pr.nu
+        n = nx + nu
+        base = np.zeros((n, n))
+        base[:nx, :nx] = pr.state_weight
+        base[nx:, nx:] = pr.R
+        M = base + H
+        M[0, :nx, :] = 0.0
+        M[0, :, :nx] = 0.0
+        M[0, nx:, nx:] = base[nx:, nx:] + H[0, nx:, nx:]
+        lam, V = np.linalg.eigh(M)
+        floor = 1e-8 * np.maximum(1.0, np.abs(lam).max(axis=-1, keepdims=True))
+        if (lam < floor).any():
+            M = np.einsum("kij,kj,klj->kil", V, np.maximum(lam, floor), V)
+        M[0, :nx, :] = base[:nx, :]  # stage 0: only the input block is curved (x_0 is fixed)
+        M[0, nx:, :nx] = 0.0
+        C = M - base  # the curvature as the QP adds it
+        C = 0.5 * (C + np.swapaxes(C, -1, -2))
+        Pc = self._Pc if self._Pc is not None else np.zeros_like(self._Px)
+        tx, tu = lay.triu_x, lay.triu_u
+        Pc[lay.Q_idx] = C[:, :nx, :nx][:, tx[0], tx[1]]
+        Pc[lay.R_idx] = C[:, nx:, nx:][:, tu[0], tu[1]]
+        Pc[lay.XU_idx] = C[:, :nx, nx:]
+        self._Pc = Pc
+        X, U = lay.split(z_bar)
+        qc = self._qc if self._qc is not None else np.zeros(lay.n)
+        w = np.concatenate([X[:-1], U], axis=-1)
+        g = -np.einsum("kij,kj->ki", C, w)
+        qx, qu = lay.split(qc)
+        qx[:-1] = g[:, :nx]
+        qu[:] = g[:, nx:]
+        self._qc = qc
+        self._Px_dirty = True
+        self._q_dirty = True
+        return C
+
+    def clear_curvature(self) -> None:
+        """Remove the curvature of :meth:`set_curvature` (the Gauss-Newton QP)."""
+        if self._Pc is not None:
+            self._Pc = None
+            self._qc = None
+            self._Px_dirty = True
+            self._q_dirty = True
 
     def damp(self, weight: float, z_bar: FloatArray) -> None:
         """Add the proximal term ``weight/2 |z - z_bar|^2`` (OSQP units) to the QP in the solver.
@@ -310,15 +392,15 @@ class SparseMPCQP:
         The data arrays keep the undamped QP; :meth:`undamp` restores it in the solver.
         Call after :meth:`flush`.
         """
-        Px = self._Px.copy()
+        Px = self._P_sent().copy()
         Px[self._diag_pos] += weight
-        self._backend.update(Px=Px, q=self._q - weight * z_bar)
+        self._backend.update(Px=Px, q=self._q_sent() - weight * z_bar)
         self._damped = True
 
     def undamp(self) -> None:
         """Remove the proximal term of :meth:`damp` (nothing if there is none)."""
         if self._damped:
-            self._backend.update(Px=self._Px, q=self._q)
+            self._backend.update(Px=self._P_sent(), q=self._q_sent())
             self._damped = False
 
     @property
@@ -378,12 +460,12 @@ class SparseMPCQP:
         return self._cost_const
 
     def data(self) -> QPData:
-        """The undamped QP as written (copies of the data arrays)."""
+        """The undamped QP as written, curvature included (copies of the data arrays)."""
         P = self.layout.P_pattern.copy()
-        P.data = self._Px.copy()
+        P.data = self._P_sent().copy()
         A = self.layout.A_pattern.copy()
         A.data = self._Ax.copy()
-        return QPData(P=P, q=self._q.copy(), A=A, l=self._l.copy(), u=self._u.copy())
+        return QPData(P=P, q=self._q_sent().copy(), A=A, l=self._l.copy(), u=self._u.copy())
 
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""

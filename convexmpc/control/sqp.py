@@ -9,32 +9,55 @@ The nonlinear program solved at every control step is
     \text{s.t.}\; x_0 = x_m,\; x_{k+1} = f(x_k, u_k),\;
         x_{\min} \le x_k \le x_{\max}\ (k \ge 1),\; u_{\min} \le u_k \le u_{\max}
 
-with ``f = model.step``.  Each SQP iteration linearises ``f`` along the current guess
+(with the outputs, rates, general rows and soft constraints of the problem description)
+and ``f = model.step``.  Each SQP iteration linearises ``f`` along the current guess
 ``(x̄, ū)`` (``model.jacobians``; multiple shooting: the guess need not satisfy the
 dynamics) and solves, in the same sparse layout as the linear MPCs,
 
 .. math::
 
-    x_{k+1} = A_k x_k + B_k u_k + (f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k)
+    \min\; J(x, u) + \sum_k \tfrac12 (w_k - \bar w_k)^\top H_k (w_k - \bar w_k)
+    \quad\text{s.t.}\; x_{k+1} = A_k x_k + B_k u_k + (f(x̄_k, ū_k) - A_k x̄_k - B_k ū_k)
 
-with the exact (quadratic) cost: a Gauss-Newton SQP.  The step to the QP solution is
-accepted by a backtracking line search on the exact-penalty merit function
-``φ = J + μ Σ_k |x_{k+1} - f(x_k, u_k)|_1`` with ``μ`` above the largest dynamics
-multiplier; bounds are linear, so every trial point satisfies them.  Iterations stop when
-the KKT conditions of the nonlinear program hold at the new iterate (dynamics defect and
-Lagrangian stationarity with the QP's multipliers below tolerance: the QP's own KKT
-conditions hold there, so only the change of the Jacobians enters), or when the step and
-the defect are below tolerance.
+with ``w_k = (x_k, u_k)`` and the curvature ``H_k`` set by ``SQPSettings.hessian``:
 
-Only ``model.step`` and ``model.jacobians`` (or ``step_and_jacobians``) are used, so any
-model of the :class:`convexmpc.model.protocol.Model` protocol works, the trained network included.
+- ``"gauss-newton"``: ``H_k = 0``: the QP's Hessian is the cost's.  Cheap per iteration;
+  converges fast when the dynamics' curvature times the multipliers is small next to the
+  cost's Hessian (the tank near its set-points), linearly and possibly slowly otherwise.
+- ``"exact"``: ``H_k = ∇²(λ_kᵀ f)(x̄_k, ū_k)`` with ``λ_k`` the dynamics multipliers of the
+  previous QP (the shifted plan's on the first QP of a step, none on the very first), from
+  the model's :class:`~convexmpc.model.protocol.SecondDerivatives` or finite differences of
+  its Jacobians.  The stage Hessian of the Lagrangian is made positive semidefinite by
+  eigenvalue clipping (:meth:`~convexmpc.control.sparse_qp.SparseMPCQP.set_curvature`), so
+  the QP stays convex; where no clipping is needed the iteration converges quadratically.
+
+The step to the QP solution is accepted by a backtracking line search on the
+exact-penalty merit function ``φ = J + μ Σ_k |x_{k+1} - f(x_k, u_k)|_1`` with ``μ`` above
+the largest dynamics multiplier; bounds are linear, so every trial point satisfies them.
+When the full step is rejected, a second-order correction (the same QP with the dynamics'
+offsets corrected by the defect at the trial point: only vectors change, no refactorisation)
+is tried before backtracking; it avoids the Maratos effect, where a good step raises the
+defect to second order.  After a step the line search had to shorten, a proximal term
+(Levenberg-Marquardt damping) shortens the next QP's step, and is relaxed again after full
+steps.  Iterations stop when the KKT conditions of the nonlinear program hold at the new
+iterate (dynamics defect and Lagrangian stationarity with the QP's multipliers below
+tolerance), or when the step and the defect are below tolerance.
+
+A step that stops unconverged (the iteration cap ``max_iter`` or the time budget
+``max_time``) returns the best iterate met (the lowest merit), says so in its status
+(``MAX_ITER``, ``MAX_TIME``) and lets the controller warn (:class:`~convexmpc.ConvergenceWarning`).
+
+Only ``model.step`` and ``model.jacobians`` (or ``step_and_jacobians``) are needed, with
+``weighted_hessians`` optional for the exact Hessian, so any model of the
+:class:`convexmpc.model.protocol.Model` protocol works, the trained network included.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -44,9 +67,12 @@ from convexmpc.control.solution import SolveStatus
 from convexmpc.errors import ConfigurationError
 from convexmpc.qp.result import QPResult
 
-__all__ = ["Iterate", "SQPOutcome", "SQPSettings", "SQPSubproblem", "solve_sqp"]
+__all__ = ["HessianChoice", "Iterate", "SQPOutcome", "SQPSettings", "SQPSubproblem", "solve_sqp"]
 
 FloatArray = NDArray[np.float64]
+
+#: The QP Hessian of the SQP (see the module docstring).
+HessianChoice = Literal["gauss-newton", "exact"]
 
 
 @dataclass(frozen=True)
@@ -57,14 +83,9 @@ class SQPSettings:
     ----------
     max_iter : int
         Maximum QP subproblems per control step (1 with ``line_search=False`` is the
-        real-time iteration, see :meth:`rti`).  Warm-started closed-loop steps take 1-3;
-        the cap is generous because Gauss-Newton SQP converges only linearly when the
-        dynamics' curvature times the multipliers is large next to the cost's Hessian
-        (cold starts far from the optimum, with a weak input weight R = 0.01 and a curved
-        model such as a network): there it may take tens of QPs.
+        real-time iteration, see :meth:`rti`).  Warm-started closed-loop steps take 1-3.
     tol_step : float
-        Stop when the accepted step's max-norm is below this (states in m, inputs in the
-        model's units).
+        Stop when the accepted step's max-norm is below this (in the model's units) ...
     tol_defect : float
         ... and the largest dynamics defect ``|x_{k+1} - f(x_k, u_k)|`` is below this.
     tol_kkt : float
@@ -78,14 +99,22 @@ class SQPSettings:
     armijo : float
         Sufficient-decrease constant of the line search.
     min_alpha : float
-        Smallest step fraction tried; below it the step is taken anyway and the iteration
-        is reported as not converged if the cap is reached.
+        Smallest step fraction tried; below it the step is taken anyway.
     damping : float
         Levenberg-Marquardt weight added (as ``damping/2 |z - z_k|^2``, in OSQP's units) to
         the next QP after a step the line search had to shorten, multiplied by 4 while steps
         are shortened and divided by 4 after each full step (0 once small).  It keeps the
-        Gauss-Newton QP from over-reaching where the linearisation is poor (far from the
-        solution, curved models such as a network); it does not change the solution.
+        QP from over-reaching where the quadratic model is poor (far from the solution,
+        curved models); it does not change the solution.  0 turns it off.
+    hessian : {"gauss-newton", "exact"} or None
+        The QP's Hessian (module docstring); None: the controller's default
+        (:class:`~convexmpc.NLMPC` and :class:`~convexmpc.NNMPC` document theirs).
+    second_order_correction : bool
+        Try the corrected QP of the module docstring before backtracking a rejected full step.
+    max_time : float or None
+        Seconds per control step: no QP is started that the slowest iteration so far would
+        take past it; the step then returns the best iterate with status ``MAX_TIME``.
+        The first QP is always solved.  None: no budget.
     """
 
     max_iter: int = 100
@@ -96,24 +125,38 @@ class SQPSettings:
     armijo: float = 1e-4
     min_alpha: float = 1.0 / 64.0
     damping: float = 0.1
+    hessian: HessianChoice | None = None
+    second_order_correction: bool = True
+    max_time: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
         for name in ("tol_step", "tol_defect", "tol_kkt"):
-            if not getattr(self, name) > 0:
+            if not _is_real(getattr(self, name)) or not getattr(self, name) > 0:
                 raise ConfigurationError(f"{name}: expected a positive tolerance, got {getattr(self, name)!r}")
-        if not 0 < self.armijo < 0.5:
+        if not _is_real(self.armijo) or not 0 < self.armijo < 0.5:
             raise ConfigurationError(f"armijo: expected a value in (0, 0.5), got {self.armijo!r}")
-        if not self.damping > 0:
-            raise ConfigurationError(f"damping: expected a positive weight, got {self.damping!r}")
-        if not 0 < self.min_alpha <= 1:
+        if not _is_real(self.damping) or not (self.damping >= 0 and np.isfinite(self.damping)):
+            raise ConfigurationError(f"damping: expected a finite weight >= 0, got {self.damping!r}")
+        if not _is_real(self.min_alpha) or not 0 < self.min_alpha <= 1:
             raise ConfigurationError(f"min_alpha: expected a value in (0, 1], got {self.min_alpha!r}")
+        if self.hessian not in (None, "gauss-newton", "exact"):
+            raise ConfigurationError(f"hessian: expected 'gauss-newton', 'exact' or None, got {self.hessian!r}")
+        if self.max_time is not None and (not _is_real(self.max_time) or not (self.max_time > 0 and np.isfinite(self.max_time))):
+            raise ConfigurationError(f"max_time: expected a finite positive number of seconds or None, got {self.max_time!r}")
+        for name in ("line_search", "second_order_correction"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigurationError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
     @classmethod
     def rti(cls) -> SQPSettings:
         """Real-time iteration: one full QP step per control step, from the shifted plan."""
         return cls(max_iter=1, line_search=False)
+
+
+def _is_real(value: object) -> bool:
+    return isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
 
 
 class SQPSubproblem(Protocol):
@@ -125,6 +168,18 @@ class SQPSubproblem(Protocol):
 
     def set_dynamics(self, A: FloatArray, B: FloatArray, c: FloatArray | None) -> None:
         """The linearised dynamics ``x_{k+1} = A_k x_k + B_k u_k + c_k``."""
+        ...
+
+    def set_offsets(self, c: FloatArray) -> None:
+        """New offsets ``c_k`` of the same linearised dynamics (vectors only)."""
+        ...
+
+    def set_curvature(self, H: FloatArray, z_bar: FloatArray) -> FloatArray:
+        """Add the stage Hessians ``H`` ``(N, nx+nu, nx+nu)`` around ``z_bar``; return them as convexified."""
+        ...
+
+    def clear_curvature(self) -> None:
+        """Remove the curvature (the Gauss-Newton QP)."""
         ...
 
     def flush(self) -> None:
@@ -153,7 +208,7 @@ class SQPSubproblem(Protocol):
         ...
 
     def slacks(self, z: FloatArray) -> FloatArray:
-        """Slacks ``(N, nx)`` of a primal vector (``(0, nx)`` for hard bounds)."""
+        """Slacks of a primal vector (empty for hard constraints)."""
         ...
 
     def dynamics_duals(self, y: FloatArray) -> FloatArray:
@@ -163,7 +218,7 @@ class SQPSubproblem(Protocol):
 
 @dataclass(frozen=True, eq=False)
 class Iterate:
-    """A point of the SQP: states ``X`` (N+1, nx), inputs ``U`` (N, nu), slacks ``S`` (N, nx) or (0, nx)."""
+    """A point of the SQP: states ``X`` (N+1, nx), inputs ``U`` (N, nu), slacks ``S``."""
 
     X: FloatArray
     U: FloatArray
@@ -177,21 +232,24 @@ class SQPOutcome:
     Attributes
     ----------
     point : Iterate
-        The last accepted iterate.
+        The last accepted iterate when converged, else the best iterate met (lowest merit).
     status : SolveStatus
         ``SOLVED``, ``SOLVED_INACCURATE`` (a later QP failed, or the RTI step's QP was
-        inaccurate) or ``MAX_ITER``; ``FALLBACK`` when the first QP failed (``point`` is then
-        the initial guess and the caller falls back).
+        inaccurate), ``MAX_ITER`` or ``MAX_TIME``; ``FALLBACK`` when the first QP failed
+        (``point`` is then the initial guess and the caller falls back).
     last_qp : QPResult
         The last QP solved.
     accepted_qp : QPResult or None
         The last acceptable QP (the warm start of the next control step); None if none.
     qps : int
-        QPs solved.
+        QPs solved (second-order corrections included).
     iterations : int
         Solver iterations, summed.
     solve_time : float
         Seconds in the solver, summed.
+    multipliers : ndarray or None
+        The dynamics multipliers ``(N, nx)`` (solver scaling) at ``point``: the estimate
+        of the exact Hessian of the next step.
     """
 
     point: Iterate
@@ -201,6 +259,7 @@ class SQPOutcome:
     qps: int
     iterations: int
     solve_time: float
+    multipliers: FloatArray | None = None
 
 
 #: ``(f(X_k, U_k) + d, A_k, B_k)`` for the stages of a plan: the prediction and its Jacobians.
@@ -209,105 +268,90 @@ Linearization = tuple[FloatArray, FloatArray, FloatArray]
 #: ``linearize(X[:-1], U)``: the :data:`Linearization` of the prediction model along a plan.
 Linearize = Callable[[FloatArray, FloatArray], Linearization]
 
+#: ``hessian(X[:-1], U, Y) -> (N, nx+nu, nx+nu)``: the stage Hessians of ``Y_k^T f(x_k, u_k)``.
+StageHessians = Callable[[FloatArray, FloatArray, FloatArray], FloatArray]
 
-def _solve_qp_at(
-    qp: SQPSubproblem,
-    lin: Linearization,
-    X: FloatArray,
-    U: FloatArray,
-    S: FloatArray,
-    d: FloatArray,
-    damping: float,
-    first_linearization: Callable[[FloatArray], None] | None,
-) -> QPResult:
-    """Write the QP linearised along ``(X, U)`` (with the proximal term ``damping``) and solve it."""
+
+def _offsets(lin: Linearization, X: FloatArray, U: FloatArray, d: FloatArray) -> FloatArray:
     fk, A, B = lin
-    c = fk - d - np.einsum("kij,kj->ki", A, X[:-1]) - np.einsum("kij,kj->ki", B, U)
-    qp.set_dynamics(A, B, c)
-    if first_linearization is not None:
-        first_linearization(A[0])
-    qp.flush()
-    if damping > 0.0:
-        # proximal term damping/2 |z - z_bar|^2 (OSQP units): shorter steps where the
-        # Gauss-Newton model over-reaches; it vanishes at a fixed point
-        qp.damp(damping, np.concatenate([X.ravel(), U.ravel(), S.ravel()]))
-    else:
-        qp.undamp()
-    return qp.solve()
+    return fk - d - np.einsum("kij,kj->ki", A, X[:-1]) - np.einsum("kij,kj->ki", B, U)
 
 
-def _kkt_residual(new: Linearization, old: Linearization, X: FloatArray, y: FloatArray) -> tuple[float, float]:
+def _flat(X: FloatArray, U: FloatArray, S: FloatArray) -> FloatArray:
+    return np.concatenate([X.ravel(), U.ravel(), S.ravel()])
+
+
+def _kkt_residual(
+    new: Linearization, old: Linearization, X: FloatArray, y: FloatArray, curv: FloatArray | None
+) -> tuple[float, float]:
     """Stationarity and dynamics defect of the NLP at the new iterate, with the QP's dynamics multipliers ``y``.
 
-    The QP's own KKT conditions hold exactly at its solution, so the stationarity residual
-    of the NLP there is the change of the Jacobians times the dynamics multipliers.
+    The QP's own KKT conditions hold at its solution, so the stationarity residual of the
+    NLP there is the change of the Jacobians times the multipliers, minus the QP's
+    curvature times the step (``curv``, ``(N, nx+nu)`` in the cost's units; None without).
     """
     fn, An, Bn = new
     _, A, B = old
-    stat = max(
-        np.abs(np.einsum("kij,ki->kj", An[1:] - A[1:], y[1:])).max(initial=0.0),
-        np.abs(np.einsum("kij,ki->kj", Bn - B, y)).max(),
-    )
+    nx = X.shape[1]
+    rx = np.einsum("kij,ki->kj", An - A, y)
+    ru = np.einsum("kij,ki->kj", Bn - B, y)
+    if curv is not None:
+        rx = rx - curv[:, :nx]
+        ru = ru - curv[:, nx:]
+    stat = max(np.abs(rx[1:]).max(initial=0.0), np.abs(ru).max())
     return float(stat), float(np.abs(X[1:] - fn).max())
 
 
-@dataclass(frozen=True, eq=False)
-class _Step:
-    """An accepted step: the new iterate, its fraction ``alpha`` of the QP step, the prediction there."""
-
-    point: Iterate
-    alpha: float
-    prediction: FloatArray
-    previous: Linearization
-
-
 class _Merit:
-    """Backtracking on the exact-penalty merit ``phi = J + mu sum_k |x_{k+1} - f(x_k, u_k)|_1`` over one control step.
+    """The exact-penalty merit ``phi = J + mu sum_k |x_{k+1} - f(x_k, u_k)|_1`` over one control step.
 
-    ``mu`` only grows (above 1.5 times the largest dynamics multiplier), and the cost and its
-    gradient at the accepted point are kept for the next iteration's slope.
+    ``mu`` only grows (above 1.5 times the largest dynamics multiplier).  The cost and its
+    gradient at the current iterate are kept for the next slope.
     """
 
     def __init__(
         self,
         cost: Callable[[FloatArray, FloatArray, FloatArray], CostEvaluation],
-        predict: Callable[[FloatArray, FloatArray], FloatArray],
         settings: SQPSettings,
     ) -> None:
-        self.cost, self.predict, self.settings = cost, predict, settings
+        self.cost, self.settings = cost, settings
         self.mu = 0.0
-        self._here: CostEvaluation | None = None  # cost and gradients at the iterate
+        self.here: CostEvaluation | None = None  # cost and gradients at the iterate
+        self.history: list[tuple[float, float, Iterate, FloatArray | None]] = []  # (J, l1 defect, point, multipliers)
 
-    def search(self, at: Iterate, step: Iterate, lin: Linearization, lin_full: Linearization, y: FloatArray) -> _Step:
-        """The point ``at + alpha step`` the line search accepts (the full step without line search)."""
-        s = self.settings
-        Xg, Ug, Sg = at.X, at.U, at.S
-        dX, dU, dS = step.X, step.U, step.S
-        Xt, Ut, St = Xg + dX, Ug + dU, Sg + dS
-        alpha = 1.0
-        ft = lin_full[0]
-        if s.line_search:
-            self.mu = max(self.mu, 1.5 * float(np.abs(y).max(initial=0.0)) + 1e-6)
-            mu = self.mu
-            defect0 = np.abs(Xg[1:] - lin[0]).sum()
-            if self._here is None:
-                self._here = self.cost(Xg, Ug, Sg)
-            here = self._here
-            phi0 = here.value + mu * defect0
-            dphi = 2.0 * ((here.grad_x * dX).sum() + (here.grad_u * dU).sum() + (here.grad_s * dS).sum()) - mu * defect0
-            while True:
-                cost_t = self.cost(Xt, Ut, St)
-                phit = cost_t.value + mu * np.abs(Xt[1:] - ft).sum()
-                finite = bool(np.isfinite(phit))  # a model evaluation that overflowed is never accepted
-                if finite and (dphi >= 0 or phit <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha):
-                    break
-                if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
-                    return _Step(point=at, alpha=0.0, prediction=lin[0], previous=lin)
-                alpha *= 0.5
-                Xt, Ut, St = Xg + alpha * dX, Ug + alpha * dU, Sg + alpha * dS
-                ft = self.predict(Xt[:-1], Ut)
-            self._here = cost_t  # the cost and its gradient at the accepted point
-        return _Step(point=Iterate(Xt, Ut, St), alpha=alpha, prediction=ft, previous=lin)
+    def at(self, point: Iterate, prediction: FloatArray) -> tuple[float, float]:
+        """The cost ``J`` and the l1 defect at ``point`` (``prediction`` = ``f + d`` there)."""
+        if self.here is None:
+            self.here = self.cost(point.X, point.U, point.S)
+        return self.here.value, float(np.abs(point.X[1:] - prediction).sum())
+
+    def slope(self, step: Iterate, defect0: float) -> float:
+        """The directional derivative of ``phi`` along the QP step (valid for the QP's direction)."""
+        here = self.here
+        if here is None:  # pragma: no cover - at() runs first
+            raise ConfigurationError("merit: slope before the cost at the iterate")
+        return 2.0 * ((here.grad_x * step.X).sum() + (here.grad_u * step.U).sum() + (here.grad_s * step.S).sum()) - (
+            self.mu * defect0
+        )
+
+    def trial(self, point: Iterate, prediction: FloatArray) -> tuple[float, CostEvaluation]:
+        """``phi`` at a trial point (``inf`` where the model overflowed) and its cost evaluation."""
+        c = self.cost(point.X, point.U, point.S)
+        phi = c.value + self.mu * float(np.abs(point.X[1:] - prediction).sum())
+        return (phi if np.isfinite(phi) else np.inf), c
+
+    def remember(self, point: Iterate, prediction: FloatArray, y: FloatArray | None) -> None:
+        """Record an iterate (for the best iterate of an unconverged stop)."""
+        J, D = self.at(point, prediction)
+        if np.isfinite(J) and np.isfinite(D):
+            self.history.append((J, D, point, y))
+
+    def best(self) -> tuple[Iterate, FloatArray | None] | None:
+        """The recorded iterate with the lowest merit at the final ``mu``."""
+        if not self.history:
+            return None
+        i = int(np.argmin([J + self.mu * D for J, D, _, _ in self.history]))
+        return self.history[i][2], self.history[i][3]
 
 
 def solve_sqp(
@@ -320,6 +364,8 @@ def solve_sqp(
     *,
     d: FloatArray,
     first_linearization: Callable[[FloatArray], None] | None = None,
+    hessian: StageHessians | None = None,
+    multipliers: FloatArray | None = None,
 ) -> SQPOutcome:
     """Run the SQP iterations of the module docstring from ``guess``.
 
@@ -337,101 +383,253 @@ def solve_sqp(
     guess
         The initial iterate (``X[0]`` the measured state).
     settings
-        Iteration settings.
+        Iteration settings; ``settings.hessian`` is resolved by the caller (None is read as
+        Gauss-Newton here).
     d
         The additive disturbance in the prediction (offset-free MPC; zero otherwise): the QP's
         offsets are ``c = f + d - d - A x - B u`` so that the QP adds it once.
     first_linearization
         Called with ``A_0`` of the first linearisation, before the first QP is sent to the
         solver (the controller writes its terminal weight).
+    hessian
+        The stage Hessians of the dynamics weighted by multipliers (needed with
+        ``hessian="exact"``).
+    multipliers
+        Estimate of the dynamics multipliers ``(N, nx)`` (solver scaling) for the first QP's
+        curvature (the previous step's, shifted); None: the first QP is Gauss-Newton.
 
     Notes
     -----
     Model evaluations at trial points that overflow (an exponential far outside the
     operating range) give a non-finite merit: the line search shortens the step, and where
-    no point along it is finite the iteration stops at the last good iterate (``MAX_ITER``).
+    no point along it is finite the iteration stops at the best iterate (``MAX_ITER``).
     Floating-point warnings of those evaluations are silenced.
     """
+    exact = settings.hessian == "exact"
+    if exact and hessian is None:
+        raise ConfigurationError("hessian: the exact-Hessian SQP needs the stage Hessians of the model")
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _iterate(qp, linearize, predict, cost, guess, settings, d, first_linearization)
+        return _Iterations(qp, linearize, predict, cost, settings, d, hessian if exact else None).run(
+            guess, multipliers, first_linearization
+        )
 
 
-def _iterate(
-    qp: SQPSubproblem,
-    linearize: Linearize,
-    predict: Callable[[FloatArray, FloatArray], FloatArray],
-    cost: Callable[[FloatArray, FloatArray, FloatArray], CostEvaluation],
-    guess: Iterate,
-    settings: SQPSettings,
-    d: FloatArray,
-    first_linearization: Callable[[FloatArray], None] | None,
-) -> SQPOutcome:
-    """The iterations of :func:`solve_sqp`."""
-    s = settings
-    Xg, Ug, Sg = guess.X, guess.U, guess.S
-    total_iter = 0
-    total_time = 0.0
-    status = SolveStatus.MAX_ITER
-    res: QPResult | None = None
-    accepted: QPResult | None = None
-    merit = _Merit(cost, predict, s)
-    n_qp = 0
-    damping = 0.0  # Levenberg-Marquardt weight of the proximal term (0: plain Gauss-Newton QP)
-    lin: Linearization | None = linearize(Xg[:-1], Ug)
-    for it in range(s.max_iter):
-        if lin is None:
-            lin = linearize(Xg[:-1], Ug)
-        res = _solve_qp_at(qp, lin, Xg, Ug, Sg, d, damping, first_linearization if it == 0 else None)
-        n_qp += 1
-        total_iter += res.iterations
-        total_time += res.solve_time
-        if not res.acceptable:  # the first QP failed: the caller's documented fallback
-            status = SolveStatus.FALLBACK if it == 0 else SolveStatus.SOLVED_INACCURATE
-            break
-        accepted = res
-        Xq, Uq = qp.split(res.x)
-        dX = Xq - Xg
-        dX[0] = 0.0
-        dU = Uq - Ug
-        dS = qp.slacks(res.x) - Sg
-        if s.max_iter == 1 and not s.line_search:  # real-time iteration: one full step
-            Xg, Ug, Sg = Xg + dX, Ug + dU, Sg + dS
-            status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
-            break
-        # the full step, linearised there: needed by the merit function and by the next QP
-        lin_t = linearize(Xg[:-1] + dX[:-1], Ug + dU)
-        step = merit.search(Iterate(Xg, Ug, Sg), Iterate(dX, dU, dS), lin, lin_t, 2.0 * qp.dynamics_duals(res.y))
-        if step.alpha == 0.0:  # the model overflowed along the whole step: stop at the last good iterate
-            status = SolveStatus.MAX_ITER
-            break
-        Xg, Ug, Sg = step.point.X, step.point.U, step.point.S
-        alpha = step.alpha
-        used = damping
-        damping = damping / 4.0 if alpha == 1.0 else max(4.0 * damping, s.damping)
-        if damping < 1e-3 * s.damping:
-            damping = 0.0
-        if alpha == 1.0 and used == 0.0:
-            lin = lin_t
-            stat, defect = _kkt_residual(lin, step.previous, Xg, 2.0 * qp.dynamics_duals(res.y))
-            if defect < s.tol_defect and stat < s.tol_kkt:
-                status = SolveStatus.SOLVED
-                break
+class _Iterations:
+    """The iterations of :func:`solve_sqp` (one control step)."""
+
+    def __init__(
+        self,
+        qp: SQPSubproblem,
+        linearize: Linearize,
+        predict: Callable[[FloatArray, FloatArray], FloatArray],
+        cost: Callable[[FloatArray, FloatArray, FloatArray], CostEvaluation],
+        settings: SQPSettings,
+        d: FloatArray,
+        hessian: StageHessians | None,
+    ) -> None:
+        self.qp, self.linearize, self.predict, self.settings, self.d = qp, linearize, predict, settings, d
+        self.hessian = hessian
+        self.merit = _Merit(cost, settings)
+        self.n_qp = 0
+        self.total_iter = 0
+        self.total_time = 0.0
+
+    def _solve(self) -> QPResult:
+        res = self.qp.solve()
+        self.n_qp += 1
+        self.total_iter += res.iterations
+        self.total_time += res.solve_time
+        return res
+
+    def _write(
+        self,
+        lin: Linearization,
+        point: Iterate,
+        damping: float,
+        y: FloatArray | None,
+        first: Callable[[FloatArray], None] | None,
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """Write the QP linearised at ``point`` (curvature with multipliers ``y``, proximal term).
+
+        Returns the QP's dynamics offsets and its convexified curvature (None without).
+        """
+        qp = self.qp
+        X, U, S = point.X, point.U, point.S
+        c = _offsets(lin, X, U, self.d)
+        qp.set_dynamics(lin[1], lin[2], c)
+        C: FloatArray | None = None
+        if self.hessian is not None:
+            if y is None:
+                qp.clear_curvature()
+            else:
+                C = qp.set_curvature(self.hessian(X[:-1], U, y), _flat(X, U, S))
+        if first is not None:
+            first(lin[1][0])
+        qp.flush()
+        if damping > 0.0:
+            # proximal term damping/2 |z - z_bar|^2 (OSQP units): shorter steps where the
+            # quadratic model over-reaches; it vanishes at a fixed point
+            qp.damp(damping, _flat(X, U, S))
         else:
-            lin = None
-            defect = np.abs(Xg[1:] - step.prediction).max()
-        step_norm = alpha * max(np.abs(dX).max(), np.abs(dU).max())
-        if step_norm < s.tol_step and defect < s.tol_defect:
-            status = SolveStatus.SOLVED
-            break
-    qp.undamp()  # leave the undamped QP in the solver for the next step
-    if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
-        raise ConfigurationError("sqp.max_iter: no QP was solved")
-    return SQPOutcome(
-        point=Iterate(Xg, Ug, Sg),
-        status=status,
-        last_qp=res,
-        accepted_qp=accepted,
-        qps=n_qp,
-        iterations=total_iter,
-        solve_time=total_time,
-    )
+            qp.undamp()
+        return c, C
+
+    def _step_of(self, res: QPResult, at: Iterate) -> Iterate:
+        Xq, Uq = self.qp.split(res.x)
+        dX = Xq - at.X
+        dX[0] = 0.0
+        return Iterate(dX, Uq - at.U, self.qp.slacks(res.x) - at.S)
+
+    def run(self, guess: Iterate, y: FloatArray | None, first: Callable[[FloatArray], None] | None) -> SQPOutcome:
+        s = self.settings
+        qp, merit = self.qp, self.merit
+        t0 = time.perf_counter()
+        slowest = 0.0
+        point = guess
+        status = SolveStatus.MAX_ITER
+        res: QPResult | None = None
+        accepted: QPResult | None = None
+        damping = 0.0
+        lin: Linearization | None = self.linearize(point.X[:-1], point.U)
+        y_point = y  # multiplier estimate at the current point
+        converged = False
+        for it in range(s.max_iter):
+            t_it = time.perf_counter()
+            if it > 0 and s.max_time is not None and t_it - t0 + slowest > s.max_time:
+                status = SolveStatus.MAX_TIME
+                break
+            if lin is None:
+                lin = self.linearize(point.X[:-1], point.U)
+            c, C = self._write(lin, point, damping, y_point, first if it == 0 else None)
+            res = self._solve()
+            if not res.acceptable:  # the first QP failed: the caller's documented fallback
+                status = SolveStatus.FALLBACK if it == 0 else SolveStatus.SOLVED_INACCURATE
+                break
+            accepted = res
+            step = self._step_of(res, point)
+            y_qp = qp.dynamics_duals(res.y).copy()
+            if s.max_iter == 1 and not s.line_search:  # real-time iteration: one full step
+                point = Iterate(point.X + step.X, point.U + step.U, point.S + step.S)
+                y_point = y_qp
+                status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+                converged = True
+                break
+            new_point, alpha, lin_new, pred_new, soc_res = self._line_search(point, step, lin, c, 2.0 * y_qp)
+            if soc_res is not None:
+                res = accepted = soc_res
+                y_qp = qp.dynamics_duals(soc_res.y).copy()
+            if alpha == 0.0:  # the model overflowed along the whole step: stop at the best iterate
+                status = SolveStatus.MAX_ITER
+                break
+            y_point = y_qp if (y_point is None or alpha == 1.0) else y_point + alpha * (y_qp - y_point)
+            used = damping
+            damping = damping / 4.0 if alpha == 1.0 else max(4.0 * damping, s.damping)
+            if damping < 1e-3 * s.damping or s.damping == 0.0:
+                damping = 0.0
+            done_step = Iterate(new_point.X - point.X, new_point.U - point.U, new_point.S - point.S)
+            old_lin = lin
+            point = new_point
+            merit.remember(point, pred_new, y_point)
+            if alpha == 1.0 and used == 0.0 and lin_new is not None and soc_res is None:
+                lin = lin_new
+                curv = None
+                if C is not None:
+                    w = np.concatenate([done_step.X[:-1], done_step.U], axis=-1)
+                    curv = 2.0 * np.einsum("kij,kj->ki", C, w)
+                stat, defect = _kkt_residual(lin, old_lin, point.X, 2.0 * y_qp, curv)
+                if defect < s.tol_defect and stat < s.tol_kkt:
+                    status = SolveStatus.SOLVED
+                    converged = True
+                    break
+            else:
+                lin = lin_new
+                defect = float(np.abs(point.X[1:] - pred_new).max())
+            step_norm = max(np.abs(done_step.X).max(), np.abs(done_step.U).max())
+            if step_norm < s.tol_step and defect < s.tol_defect:
+                status = SolveStatus.SOLVED
+                converged = True
+                break
+            slowest = max(slowest, time.perf_counter() - t_it)
+        qp.undamp()  # leave the undamped QP in the solver for the next step
+        if res is None:  # pragma: no cover - max_iter >= 1 guarantees a solve
+            raise ConfigurationError("sqp.max_iter: no QP was solved")
+        if not converged and status is not SolveStatus.FALLBACK:
+            best = merit.best()
+            if best is not None:
+                point, y_point = best
+        return SQPOutcome(
+            point=point,
+            status=status,
+            last_qp=res,
+            accepted_qp=accepted,
+            qps=self.n_qp,
+            iterations=self.total_iter,
+            solve_time=self.total_time,
+            multipliers=y_point,
+        )
+
+    def _line_search(
+        self, at: Iterate, step: Iterate, lin: Linearization, c: FloatArray, y: FloatArray
+    ) -> tuple[Iterate, float, Linearization | None, FloatArray, QPResult | None]:
+        """Backtracking (with a second-order correction first) along ``step`` from ``at``.
+
+        Returns the accepted point, the step fraction (0: nothing finite along the step), the
+        linearisation there when computed, the prediction there, and the corrected QP's
+        result when the correction was taken.
+        """
+        s = self.settings
+        merit = self.merit
+        full = Iterate(at.X + step.X, at.U + step.U, at.S + step.S)
+        lin_full = self.linearize(full.X[:-1], full.U)
+        if not s.line_search:
+            return full, 1.0, lin_full, lin_full[0], None
+        merit.mu = max(merit.mu, 1.5 * float(np.abs(y).max(initial=0.0)) + 1e-6)
+        if not merit.history:
+            merit.remember(at, lin[0], None)
+        J0, D0 = merit.at(at, lin[0])
+        phi0 = J0 + merit.mu * D0
+        dphi = merit.slope(step, D0)
+        phi_t, cost_t = merit.trial(full, lin_full[0])
+        if np.isfinite(phi_t) and (dphi >= 0 or phi_t <= phi0 + s.armijo * dphi):
+            merit.here = cost_t
+            return full, 1.0, lin_full, lin_full[0], None
+        if s.second_order_correction and np.isfinite(phi_t):
+            corrected = self._second_order_correction(at, full, lin, lin_full, c)
+            if corrected is not None:
+                point, soc_res = corrected
+                pred = self.predict(point.X[:-1], point.U)
+                phi_c, cost_c = merit.trial(point, pred)
+                if np.isfinite(phi_c) and phi_c <= phi0 + s.armijo * dphi:
+                    merit.here = cost_c
+                    return point, 1.0, None, pred, soc_res
+        alpha = 1.0
+        while True:
+            alpha *= 0.5
+            trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
+            pred = self.predict(trial.X[:-1], trial.U)
+            phi_t, cost_t = merit.trial(trial, pred)
+            finite = bool(np.isfinite(phi_t))
+            if finite and (phi_t <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha):
+                merit.here = cost_t
+                return trial, alpha, None, pred, None
+            if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
+                return at, 0.0, lin, lin[0], None
+
+    def _second_order_correction(
+        self, at: Iterate, full: Iterate, lin: Linearization, lin_full: Linearization, c: FloatArray
+    ) -> tuple[Iterate, QPResult] | None:
+        """The QP with its offsets corrected by the second-order defect at the full step; None if it fails."""
+        _, A, B = lin
+        lin_pred = lin[0] + np.einsum("kij,kj->ki", A, full.X[:-1] - at.X[:-1]) + np.einsum("kij,kj->ki", B, full.U - at.U)
+        r = lin_full[0] - lin_pred  # f(z + dz) - (f(z) + J dz): the curvature of the dynamics along the step
+        if not np.isfinite(r).all():
+            return None
+        qp = self.qp
+        qp.set_offsets(c + r)
+        qp.flush()
+        res = self._solve()
+        qp.set_offsets(c)
+        if not res.acceptable:
+            return None
+        step = self._step_of(res, at)
+        return Iterate(at.X + step.X, at.U + step.U, at.S + step.S), res

@@ -21,6 +21,7 @@ capability                     what it adds                            fallback
 :class:`OperatingPoint`        ``nominal_state``                        the middle of the finite state bounds
 :class:`SteadyInput`           ``steady_input_lstsq(x)``                projected Gauss-Newton on the dynamics
 :class:`AffineDynamics`        ``affine = True``, ``A``, ``B``, ``c``   the Jacobians are evaluated at each point
+:class:`SecondDerivatives`     ``weighted_hessians(x, u, w)``           central differences of the Jacobians
 =============================  ======================================  ==============================================
 """
 
@@ -40,6 +41,7 @@ __all__ = [
     "ModelPlant",
     "OperatingPoint",
     "Plant",
+    "SecondDerivatives",
     "SteadyInput",
     "as_continuous",
     "derivatives_and_jacobians",
@@ -149,6 +151,23 @@ class SteadyInput(Protocol):
 
     def steady_input_lstsq(self, x: FloatArray) -> FloatArray:
         """The input minimising the state's rate of change at ``x`` (before the input bounds)."""
+        ...
+
+
+@runtime_checkable
+class SecondDerivatives(Protocol):
+    """A model that gives the second derivatives of its step, weighted by multipliers.
+
+    ``weighted_hessians(x, u, w)`` returns the Hessian of ``w^T step(x, u)`` in ``(x, u)`` as
+    its blocks ``(H_xx, H_xu, H_uu)``, shapes ``(..., nx, nx)``, ``(..., nx, nu)`` and
+    ``(..., nu, nu)``, batched over the leading axes of ``x``, ``u`` and ``w`` (``w`` has
+    the shape of the step's output).  The exact-Hessian SQP calls it with the multipliers
+    of the dynamics; :func:`convexmpc.model.second_order.weighted_hessians` falls back to
+    finite differences of the Jacobians for a model without it.
+    """
+
+    def weighted_hessians(self, x: FloatArray, u: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(H_xx, H_xu, H_uu)`` of ``w^T step(x, u)``."""
         ...
 
 

@@ -6,7 +6,11 @@ classical Runge-Kutta steps under the constant input, and ``jacobians`` are the 
 derivatives of that map (the chain rule through the four stages), so an SQP on it
 converges to the optimum of the discretised problem.  It is also a
 :class:`~convexmpc.model.protocol.ContinuousModel` (LMPC and LTV-MPC can discretise it
-exactly by a zero-order hold).  Everything is batched over leading axes.
+exactly by a zero-order hold).  With the Hessian of ``f`` (``f_hessians``) its
+``weighted_hessians`` are exact too; without, they come from central differences of
+``df/dx``, ``df/du`` at the Runge-Kutta stage points
+(:func:`~convexmpc.model.second_order.rk4_weighted_hessians`).  Everything is batched
+over leading axes.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError
+from convexmpc.model.second_order import Hessians, WeightedHessians, rk4_weighted_hessians
 from convexmpc.validation import check_positive_int
 
 __all__ = ["RK4Model"]
@@ -48,6 +53,9 @@ class RK4Model:
         Runge-Kutta steps per ``dt``.
     nominal_state
         An operating point (where controllers set their QP up), optional.
+    f_hessians
+        ``f_hessians(x, u, w) -> (H_xx, H_xu, H_uu)``, the Hessian of ``w^T f(x, u)``
+        (batched), for the exact-Hessian SQP; optional.
     """
 
     def __init__(
@@ -64,6 +72,7 @@ class RK4Model:
         *,
         substeps: int = 1,
         nominal_state: ArrayLike | None = None,
+        f_hessians: WeightedHessians | None = None,
     ) -> None:
         self.nx = check_positive_int("nx", nx)
         self.nu = check_positive_int("nu", nu)
@@ -72,6 +81,9 @@ class RK4Model:
             raise ConfigurationError(f"dt: expected a finite positive sampling period, got {dt!r}")
         self.dt = float(dt)
         self._f, self._jac = f, jacobians
+        if f_hessians is not None and not callable(f_hessians):
+            raise ConfigurationError(f"f_hessians: expected a callable (x, u, w) -> (H_xx, H_xu, H_uu), got {f_hessians!r}")
+        self._hess = f_hessians
         self.x_min = _vec("x_min", x_min, self.nx)
         self.x_max = _vec("x_max", x_max, self.nx)
         self.u_min = _vec("u_min", u_min, self.nu)
@@ -146,6 +158,10 @@ class RK4Model:
         """``(d step/dx, d step/du)``."""
         _, a, b = self.step_and_jacobians(x, u)
         return a, b
+
+    def weighted_hessians(self, x: FloatArray, u: FloatArray, w: FloatArray) -> Hessians:
+        """``(H_xx, H_xu, H_uu)`` of ``w^T step(x, u)`` (exact with ``f_hessians``, see the module docstring)."""
+        return rk4_weighted_hessians(self._f, self._jac, self._hess, x, u, w, self.dt, self.substeps)
 
 
 def _vec(name: str, value: ArrayLike, size: int) -> FloatArray:

@@ -33,6 +33,7 @@ __all__ = ["INVALID_DATA", "OSQPBackend", "OSQPSettings"]
 
 FloatArray = NDArray[np.float64]
 
+
 @dataclass(frozen=True)
 class OSQPSettings:
     """OSQP settings used by the controllers (OSQP's names; see the OSQP documentation).

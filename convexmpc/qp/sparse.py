@@ -201,6 +201,8 @@ class SparseLayout:
     S_idx: IntArray
     #: data positions in ``P`` of the blocks between ``u_k`` and ``u_{k+1}``, ``(N-1, nu, nu)`` (rate weight only)
     rate_idx: IntArray
+    #: data positions in ``P`` of the blocks between ``x_k`` and ``u_k``, ``(N, nx, nu)`` (``curvature`` layouts only)
+    XU_idx: IntArray
     #: row/column index pairs of the upper triangles of an ``nx x nx`` and an ``nu x nu`` block
     triu_x: tuple[IntArray, IntArray]
     triu_u: tuple[IntArray, IntArray]
@@ -235,8 +237,12 @@ class SparseLayout:
         return self.problem.n_slack
 
     @classmethod
-    def build(cls, problem: OCPDescription) -> SparseLayout:
-        """Build the sparsity patterns and index maps for ``problem``."""
+    def build(cls, problem: OCPDescription, *, curvature: bool = False) -> SparseLayout:
+        """Build the sparsity patterns and index maps for ``problem``.
+
+        With ``curvature`` the cost matrix also has the ``(x_k, u_k)`` blocks, for the
+        Hessian of the dynamics' Lagrangian (exact-Hessian SQP).
+        """
         nx, nu, N = problem.nx, problem.nu, problem.horizon
         nxs = (N + 1) * nx
         ns_x = problem.n_state_slack
@@ -337,6 +343,12 @@ class SparseLayout:
             for k in range(N - 1):  # (u_k, u_{k+1}) blocks: above the diagonal
                 prow.append((nxs + k * nu + ri).ravel())
                 pcol.append((nxs + (k + 1) * nu + rj).ravel())
+        n_cross = N * nx * nu if curvature else 0
+        if n_cross:
+            ci, cj = np.meshgrid(ar(nx), ar(nu), indexing="ij")
+            for k in range(N):  # (x_k, u_k) blocks: x columns come first, so the rows are the states
+                prow.append((k * nx + ci).ravel())
+                pcol.append((nxs + k * nu + cj).ravel())
         p_pat, p_pos = _csc_with_map(prow, pcol, (n, n))
         ntx, ntu = tx[0].size, tu[0].size
         o = 0
@@ -349,6 +361,8 @@ class SparseLayout:
         s_idx = p_pos[o : o + ns]
         o += ns
         rate_idx = p_pos[o : o + n_rate].reshape(max(N - 1, 0) if n_rate else 0, nu, nu)
+        o += n_rate
+        xu_idx = p_pos[o : o + n_cross].reshape(N if n_cross else 0, nx, nu)
         p_pat.data = np.zeros(p_pat.nnz)
 
         # ---- warm-start shifts: drop stage 0, repeat the last stage ----
@@ -395,6 +409,7 @@ class SparseLayout:
             R_idx=r_idx,
             S_idx=s_idx.astype(np.intp),
             rate_idx=rate_idx.astype(np.intp),
+            XU_idx=xu_idx.astype(np.intp),
             triu_x=(tx[0].astype(np.intp), tx[1].astype(np.intp)),
             triu_u=(tu[0].astype(np.intp), tu[1].astype(np.intp)),
             shift_z=shift_z.astype(np.intp),

@@ -49,6 +49,7 @@ __all__ = ["Controller", "Trajectory", "plant_name", "simulate"]
 
 FloatArray = NDArray[np.float64]
 
+
 class Controller(Protocol):
     """What :func:`simulate` needs of a controller: ``step(x, y_ref, u_ref)`` (and ``d=``), ``reset()``.
 
@@ -120,8 +121,8 @@ class Trajectory:
 
     @property
     def unconverged(self) -> int:
-        """Number of steps on which an SQP stopped at its iteration cap (``SolveStatus.MAX_ITER``)."""
-        return sum(s is SolveStatus.MAX_ITER for s in self.status)
+        """Number of steps on which an SQP stopped unconverged (``MAX_ITER`` or ``MAX_TIME``)."""
+        return sum(SolveStatus(s).unconverged for s in self.status)
 
     @property
     def dropouts(self) -> int:

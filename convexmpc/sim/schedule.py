@@ -15,6 +15,7 @@ __all__ = ["Schedule", "Segment"]
 
 FloatArray = NDArray[np.float64]
 
+
 @dataclass(frozen=True, eq=False)
 class Segment:
     """A constant reference ``(x_ref, u_ref)`` held over ``[t_start, t_end)`` seconds."""

@@ -61,7 +61,7 @@ def format_table(results: Sequence[ControllerResult]) -> str:
     """Plain-text table: our sse_mm and step times beside the paper's Table 5 (errors in mm, 3 decimals).
 
     ``fallbacks`` counts the steps whose QP failed, ``unconverged`` those on which an SQP
-    stopped at its iteration cap (``SolveStatus.MAX_ITER``).
+    stopped unconverged (``MAX_ITER``, ``MAX_TIME``).
     """
     width = max([10, *(len(r.name) for r in results)])
     head = (

@@ -153,7 +153,7 @@ class FaultResult:
     fallbacks : int
         Steps on which the controller fell back (``SolveStatus.FALLBACK``).
     unconverged : int
-        Steps on which an SQP stopped at its iteration cap (``SolveStatus.MAX_ITER``).
+        Steps on which an SQP stopped unconverged (``MAX_ITER``, ``MAX_TIME``).
     dropouts : int
         Missing readings (sample, sensor) held at their last value by the loop.
     max_u_violation : float
