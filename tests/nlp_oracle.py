@@ -46,6 +46,7 @@ IPOPT_OPTIONS: dict[str, object] = {
     "ipopt.acceptable_tol": 1e-10,
     "ipopt.acceptable_iter": 0,
     "ipopt.max_iter": 3000,
+    "ipopt.bound_relax_factor": 0.0,  # the default 1e-8 lets slacks go negative: a cost below the optimum
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
     "print_time": False,
@@ -92,8 +93,8 @@ class NLPOracle:
     horizon
         N.
     Q, R, P
-        Stage weights (``Q`` on the outputs, ``(ny, ny)``; diagonals allowed) and the fixed
-        terminal weight ``(nx, nx)``.
+        Stage weights (``Q`` on the outputs, ``(ny, ny)``; diagonals allowed) and the
+        terminal weight ``(nx, nx)`` (an NLP parameter: :meth:`solve` may override it).
     x_min, x_max, u_min, u_max
         Bounds (``±inf`` allowed for the states).
     outputs
@@ -145,7 +146,8 @@ class NLPOracle:
         yr = ca.SX.sym("yr", ny, N)
         xN = ca.SX.sym("xN", nx)
         ur = ca.SX.sym("ur", nu, N)
-        Qd, Rd, Pd, Cd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.P), ca.DM(self.C)
+        Pp = ca.SX.sym("P", nx, nx)  # a parameter (default self.P), so a per-step weight can be mirrored
+        Qd, Rd, Cd = ca.DM(self.Q), ca.DM(self.R), ca.DM(self.C)
         J = 0
         g = [X[:, 0] - x0]
         for k in range(N):
@@ -154,7 +156,7 @@ class NLPOracle:
             J += ca.bilin(Qd, ey, ey) + ca.bilin(Rd, eu, eu)
             g.append(self.F(X[:, k], U[:, k]) - X[:, k + 1])
         eN = X[:, N] - xN
-        J += ca.bilin(Pd, eN, eN)
+        J += ca.bilin(Pp, eN, eN)
         w = [ca.vec(X), ca.vec(U)]
         lbg = [np.zeros((N + 1) * nx)]
         ubg = [np.zeros((N + 1) * nx)]
@@ -179,7 +181,7 @@ class NLPOracle:
             w.append(ca.vec(S))
             lbw = [np.full((N + 1) * nx, -inf), np.tile(self.u_min, N), np.zeros(N * nx)]
             ubw = [np.full((N + 1) * nx, inf), np.tile(self.u_max, N), np.full(N * nx, inf)]
-        p = ca.vertcat(x0, ca.vec(yr), xN, ca.vec(ur))
+        p = ca.vertcat(x0, ca.vec(yr), xN, ca.vec(ur), ca.vec(Pp))
         opts = dict(IPOPT_OPTIONS)
         opts.update(ipopt_options or {})
         self.solver = ca.nlpsol("nlp_oracle", "ipopt", {"x": ca.vertcat(*w), "p": p, "f": J, "g": ca.vertcat(*g)}, opts)
@@ -265,11 +267,13 @@ class NLPOracle:
         warm: tuple[FloatArray, FloatArray] | None = None,
         *,
         x_terminal: ArrayLike | None = None,
+        P: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray, OracleStats]:
         """Solve from ``x`` for references ``xr`` (``(nx,)`` / ``(N+1, nx)``; outputs ``(ny,)`` / ``(N, ny)``) and ``ur``.
 
         ``warm = (X, U)`` is used as Ipopt's primal start as given (``X[0]`` replaced by
-        ``x``); None: ``x`` held and ``clip(u_ref)``.  Returns ``(X, U, stats)``.
+        ``x``); None: ``x`` held and ``clip(u_ref)``.  ``P`` overrides the terminal weight
+        for this solve.  Returns ``(X, U, stats)``.
         """
         N, nx, nu = self.horizon, self.nx, self.nu
         xv = np.asarray(x, dtype=np.float64).reshape(nx)
@@ -285,7 +289,8 @@ class NLPOracle:
         if self.soft:
             w0.append(np.maximum(0.0, np.maximum(self.x_min - Xg[1:], Xg[1:] - self.x_max)).ravel())
         # CasADi's vec() is column-major: column k of the (nx, N+1) X is x_k, so X.ravel() row-major
-        p = np.concatenate([xv, yr.ravel(), xN, urr.ravel()])
+        Pm = self.P if P is None else _weight(P, nx)
+        p = np.concatenate([xv, yr.ravel(), xN, urr.ravel(), Pm.T.ravel()])
         t0 = time.perf_counter()
         res = self.solver(x0=np.concatenate(w0), p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
         wall = time.perf_counter() - t0
@@ -306,25 +311,28 @@ class NLPOracle:
         return X, U, stats
 
     def step(
-        self, x: ArrayLike, xr: ArrayLike, ur: ArrayLike, *, x_terminal: ArrayLike | None = None
+        self, x: ArrayLike, xr: ArrayLike, ur: ArrayLike, *, x_terminal: ArrayLike | None = None, P: ArrayLike | None = None
     ) -> tuple[FloatArray, FloatArray, OracleStats]:
         """:meth:`solve` warm-started from the previous :meth:`step`'s solution shifted one stage."""
         warm = None
         if self._last is not None:
             Xl, Ul = self._last
             warm = (np.concatenate([Xl[1:], Xl[-1:]]), np.concatenate([Ul[1:], Ul[-1:]]))
-        X, U, stats = self.solve(x, xr, ur, warm, x_terminal=x_terminal)
+        X, U, stats = self.solve(x, xr, ur, warm, x_terminal=x_terminal, P=P)
         self._last = (X, U)
         return X, U, stats
 
-    def cost(self, X: FloatArray, U: FloatArray, xr: ArrayLike, ur: ArrayLike, *, x_terminal: ArrayLike | None = None) -> float:
+    def cost(
+        self, X: FloatArray, U: FloatArray, xr: ArrayLike, ur: ArrayLike, *, x_terminal: ArrayLike | None = None, P: ArrayLike | None = None
+    ) -> float:
         """The NLP cost of a plan (the slack part at the plan's least slacks)."""
         N = self.horizon
         yr, xN, urr = self._refs(xr, ur, x_terminal)
         ey = X[:N] @ self.C.T - yr
         eu = U - urr
         eN = X[N] - xN
-        J = float(np.einsum("ki,ij,kj->", ey, self.Q, ey) + np.einsum("ki,ij,kj->", eu, self.R, eu) + eN @ self.P @ eN)
+        Pm = self.P if P is None else _weight(P, self.nx)
+        J = float(np.einsum("ki,ij,kj->", ey, self.Q, ey) + np.einsum("ki,ij,kj->", eu, self.R, eu) + eN @ Pm @ eN)
         if self.soft:
             s = np.maximum(0.0, np.maximum(self.x_min - X[1:], X[1:] - self.x_max))
             J += float((s @ self.soft_l1).sum() + (s * s @ self.soft_q).sum())
