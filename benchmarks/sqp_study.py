@@ -28,7 +28,7 @@ Three plants:
     oracle the same NLP).
 
 For each plant: NLMPC's closed loop on the model's own step, the oracle's closed loop
-(:func:`tests.nlp_oracle.closed_loop`, same model step, warm-started by shifting), and at
+(:func:`nlp_oracle.closed_loop` of ``tests/``, same model step, warm-started by shifting), and at
 every NLMPC step the oracle solved from the *same* state and the *same* start (NLMPC's
 previous plan shifted; the first step cold) for the cost gap.  Step times are wall
 times of ``ctrl.step`` and of Ipopt's ``nlpsol`` call (the machine's load shows in them).
@@ -61,14 +61,12 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "tests"):  # the oracle and the test plants live in tests/
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
 
-from convexmpc import NLMPC, SQPSettings  # noqa: E402
-from convexmpc.control.terminal import dlyap_terminal  # noqa: E402
-from convexmpc.study.benchmark import PAPER_X0, paper_schedule  # noqa: E402
-from tests.nlp_oracle import NLPOracle, closed_loop  # noqa: E402
-from tests.plants_for_tests import (  # noqa: E402
+from nlp_oracle import NLPOracle, closed_loop  # noqa: E402
+from plants_for_tests import (  # noqa: E402
     cstr,
     cstr_casadi_ode,
     cstr_steady_state,
@@ -76,6 +74,10 @@ from tests.plants_for_tests import (  # noqa: E402
     scaled_reactor_casadi_ode,
     scaled_reactor_steady_state,
 )
+
+from convexmpc import NLMPC, SQPSettings  # noqa: E402
+from convexmpc.control.terminal import dlyap_terminal  # noqa: E402
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule  # noqa: E402
 
 
 @dataclass
@@ -157,7 +159,7 @@ def tank_case() -> Case:
 
     plant = QuadrupleTank()
     sched = paper_schedule(plant)
-    n = int(round(sched.duration / plant.dt))
+    n = round(sched.duration / plant.dt)
     refs = []
     for k in range(n):
         seg = sched.segments[sched.index_at(k * plant.dt)]
@@ -213,10 +215,13 @@ def construction_report(t_maxes: tuple[float, ...] = (1000.0, 413.15)) -> list[s
                 try:
                     NLMPC(case.model, horizon=case.horizon, **case.options)
                     what = "constructed"
-                except Exception as exc:  # noqa: BLE001 -- reported, that is the point
+                except Exception as exc:
                     what = f"{type(exc).__name__}: {exc}"
             cats = Counter(type(w.message).__name__ for w in caught)
-            lines.append(f"  T_max={t_max:g} K, nominal_state={'yes' if nominal else 'no'}: {what}" + (f" (warnings {dict(cats)})" if cats else ""))
+            lines.append(
+                f"  T_max={t_max:g} K, nominal_state={'yes' if nominal else 'no'}: {what}"
+                + (f" (warnings {dict(cats)})" if cats else "")
+            )
     return lines
 
 
@@ -230,7 +235,7 @@ def run(case: Case, sqp: dict[str, Any], opts: dict[str, Any], same_state: bool)
     fixed_P = options.get("P") is not None
     try:
         ctrl = NLMPC(case.model, horizon=case.horizon, sqp=settings, **options)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         out["construction_error"] = f"{type(exc).__name__}: {exc}"
         ctrl = None
     oracle = None
@@ -304,7 +309,9 @@ def run(case: Case, sqp: dict[str, Any], opts: dict[str, Any], same_state: bool)
             out["same_state"] = {
                 "worst_cost_step": w,
                 "max_du0": np.max([d["du0"] for d in gaps], axis=0).tolist(),
-                "steps_gap_above_1e-6_rel": int(sum(1 for d in gaps if d["J_nlmpc"] - d["J_ipopt"] > 1e-6 * max(1.0, abs(d["J_ipopt"])))),
+                "steps_gap_above_1e-6_rel": int(
+                    sum(1 for d in gaps if d["J_nlmpc"] - d["J_ipopt"] > 1e-6 * max(1.0, abs(d["J_ipopt"])))
+                ),
                 "ipopt_statuses": dict(Counter(d["ipopt_status"] for d in gaps)),
             }
 
@@ -344,18 +351,25 @@ def report(case: Case, r: dict[str, Any]) -> str:
             f"steps at cap {n['steps_at_cap']} {n['cap_steps'] if n['cap_steps'] else ''}"
         )
         L.append(f"       statuses {n['statuses']}")
-        L.append(f"       step time median {1e3 * n['step_time_median']:.2f} ms, max {1e3 * n['step_time_max']:.1f} ms (QP time median {1e3 * n['qp_time_median']:.2f} ms)")
+        L.append(
+            f"       step time median {1e3 * n['step_time_median']:.2f} ms, max {1e3 * n['step_time_max']:.1f} ms "
+            f"(QP time median {1e3 * n['qp_time_median']:.2f} ms)"
+        )
         if n["warnings"]:
             L.append(f"       warnings {n['warnings']}; first: {n['first_warning']}")
     i = r.get("ipopt")
     if i:
         L.append(
             f"Ipopt  iterations median {i['iter_median']:g}, max {i['iter_max']}; statuses {i['statuses']}; "
-            f"step time median {1e3 * i['step_time_median']:.2f} ms, max {1e3 * i['step_time_max']:.1f} ms; max defect {i['max_defect']:.1e}"
+            f"step time median {1e3 * i['step_time_median']:.2f} ms, max {1e3 * i['step_time_max']:.1f} ms; "
+            f"max defect {i['max_defect']:.1e}"
         )
     c = r.get("closed_loop")
     if c:
-        L.append(f"closed loop vs Ipopt: max |dx| {_fmt(np.array(c['max_dx']), case.x_names)} (worst at step {c['argmax_dx_step']}); max |du| {_fmt(np.array(c['max_du']), case.u_names)}")
+        L.append(
+            f"closed loop vs Ipopt: max |dx| {_fmt(np.array(c['max_dx']), case.x_names)} (worst at step {c['argmax_dx_step']}); "
+            f"max |du| {_fmt(np.array(c['max_du']), case.u_names)}"
+        )
         L.append(f"       final |dx| {_fmt(np.array(c['final_dx']), case.x_names)}")
     s = r.get("same_state")
     if s:

@@ -323,7 +323,14 @@ class NLPOracle:
         return X, U, stats
 
     def cost(
-        self, X: FloatArray, U: FloatArray, xr: ArrayLike, ur: ArrayLike, *, x_terminal: ArrayLike | None = None, P: ArrayLike | None = None
+        self,
+        X: FloatArray,
+        U: FloatArray,
+        xr: ArrayLike,
+        ur: ArrayLike,
+        *,
+        x_terminal: ArrayLike | None = None,
+        P: ArrayLike | None = None,
     ) -> float:
         """The NLP cost of a plan (the slack part at the plan's least slacks)."""
         N = self.horizon

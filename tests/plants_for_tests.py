@@ -142,7 +142,11 @@ def _vdv_f(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     ua = VDV_KW * VDV_AR
     dca = dil * (VDV_CA0 - ca) - k1 * ca - k3 * ca**2
     dcb = -dil * cb + k1 * ca - k2 * cb
-    dt = dil * (VDV_TIN - t) - (k1 * ca * VDV_DH_AB + k2 * cb * VDV_DH_BC + k3 * ca**2 * VDV_DH_AD) / rcp + ua * (tk - t) / (rcp * VDV_VR)
+    dt = (
+        dil * (VDV_TIN - t)
+        - (k1 * ca * VDV_DH_AB + k2 * cb * VDV_DH_BC + k3 * ca**2 * VDV_DH_AD) / rcp
+        + ua * (tk - t) / (rcp * VDV_VR)
+    )
     dtk = (qk + ua * (t - tk)) / (VDV_MK * VDV_CPK)
     return np.stack(np.broadcast_arrays(dca, dcb, dt, dtk), axis=-1)
 
@@ -255,6 +259,10 @@ def scaled_reactor_casadi_ode():
     ua = VDV_KW * VDV_AR
     dca = dil * (VDV_CA0 - ca_) - k1 * ca_ - k3 * ca_**2
     dcb = -dil * cb + k1 * ca_ - k2 * cb
-    dt = dil * (VDV_TIN - t) - (k1 * ca_ * VDV_DH_AB + k2 * cb * VDV_DH_BC + k3 * ca_**2 * VDV_DH_AD) / rcp + ua * (tk - t) / (rcp * VDV_VR)
+    dt = (
+        dil * (VDV_TIN - t)
+        - (k1 * ca_ * VDV_DH_AB + k2 * cb * VDV_DH_BC + k3 * ca_**2 * VDV_DH_AD) / rcp
+        + ua * (tk - t) / (rcp * VDV_VR)
+    )
     dtk = (qk + ua * (t - tk)) / (VDV_MK * VDV_CPK)
     return ca.Function("scaled_reactor_f", [x, u], [ca.vertcat(dca, dcb, dt, dtk)], ["x", "u"], ["dxdt"])
