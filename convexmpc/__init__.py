@@ -34,7 +34,7 @@ from convexmpc.errors import (
 )
 
 if TYPE_CHECKING:
-    from convexmpc.control.constraints import LinearConstraint
+    from convexmpc.control.constraints import LinearConstraint, VariableScaling
     from convexmpc.control.lmpc import LMPC
     from convexmpc.control.ltvmpc import LTVMPC
     from convexmpc.control.nlmpc import NLMPC, SQPController
@@ -53,6 +53,7 @@ if TYPE_CHECKING:
 
 _EXPORTS = {
     "LinearConstraint": "convexmpc.control.constraints",
+    "VariableScaling": "convexmpc.control.constraints",
     "load_controller": "convexmpc.control.persistence",
     "ReferenceTrajectory": "convexmpc.sim.references",
     "LMPC": "convexmpc.control.lmpc",
@@ -105,6 +106,7 @@ __all__ = [
     "SolveStatus",
     "SolverError",
     "Trajectory",
+    "VariableScaling",
     "WeightError",
     "load_controller",
     "simulate",

@@ -319,3 +319,64 @@ def _stages(name: str, value: Sequence[int], allowed: range, with_u: bool) -> tu
         kind = "rows with F != 0 apply to k = 0..N-1" if with_u else "rows on the state alone apply to k = 1..N"
         raise ConfigurationError(f"{name}: stages {bad} outside {allowed.start}..{allowed.stop - 1} ({kind})")
     return tuple(stages)
+
+
+@dataclass(frozen=True, eq=False)
+class VariableScaling:
+    r"""Typical magnitudes of the states and inputs: the units in which the QP is solved.
+
+    The QP's variables are divided by these magnitudes (``x_k = D_x \tilde x_k``,
+    ``u_k = D_u \tilde u_k``; slacks keep their units) and each constraint row by its
+    largest coefficient after that, so the solver sees data of order one and its
+    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution does not depend on the scaling, only the solver's path to it.
+
+    Attributes
+    ----------
+    x : ndarray
+        ``(nx,)`` positive: a typical size of each state (of its excursions around the
+        operating point, or of its value).
+    u : ndarray
+        ``(nu,)`` positive: a typical size of each input (say, its range).
+    """
+
+    x: NDArray[np.float64]
+    u: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for name in ("x", "u"):
+            raw = getattr(self, name)
+            try:
+                v = np.array(raw, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError) as exc:
+                raise ConfigurationError(f"scaling.{name}: expected positive numbers, got {raw!r}") from exc
+            if v.size == 0 or not (np.isfinite(v).all() and (v > 0).all()):
+                raise ConfigurationError(f"scaling.{name}: expected finite positive magnitudes, got {v}")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+
+    @classmethod
+    def auto(
+        cls,
+        x_min: ArrayLike,
+        x_max: ArrayLike,
+        u_min: ArrayLike,
+        u_max: ArrayLike,
+        x_op: ArrayLike | None = None,
+    ) -> VariableScaling:
+        r"""Magnitudes from the bounds and the operating point (``scaling="auto"``).
+
+        Per state ``max(|x_op|, w / 10)`` with ``w`` the width of its bounds where finite
+        (0 otherwise, and 1 if both are 0); per input ``max(|u_mid|, w / 10)`` with
+        ``u_mid`` the middle of its bounds.
+        """
+
+        def of(lo: ArrayLike, hi: ArrayLike, op: NDArray[np.float64] | None) -> NDArray[np.float64]:
+            lo_a, hi_a = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+            width = np.where(np.isfinite(hi_a - lo_a), hi_a - lo_a, 0.0)
+            if op is None:
+                op = np.where(np.isfinite(lo_a + hi_a), 0.5 * (lo_a + hi_a), 0.0)
+            s = np.maximum(np.abs(op), 0.1 * width)
+            return np.where(s > 0, s, 1.0)
+
+        xo = None if x_op is None else np.asarray(x_op, dtype=np.float64)
+        return cls(x=of(x_min, x_max, xo), u=of(u_min, u_max, None))

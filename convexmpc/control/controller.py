@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from convexmpc.control.constraints import VariableScaling
 from convexmpc.control.options import ControllerConfig
 from convexmpc.control.problem import References, as_weight
 from convexmpc.control.solution import Solution, SolveStatus
@@ -101,7 +102,16 @@ class MPCController:
         self._spec = dict(spec or {})
         self._q_definite = is_definite(pr.state_weight)
         A, B, c, P = setup
-        self.qp = SparseMPCQP(pr, A, B, c, P, config.settings, curvature=curvature)
+        self.qp = SparseMPCQP(
+            pr,
+            A,
+            B,
+            c,
+            P,
+            config.settings,
+            curvature=curvature,
+            scale=self.variable_scale(config, self.setup_state(model, config)),
+        )
         #: the outputs do not fix the steady input (fewer outputs than inputs, or a rank-deficient
         #: steady-state gain at the setup point): the target then depends on the last input
         self._tie_needed = _tie_needed(A if np.ndim(A) == 2 else A[0], B if np.ndim(B) == 2 else B[0], pr.C)
@@ -121,6 +131,17 @@ class MPCController:
         self._target_at: bytes = b""
 
     # ---- setup helpers -------------------------------------------------------------------
+    @staticmethod
+    def variable_scale(config: ControllerConfig, at: tuple[FloatArray, str] | None) -> tuple[FloatArray, FloatArray] | None:
+        """The QP's variable magnitudes ``(x, u)`` from ``config.scaling`` (``"auto"``: at the setup state ``at``)."""
+        sc = config.scaling
+        if sc is None:
+            return None
+        if isinstance(sc, str):
+            pr = config.problem
+            sc = VariableScaling.auto(pr.x_min, pr.x_max, pr.u_min, pr.u_max, None if at is None else at[0])
+        return sc.x, sc.u
+
     @staticmethod
     def setup_state(model: Model, config: ControllerConfig) -> tuple[FloatArray, str] | None:
         """Where the QP is set up, and how that point was chosen: ``x_setup``, else ``model.nominal_state``.

@@ -196,7 +196,8 @@ class SQPController(MPCController):
             model, self.config, lambda xx, u: _step_linearization(model, xx, u), (x, "the first measured state")
         )
         old = self.qp
-        qp = SparseMPCQP(self.problem, A, B, c, P, self.settings, curvature=self._exact)
+        scale = self.variable_scale(self.config, (x, "the first measured state"))
+        qp = SparseMPCQP(self.problem, A, B, c, P, self.settings, curvature=self._exact, scale=scale)
         qp.set_disturbance(old.disturbance, old._d_preview)
         self.qp = qp
         self._refs = None
@@ -241,4 +242,15 @@ class NLMPC(SQPController):
     For :class:`plants.QuadrupleTank` that step is the RK4 discretisation of the
     Torricelli ODE with analytic Jacobians of the RK4 map.  Everything else is
     :class:`SQPController`; the network MPC uses the same core with the network as model.
+
+    Notes
+    -----
+    The default QP Hessian is ``"gauss-newton"``: on the tank over the paper's schedule
+    both choices take one QP per step at the median (mean 1.12 Gauss-Newton, 1.05 exact;
+    the plans agree to 6e-8 m), and a step with the exact Hessian costs about 1.5 times
+    as much (its second derivatives and the per-stage eigenvalue clipping).  For a model
+    with strong curvature (exponential kinetics, far set-point moves) pass
+    ``sqp=SQPSettings(hessian="exact")``: on the CSTR of the tests Gauss-Newton stops at
+    the cap after each set-point change and ends 10 K from the optimal closed loop, the
+    exact Hessian follows it to 1e-7 K.  See ``docs/how-to/sqp.md``.
     """

@@ -57,7 +57,18 @@ class NNMPC(SQPController):
         of the quadruple tank) or an ``(nc, nx)`` matrix; default every state.
     **options
         As :class:`~convexmpc.LMPC` (:class:`~convexmpc.control.options.MPCOptions`).
+
+    Notes
+    -----
+    The default QP Hessian is ``"exact"`` (the network's analytic second derivatives,
+    convexified per stage): on the fine plant over the paper's schedule it takes 1.41 QPs
+    per step on average (p99 3, max 46, none at the cap) where Gauss-Newton takes 3.04
+    (p99 31, max 198, 2 steps at the cap); the network's tanh/SiLU curvature is what
+    Gauss-Newton leaves out.  See ``docs/how-to/sqp.md``.
     """
+
+    #: The QP Hessian when ``sqp.hessian`` is None (measured: see the class notes).
+    default_hessian = "exact"
 
     def __init__(
         self,

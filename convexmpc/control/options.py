@@ -15,7 +15,7 @@ from typing import Literal, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.control.constraints import LinearConstraint, SoftConstraints
+from convexmpc.control.constraints import LinearConstraint, SoftConstraints, VariableScaling
 from convexmpc.control.problem import MPCProblem, as_outputs, as_weight
 from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.model.check import check_model
@@ -68,6 +68,12 @@ class MPCOptions(TypedDict, total=False):
         scaling; LMPC's model is this linearisation).  Default: the model's
         ``nominal_state``; without one, the SQP controllers set up at the first measured
         state and the others at the middle of the finite state bounds.
+    scaling : VariableScaling, "auto" or None
+        Solve the QP in scaled variables (:class:`~convexmpc.VariableScaling`): given
+        magnitudes, or ``"auto"`` from the bounds and the setup state
+        (:meth:`~convexmpc.VariableScaling.auto`).  None (the default): the model's units
+        (OSQP still equilibrates the data internally).  Use it when states or inputs differ
+        by orders of magnitude.
     """
 
     Q: ArrayLike | None
@@ -83,6 +89,7 @@ class MPCOptions(TypedDict, total=False):
     constraints: Sequence[LinearConstraint]
     terminal: str | LinearConstraint | None
     x_setup: ArrayLike | None
+    scaling: VariableScaling | Literal["auto"] | None
 
 
 _OPTION_NAMES = frozenset(MPCOptions.__annotations__)
@@ -114,6 +121,8 @@ class ControllerConfig:
         ``"shift"``, ``"previous"`` or ``"none"``.
     x_setup : ndarray or None
         The setup state given by the user.
+    scaling : VariableScaling, "auto" or None
+        The QP's variable scaling as given (checked against the dimensions).
     """
 
     problem: MPCProblem
@@ -121,6 +130,7 @@ class ControllerConfig:
     settings: OSQPSettings
     warm_start: WarmStart
     x_setup: FloatArray | None = None
+    scaling: VariableScaling | Literal["auto"] | None = None
 
     @classmethod
     def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
@@ -172,10 +182,19 @@ class ControllerConfig:
         x_setup = options.get("x_setup")
         if x_setup is not None:
             x_setup = as_vector("x_setup", x_setup, nx).copy()
+        scaling = options.get("scaling")
+        if isinstance(scaling, VariableScaling):
+            if scaling.x.shape != (nx,) or scaling.u.shape != (nu,):
+                raise DimensionError(
+                    f"scaling: expected magnitudes of shapes x ({nx},) and u ({nu},), got {scaling.x.shape} and {scaling.u.shape}"
+                )
+        elif scaling is not None and not (isinstance(scaling, str) and scaling == "auto"):
+            raise ConfigurationError(f"scaling: expected a VariableScaling, 'auto' or None, got {scaling!r}")
         return cls(
             problem=problem,
             P=None if P is None else problem.check_terminal(P),
             settings=settings or OSQPSettings(),
             warm_start=warm_start,
             x_setup=x_setup,
+            scaling=scaling,
         )

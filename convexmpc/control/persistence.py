@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from convexmpc.control.constraints import LinearConstraint, SoftConstraints
+from convexmpc.control.constraints import LinearConstraint, SoftConstraints, VariableScaling
 from convexmpc.errors import ConfigurationError
 from convexmpc.io import atomic_write_text, read_json
 from convexmpc.model.protocol import Model
@@ -90,7 +90,7 @@ def _known_dataclasses() -> dict[str, type]:
     if not _DATACLASSES:
         from convexmpc.control.sqp import SQPSettings
 
-        for cls in (LinearConstraint, SoftConstraints, OSQPSettings, SQPSettings):
+        for cls in (LinearConstraint, SoftConstraints, VariableScaling, OSQPSettings, SQPSettings):
             _DATACLASSES[f"{cls.__module__}.{cls.__qualname__}"] = cls
     return _DATACLASSES
 

@@ -32,6 +32,7 @@ from convexmpc.control.problem import MPCProblem, References
 from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
 from convexmpc.qp.refine import polish_active_set, solve_clarabel
 from convexmpc.qp.result import QPResult
+from convexmpc.qp.scaling import Backend, ScaledBackend
 from convexmpc.qp.sparse import SparseLayout
 
 __all__ = ["Multipliers", "QPData", "SparseMPCQP"]
@@ -113,9 +114,11 @@ class SparseMPCQP:
         settings: OSQPSettings,
         *,
         curvature: bool = False,
+        scale: tuple[FloatArray, FloatArray] | None = None,
     ) -> None:
         self.problem = problem
         self.settings = settings
+        self.scale = scale
         self.layout = layout = SparseLayout.build(problem, curvature=curvature)
         self._Pc: FloatArray | None = None  # convexified curvature, added to the cost matrix's values
         self._qc: FloatArray | None = None  # and its linear term
@@ -137,7 +140,16 @@ class SparseMPCQP:
         A_mat.data = self._Ax.copy()
         P_mat = layout.P_pattern.copy()
         P_mat.data = self._Px.copy()
-        self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
+        self._backend: Backend
+        if scale is None:
+            self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
+        else:
+            d = np.ones(layout.n)
+            d[: layout.n_states] = np.tile(scale[0], N + 1)
+            d[layout.n_states : layout.n_states + N * nu] = np.tile(scale[1], N)
+            self._backend = ScaledBackend(
+                lambda P_, q_, A_, l_, u_: OSQPBackend(P_, q_, A_, l_, u_, settings), P_mat, self._q, A_mat, self._l, self._u, d
+            )
         pat = layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
         self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column

@@ -1,0 +1,172 @@
+r"""Diagonal scaling of a QP at the solver's boundary.
+
+With the variables ``z = D \tilde z`` and the rows multiplied by ``E``, the QP
+
+.. math::  \min_z \tfrac12 z^T P z + q^T z \quad \text{s.t.}\quad l \le A z \le u
+
+becomes
+
+.. math::  \min_{\tilde z} \tfrac12 \tilde z^T (D P D) \tilde z + (D q)^T \tilde z
+           \quad \text{s.t.}\quad E l \le (E A D) \tilde z \le E u ,
+
+with the same objective value; its solution maps back as ``z = D z~`` and the
+multipliers as ``y = E y~``.  The solver's tolerances then apply to the scaled residuals,
+so a variable of order 10^4 next to one of order 1 no longer decides them alone.
+:class:`ScaledBackend` wraps a backend with that map; every caller keeps the unscaled data.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from convexmpc.qp.result import QPResult
+
+__all__ = ["Backend", "ScaledBackend", "row_scale"]
+
+FloatArray = NDArray[np.float64]
+
+
+class Backend(Protocol):
+    """What a QP controller needs of its solver object (:class:`~convexmpc.qp.osqp_backend.OSQPBackend`)."""
+
+    n: int
+    m: int
+
+    @property
+    def invalid(self) -> str | None:
+        """Why the data in the solver are not the last ones given (None: they are)."""
+        ...
+
+    def update(
+        self,
+        *,
+        q: FloatArray | None = None,
+        l: FloatArray | None = None,
+        u: FloatArray | None = None,
+        Px: FloatArray | None = None,
+        Ax: FloatArray | None = None,
+    ) -> None:
+        """Replace vectors and/or matrix values (same patterns)."""
+        ...
+
+    def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
+        """Start the next solve from ``x``, ``y``."""
+        ...
+
+    def cold_start(self) -> None:
+        """Start the next solve from zero."""
+        ...
+
+    def solve(self) -> QPResult:
+        """Solve the QP held."""
+        ...
+
+
+def _entries(M: sp.csc_matrix) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Row and column index of each stored entry of a CSC matrix, in data order."""
+    cols = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
+    return np.asarray(M.indices, dtype=np.intp), cols
+
+
+def _scale_bounds(e: FloatArray, v: FloatArray) -> FloatArray:
+    """``e * v`` with bounds beyond 1e30 (a solver's infinity) kept infinite."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.where(np.abs(v) >= 1e30, np.copysign(np.inf, v), e * v)
+
+
+def row_scale(A: sp.csc_matrix, d: FloatArray) -> FloatArray:
+    """``E``: one over each row's largest entry of ``A D`` (1 for an empty row)."""
+    rows, cols = _entries(A)
+    big = np.zeros(A.shape[0])
+    np.maximum.at(big, rows, np.abs(A.data) * d[cols])
+    return np.where(big > 0, 1.0 / np.where(big > 0, big, 1.0), 1.0)
+
+
+class ScaledBackend:
+    """A backend solving the scaled QP of the module docstring; data in and results out unscaled.
+
+    Parameters
+    ----------
+    make
+        Builds the inner backend from scaled ``(P, q, A, l, u)``.
+    P, q, A, l, u
+        The unscaled QP (``P`` upper-triangular CSC, ``A`` CSC; patterns fixed).
+    d
+        Variable scale ``D`` ``(n,)``: the typical magnitude of each variable.
+    e
+        Row scale ``E`` ``(m,)``; None: :func:`row_scale` of ``A`` given here.
+    """
+
+    def __init__(
+        self,
+        make: object,
+        P: sp.csc_matrix,
+        q: FloatArray,
+        A: sp.csc_matrix,
+        l: FloatArray,
+        u: FloatArray,
+        d: FloatArray,
+        e: FloatArray | None = None,
+    ) -> None:
+        self.d = np.asarray(d, dtype=np.float64)
+        self.e = row_scale(A, self.d) if e is None else np.asarray(e, dtype=np.float64)
+        pr, pc = _entries(P)
+        ar, ac = _entries(A)
+        self._pf = self.d[pr] * self.d[pc]
+        self._af = self.e[ar] * self.d[ac]
+        Ps = P.copy()
+        Ps.data = P.data * self._pf
+        As = A.copy()
+        As.data = A.data * self._af
+        ls, us = _scale_bounds(self.e, l), _scale_bounds(self.e, u)
+        self._inner: Backend = make(Ps, self.d * q, As, ls, us)  # type: ignore[operator]
+        self.n, self.m = self._inner.n, self._inner.m
+
+    @property
+    def invalid(self) -> str | None:
+        """The inner backend's :attr:`~convexmpc.qp.osqp_backend.OSQPBackend.invalid`."""
+        return self._inner.invalid
+
+    def update(
+        self,
+        *,
+        q: FloatArray | None = None,
+        l: FloatArray | None = None,
+        u: FloatArray | None = None,
+        Px: FloatArray | None = None,
+        Ax: FloatArray | None = None,
+    ) -> None:
+        """Scale and pass on (as the inner backend's ``update``)."""
+        self._inner.update(
+            q=None if q is None else self.d * q,
+            l=None if l is None else _scale_bounds(self.e, l),
+            u=None if u is None else _scale_bounds(self.e, u),
+            Px=None if Px is None else Px * self._pf,
+            Ax=None if Ax is None else Ax * self._af,
+        )
+
+    def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
+        """Start from the unscaled ``x``, ``y``."""
+        self._inner.warm_start(None if x is None else x / self.d, None if y is None else y / self.e)
+
+    def cold_start(self) -> None:
+        """Start the next solve from zero."""
+        self._inner.cold_start()
+
+    def solve(self) -> QPResult:
+        """Solve the scaled QP and return the unscaled solution and multipliers."""
+        r = self._inner.solve()
+        return QPResult(
+            x=r.x * self.d,
+            y=r.y * self.e,
+            status=r.status,
+            iterations=r.iterations,
+            solve_time=r.solve_time,
+            objective=r.objective,
+            polished=r.polished,
+            refined=r.refined,
+        )

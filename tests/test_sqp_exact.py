@@ -1,0 +1,222 @@
+"""The exact-Hessian SQP: second derivatives against finite differences and AD, the convexified
+QP, the fixed point against Gauss-Newton and CasADi+Ipopt, and the honest stops."""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+import pytest
+from plants_for_tests import _cstr_f, _cstr_jac, cstr, cstr_steady_state
+
+from convexmpc import NLMPC, ConvergenceWarning, SolveStatus, SQPSettings
+from convexmpc.errors import ConfigurationError
+from convexmpc.model.rk4 import RK4Model
+from convexmpc.model.second_order import fd_weighted_hessians, rk4_weighted_hessians, stack_hessians, weighted_hessians
+from plants import QuadrupleTank
+
+RNG = np.random.default_rng(1616)
+
+
+def _fd_of_step(model, x, u, w):
+    """Central differences of the step's weighted gradient (A^T w, B^T w), from the model's Jacobians."""
+    return fd_weighted_hessians(model.jacobians, x, u, w)
+
+
+def test_tank_analytic_hessians_match_finite_differences() -> None:
+    tank = QuadrupleTank()
+    x = RNG.uniform(0.2, 1.2, (6, 4))
+    u = RNG.uniform(0.5, 3.0, (6, 2))
+    w = RNG.normal(size=(6, 4))
+    got = stack_hessians(tank.weighted_hessians(x, u, w))
+    ref = stack_hessians(_fd_of_step(tank, x, u, w))
+    assert np.abs(got).max() > 1e-3  # the tank's step is curved (square roots)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+    np.testing.assert_allclose(got, np.swapaxes(got, -1, -2), atol=1e-15)
+
+
+def test_rk4_node_rule_matches_finite_differences_of_the_step() -> None:
+    """The exact RK4 second-order adjoint on the CSTR (with and without the right-hand side's Hessians)."""
+    m = cstr()
+    x = np.column_stack([RNG.uniform(0.1, 0.95, 5), RNG.uniform(310.0, 400.0, 5)])
+    u = RNG.uniform(260.0, 340.0, (5, 1))
+    w = RNG.normal(size=(5, 2))
+    ref = stack_hessians(_fd_of_step(m, x, u, w))
+    via_fd_f = stack_hessians(rk4_weighted_hessians(_cstr_f, _cstr_jac, None, x, u, w, m.dt, m.substeps))
+    scale = np.abs(ref).max()
+    np.testing.assert_allclose(via_fd_f, ref, rtol=1e-5, atol=1e-7 * scale)
+    # the model's own entry point gives the same blocks
+    own = stack_hessians(weighted_hessians(m, x, u, w))
+    np.testing.assert_allclose(own, via_fd_f, rtol=1e-7, atol=1e-9 * scale)
+
+
+def test_rk4_model_with_analytic_f_hessians_matches_the_fallback() -> None:
+    """A linear-in-u, quadratic-in-x right-hand side: f_hessians analytic vs the finite-difference fallback."""
+
+    def f(x, u):
+        return np.stack([x[..., 1] * x[..., 1] + u[..., 0], -x[..., 0] * x[..., 1]], axis=-1)
+
+    def jac(x, u):
+        lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+        A = np.zeros((*lead, 2, 2))
+        A[..., 0, 1] = 2 * x[..., 1]
+        A[..., 1, 0] = -x[..., 1]
+        A[..., 1, 1] = -x[..., 0]
+        B = np.zeros((*lead, 2, 1))
+        B[..., 0, 0] = 1.0
+        return A, B
+
+    def hes(x, u, v):
+        lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1], v.shape[:-1])
+        hxx = np.zeros((*lead, 2, 2))
+        hxx[..., 1, 1] = 2 * v[..., 0]
+        hxx[..., 0, 1] = hxx[..., 1, 0] = -v[..., 1]
+        return hxx, np.zeros((*lead, 2, 1)), np.zeros((*lead, 1, 1))
+
+    kw = dict(x_min=[-5, -5], x_max=[5, 5], u_min=[-1], u_max=[1])
+    with_h = RK4Model(f, jac, 2, 1, 0.1, substeps=3, f_hessians=hes, **kw)
+    without = RK4Model(f, jac, 2, 1, 0.1, substeps=3, **kw)
+    x, u, w = RNG.normal(size=(4, 2)), RNG.normal(size=(4, 1)), RNG.normal(size=(4, 2))
+    a = stack_hessians(with_h.weighted_hessians(x, u, w))
+    b = stack_hessians(without.weighted_hessians(x, u, w))
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(a, stack_hessians(_fd_of_step(with_h, x, u, w)), rtol=1e-5, atol=1e-7)
+
+
+def test_network_hessians_match_torch_func() -> None:
+    torch = pytest.importorskip("torch")
+    from torch.func import hessian
+
+    from nn import Architecture, NetworkModel
+    from nn.network import FNN
+
+    tank = QuadrupleTank()
+    net = FNN(Architecture(nx=4, nu=2, hidden=(12, 12), residual=True), generator=torch.Generator().manual_seed(3))
+    model = NetworkModel.like(tank, net)
+    x = RNG.uniform(0.2, 1.2, (3, 4))
+    u = RNG.uniform(0.5, 3.0, (3, 2))
+    w = RNG.normal(size=(3, 4))
+    got = stack_hessians(model.weighted_hessians(x, u, w))
+    f64 = model._torch  # the float64 network the model evaluates, input (u, x)
+    for k in range(3):
+        wk = torch.tensor(w[k])
+
+        def g(v, wk=wk):
+            return wk @ f64(v[None])[0]
+
+        H = hessian(g)(torch.tensor(np.concatenate([u[k], x[k]]))).numpy()  # order (u, x)
+        ref = np.block([[H[2:, 2:], H[2:, :2]], [H[:2, 2:], H[:2, :2]]])  # to (x, u)
+        assert np.abs(ref).max() > 1e-6
+        np.testing.assert_allclose(got[k], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+
+
+def _cstr_controller(**sqp):
+    m = cstr()
+    Q = np.eye(2)
+    return m, NLMPC(m, horizon=20, Q=Q, R=[[0.01]], P=10 * Q, sqp=SQPSettings(**sqp))
+
+
+def test_convexified_qp_is_positive_semidefinite() -> None:
+    """Across the unstable band the Lagrangian's Hessian is indefinite; the QP's cost matrix is not."""
+    m, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+    x0 = np.array([0.877, 324.5])
+    xr, ur = cstr_steady_state(390.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ctrl.step(x0, xr, ur)
+    data = ctrl.qp.data()
+    P = data.P.toarray()
+    P = np.triu(P) + np.triu(P, 1).T
+    lam = np.linalg.eigvalsh(P)
+    assert lam.min() >= -1e-9 * lam.max()
+    # and the curvature is really there: the x-u cross blocks are non-zero
+    nx, nu, N = 2, 1, 20
+    n_states = (N + 1) * nx
+    cross = P[nx : N * nx, n_states + nu :][:, : (N - 1) * nu]
+    assert np.abs(cross).max() > 0
+
+
+def test_exact_and_gauss_newton_reach_the_same_plan_on_the_tank() -> None:
+    tank = QuadrupleTank()
+    x0 = np.array([0.6, 0.6, 0.6, 0.6])
+    xr, ur = tank.steady_state(0.5, 0.7, check_bounds=False)
+    plans = {}
+    qps = {}
+    for h in ("gauss-newton", "exact"):
+        ctrl = NLMPC(tank, horizon=5, sqp=SQPSettings(hessian=h, tol_step=1e-9, tol_kkt=1e-9))
+        sol = ctrl.step(x0, xr, ur)
+        assert sol.status is SolveStatus.SOLVED
+        plans[h], qps[h] = sol.U, sol.sqp_iterations
+    np.testing.assert_allclose(plans["exact"], plans["gauss-newton"], atol=1e-6)
+    assert qps["exact"] <= qps["gauss-newton"] + 1
+
+
+def test_exact_sqp_equals_ipopt_across_the_unstable_band() -> None:
+    """The set-point jump Gauss-Newton does not converge on: the exact SQP reaches Ipopt's plan."""
+    pytest.importorskip("casadi")
+    from nlp_oracle import NLPOracle
+    from plants_for_tests import cstr_casadi_ode
+
+    m, ctrl = _cstr_controller(hessian="exact", damping=0.0, max_iter=300)
+    orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
+    x0 = np.array([0.877, 324.5])
+    xr, ur = cstr_steady_state(390.0)
+    sol = ctrl.step(x0, xr, ur)
+    X, U, st = orc.solve(x0, xr, ur)
+    assert st.success
+    assert sol.status is SolveStatus.SOLVED
+    assert sol.objective == pytest.approx(orc.cost(X, U, xr, ur), rel=1e-6)
+    np.testing.assert_allclose(sol.U, U, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "kw, name",
+    [
+        ({"hessian": "newton"}, "hessian"),
+        ({"max_time": 0.0}, "max_time"),
+        ({"max_time": float("inf")}, "max_time"),
+        ({"damping": -1.0}, "damping"),
+        ({"second_order_correction": 1}, "second_order_correction"),
+        ({"max_iter": True}, "max_iter"),
+    ],
+)
+def test_sqp_settings_refuse_bad_values(kw, name) -> None:
+    with pytest.raises(ConfigurationError, match=name):
+        SQPSettings(**kw)
+
+
+class _SlowCSTR:
+    """The CSTR with a step that takes 20 ms: a time budget stops the SQP."""
+
+    def __init__(self) -> None:
+        self._m = cstr()
+        for k in ("nx", "nu", "dt", "x_min", "x_max", "u_min", "u_max"):
+            setattr(self, k, getattr(self._m, k))
+
+    def step(self, x, u):
+        time.sleep(0.02)
+        return self._m.step(x, u)
+
+    def jacobians(self, x, u):
+        return self._m.jacobians(x, u)
+
+
+def test_max_time_stops_with_the_best_iterate_and_warns_once() -> None:
+    m = _SlowCSTR()
+    Q = np.eye(2)
+    x0 = np.array([0.877, 324.5])
+    ctrl = NLMPC(m, horizon=20, Q=Q, R=[[0.01]], P=10 * Q, x_setup=x0, sqp=SQPSettings(max_time=0.15))
+    xr, ur = cstr_steady_state(390.0)
+    with pytest.warns(ConvergenceWarning):
+        sol = ctrl.step(x0, xr, ur)
+    assert sol.status is SolveStatus.MAX_TIME
+    assert sol.status.unconverged
+    assert (sol.U >= m.u_min).all() and (sol.U <= m.u_max).all()
+    assert sol.sqp_iterations < 15
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)  # once per run
+        assert ctrl.step(m.step(x0, sol.u), xr, ur).status is SolveStatus.MAX_TIME
+    ctrl.reset()
+    with pytest.warns(ConvergenceWarning):  # re-armed by reset
+        ctrl.step(x0, xr, ur)
