@@ -119,7 +119,7 @@ def _cstr_controller(**sqp):
 
 def test_convexified_qp_is_positive_semidefinite() -> None:
     """Across the unstable band the Lagrangian's Hessian is indefinite; the QP's cost matrix is not."""
-    m, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+    _, ctrl = _cstr_controller(hessian="exact", max_iter=3)
     x0 = np.array([0.877, 324.5])
     xr, ur = cstr_steady_state(390.0)
     with warnings.catch_warnings():
@@ -158,7 +158,7 @@ def test_exact_sqp_equals_ipopt_across_the_unstable_band() -> None:
     from nlp_oracle import NLPOracle
     from plants_for_tests import cstr_casadi_ode
 
-    m, ctrl = _cstr_controller(hessian="exact", damping=0.0, max_iter=300)
+    _, ctrl = _cstr_controller(hessian="exact")  # the filter line search by default
     orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
     x0 = np.array([0.877, 324.5])
     xr, ur = cstr_steady_state(390.0)
@@ -166,6 +166,7 @@ def test_exact_sqp_equals_ipopt_across_the_unstable_band() -> None:
     X, U, st = orc.solve(x0, xr, ur)
     assert st.success
     assert sol.status is SolveStatus.SOLVED
+    assert sol.sqp_iterations <= 15
     assert sol.objective == pytest.approx(orc.cost(X, U, xr, ur), rel=1e-6)
     np.testing.assert_allclose(sol.U, U, atol=1e-3)
 
@@ -220,3 +221,31 @@ def test_max_time_stops_with_the_best_iterate_and_warns_once() -> None:
     ctrl.reset()
     with pytest.warns(ConvergenceWarning):  # re-armed by reset
         ctrl.step(x0, xr, ur)
+
+
+def test_cstr_closed_loop_with_exact_hessian_and_filter_matches_ipopt() -> None:
+    """Both crossings of the unstable band: every step converges within 15 QPs, the loop is Ipopt's."""
+    pytest.importorskip("casadi")
+    from nlp_oracle import NLPOracle, closed_loop
+    from plants_for_tests import cstr_casadi_ode
+
+    m, ctrl = _cstr_controller(hessian="exact", globalization="filter")
+    orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
+    x0 = np.array([0.877, 324.5])
+    refs = [cstr_steady_state(324.5)] * 3 + [cstr_steady_state(390.0)] * 20 + [cstr_steady_state(324.5)] * 20
+    loop = closed_loop(orc, m, x0, refs)
+    x = x0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        for k, (xr, ur) in enumerate(refs):
+            sol = ctrl.step(x, xr, ur)
+            assert sol.status is SolveStatus.SOLVED, (k, sol.status)
+            assert sol.sqp_iterations <= 15, (k, sol.sqp_iterations)
+            assert abs(sol.u[0] - loop.u[k][0]) <= 1e-2, k
+            x = m.step(x, sol.u)
+            assert abs(x[1] - loop.x[k + 1][1]) <= 1e-3, k
+
+
+def test_filter_setting_is_checked() -> None:
+    with pytest.raises(ConfigurationError, match="globalization"):
+        SQPSettings(globalization="trust-region")

@@ -328,7 +328,8 @@ class VariableScaling:
     The QP's variables are divided by these magnitudes (``x_k = D_x \tilde x_k``,
     ``u_k = D_u \tilde u_k``; slacks keep their units) and each constraint row by its
     largest coefficient after that, so the solver sees data of order one and its
-    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution does not depend on the scaling, only the solver's path to it.
+    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution
+    does not depend on the scaling, only the solver's path to it.
 
     Attributes
     ----------

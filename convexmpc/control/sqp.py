@@ -31,10 +31,17 @@ with ``w_k = (x_k, u_k)`` and the curvature ``H_k`` set by ``SQPSettings.hessian
   eigenvalue clipping (:meth:`~convexmpc.control.sparse_qp.SparseMPCQP.set_curvature`), so
   the QP stays convex; where no clipping is needed the iteration converges quadratically.
 
-The step to the QP solution is accepted by a backtracking line search on the
+The step to the QP solution is accepted by a backtracking line search, with one of two
+tests (``SQPSettings.globalization``).  ``"merit"``: sufficient (Armijo) decrease of the
 exact-penalty merit function ``φ = J + μ Σ_k |x_{k+1} - f(x_k, u_k)|_1`` with ``μ`` above
-the largest dynamics multiplier; bounds are linear, so every trial point satisfies them.
-When the full step is rejected, a second-order correction (the same QP with the dynamics'
+the largest dynamics multiplier.  ``"filter"`` (Wächter and Biegler's, without a
+restoration phase): with ``θ`` the l1 defect, a trial point is taken when no pair
+``(θ_j, J_j)`` recorded in the step's filter dominates it, and either (when the step
+descends the cost enough relative to ``θ``) it satisfies Armijo on ``J``, or it reduces
+``θ`` or ``J`` by a margin of ``θ``; the latter adds the current pair to the filter.  The
+filter takes full steps that raise the defect a little while the cost falls, where the
+merit function's large ``μ`` forces short ones.  Bounds are linear, so every trial point
+satisfies them.  When the full step is rejected, a second-order correction (the same QP with the dynamics'
 offsets corrected by the defect at the trial point: only vectors change, no refactorisation)
 is tried before backtracking; it avoids the Maratos effect, where a good step raises the
 defect to second order.  After a step the line search had to shorten, a proximal term
@@ -73,6 +80,9 @@ FloatArray = NDArray[np.float64]
 
 #: The QP Hessian of the SQP (see the module docstring).
 HessianChoice = Literal["gauss-newton", "exact"]
+
+#: How the line search accepts a step (see the module docstring).
+Globalization = Literal["merit", "filter"]
 
 
 @dataclass(frozen=True)
@@ -115,6 +125,13 @@ class SQPSettings:
         Seconds per control step: no QP is started that the slowest iteration so far would
         take past it; the step then returns the best iterate with status ``MAX_TIME``.
         The first QP is always solved.  None: no budget.
+    globalization : {"merit", "filter"} or None
+        The line search's acceptance test: sufficient decrease of the l1 merit function
+        (``"merit"``), or the filter of Wachter and Biegler (``"filter"``: a step is taken when
+        it reduces the cost or the dynamics defect enough and no earlier pair of the two
+        dominates it), which accepts more full steps where the dynamics are strongly curved.
+        None (the default): ``"filter"`` with the exact Hessian, ``"merit"`` with
+        Gauss-Newton -- the pairs measured best (``docs/how-to/sqp.md``).
     """
 
     max_iter: int = 100
@@ -128,6 +145,7 @@ class SQPSettings:
     hessian: HessianChoice | None = None
     second_order_correction: bool = True
     max_time: float | None = None
+    globalization: Globalization | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
@@ -145,6 +163,8 @@ class SQPSettings:
             raise ConfigurationError(f"hessian: expected 'gauss-newton', 'exact' or None, got {self.hessian!r}")
         if self.max_time is not None and (not _is_real(self.max_time) or not (self.max_time > 0 and np.isfinite(self.max_time))):
             raise ConfigurationError(f"max_time: expected a finite positive number of seconds or None, got {self.max_time!r}")
+        if self.globalization not in (None, "merit", "filter"):
+            raise ConfigurationError(f"globalization: expected 'merit', 'filter' or None, got {self.globalization!r}")
         for name in ("line_search", "second_order_correction"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigurationError(f"{name}: expected True or False, got {getattr(self, name)!r}")
@@ -430,6 +450,9 @@ class _Iterations:
         self.qp, self.linearize, self.predict, self.settings, self.d = qp, linearize, predict, settings, d
         self.hessian = hessian
         self.merit = _Merit(cost, settings)
+        self.filter: list[tuple[float, float]] = []  # (defect, cost) pairs of the filter line search
+        self.theta_max: float | None = None
+        self.use_filter = settings.globalization == "filter" or (settings.globalization is None and hessian is not None)
         self.n_qp = 0
         self.total_iter = 0
         self.total_time = 0.0
@@ -587,6 +610,8 @@ class _Iterations:
         if not merit.history:
             merit.remember(at, lin[0], None)
         J0, D0 = merit.at(at, lin[0])
+        if self.use_filter:
+            return self._filter_search(at, step, full, lin, lin_full, c, J0, D0)
         phi0 = J0 + merit.mu * D0
         dphi = merit.slope(step, D0)
         phi_t, cost_t = merit.trial(full, lin_full[0])
@@ -613,6 +638,80 @@ class _Iterations:
                 merit.here = cost_t
                 return trial, alpha, None, pred, None
             if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
+                return at, 0.0, lin, lin[0], None
+
+    def _filter_search(
+        self,
+        at: Iterate,
+        step: Iterate,
+        full: Iterate,
+        lin: Linearization,
+        lin_full: Linearization,
+        c: FloatArray,
+        J0: float,
+        D0: float,
+    ) -> tuple[Iterate, float, Linearization | None, FloatArray, QPResult | None]:
+        """The filter line search (Wachter and Biegler 2006, without the restoration phase).
+
+        With ``theta`` the l1 dynamics defect and ``J`` the cost: a trial point must not be
+        dominated by the filter; if the step descends the cost enough relative to
+        ``theta`` (the switching condition) it must satisfy Armijo on ``J``, otherwise
+        reduce ``theta`` or ``J`` by a margin of ``theta``, and the current pair then
+        enters the filter.  Backtracking halves the step down to ``min_alpha`` (taken then).
+        """
+        s, merit = self.settings, self.merit
+        g_theta, g_phi, delta, s_theta, s_phi = 1e-5, 1e-5, 1.0, 1.1, 2.3
+        if self.theta_max is None:
+            self.theta_max = 1e4 * max(1.0, D0)
+        theta_max = self.theta_max
+        dJ = merit.slope(step, 0.0)  # directional derivative of the cost alone
+
+        def acceptable(J: float, D: float, alpha: float) -> tuple[bool, bool]:
+            """(accepted, f-type) for the pair ``(J, D)`` at step fraction ``alpha``."""
+            if not (np.isfinite(J) and np.isfinite(D)) or D > theta_max:
+                return False, False
+            for Df, Jf in self.filter:
+                if not (D < (1.0 - g_theta) * Df or J < Jf - g_phi * Df):
+                    return False, False
+            switching = dJ < 0 and alpha * (-dJ) ** s_phi > delta * D0**s_theta
+            if switching:
+                return J <= J0 + s.armijo * alpha * dJ, True
+            return D <= (1.0 - g_theta) * D0 or J <= J0 - g_phi * D0, False
+
+        def take(point: Iterate, alpha: float, f_type: bool, cost: CostEvaluation) -> None:
+            if not f_type:
+                self.filter.append((D0, J0))
+            merit.here = cost
+
+        _, cost_t = merit.trial(full, lin_full[0])
+        D_t = float(np.abs(full.X[1:] - lin_full[0]).sum())
+        ok, f_type = acceptable(cost_t.value, D_t, 1.0)
+        if ok:
+            take(full, 1.0, f_type, cost_t)
+            return full, 1.0, lin_full, lin_full[0], None
+        if s.second_order_correction and np.isfinite(cost_t.value) and D_t >= D0:
+            corrected = self._second_order_correction(at, full, lin, lin_full, c)
+            if corrected is not None:
+                point, soc_res = corrected
+                pred = self.predict(point.X[:-1], point.U)
+                _, cost_c = merit.trial(point, pred)
+                ok, f_type = acceptable(cost_c.value, float(np.abs(point.X[1:] - pred).sum()), 1.0)
+                if ok:
+                    take(point, 1.0, f_type, cost_c)
+                    return point, 1.0, None, pred, soc_res
+        alpha = 1.0
+        while True:
+            alpha *= 0.5
+            trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
+            pred = self.predict(trial.X[:-1], trial.U)
+            _, cost_t = merit.trial(trial, pred)
+            D_t = float(np.abs(trial.X[1:] - pred).sum())
+            finite = bool(np.isfinite(cost_t.value) and np.isfinite(D_t))
+            ok, f_type = acceptable(cost_t.value, D_t, alpha)
+            if ok or (finite and alpha <= s.min_alpha):
+                take(trial, alpha, f_type and ok, cost_t)
+                return trial, alpha, None, pred, None
+            if not finite and alpha <= s.min_alpha:
                 return at, 0.0, lin, lin[0], None
 
     def _second_order_correction(
