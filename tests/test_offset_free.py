@@ -457,8 +457,10 @@ def test_offset_free_with_only_h1_h2_measured_on_the_fine_plant(make) -> None:  
 
 
 def test_partial_measurement_checks_observability() -> None:
-    with pytest.raises(ConfigurationError, match=r"not observable|disturbances"):
-        OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0,))  # one sensor, two input disturbances
+    with pytest.raises(ConfigurationError, match=r"not observable"):
+        OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY[:1], Q=np.eye(1)), measured=(0,))  # one sensor, two disturbances
+    with pytest.raises(ConfigurationError, match=r"tracked outputs must be measured"):
+        OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0,))  # h2 tracked, not measured
     with pytest.raises(ConfigurationError, match="state disturbance"):
         OffsetFreeMPC(LMPC(MODEL, outputs=LEVELS_ONLY, Q=np.eye(2)), measured=(0, 1), disturbance="state")
     with pytest.raises(ConfigurationError, match="outputs"):

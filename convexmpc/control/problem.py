@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -276,12 +277,12 @@ class MPCProblem:
         """Number of tracked outputs."""
         return int(self.C.shape[0])
 
-    @property
+    @cached_property
     def identity_outputs(self) -> bool:
         """True when every state is tracked (``C`` is the identity)."""
         return self.ny == self.nx and bool(np.array_equal(self.C, np.eye(self.nx)))
 
-    @property
+    @cached_property
     def state_weight(self) -> FloatArray:
         """``C^T Q C``: the weight of the stage cost on the state."""
         return self.Q if self.identity_outputs else self.C.T @ self.Q @ self.C
@@ -308,12 +309,12 @@ class MPCProblem:
         """Slacks of soft state bounds: ``N nx``, or 0 for hard bounds."""
         return 0 if self.soft is None else self.horizon * self.nx
 
-    @property
+    @cached_property
     def n_row_slack(self) -> int:
         """Slacks of the soft general rows: one per row and stage."""
         return sum(g.m * len(g.stages) for g in self.row_groups if g.soft)
 
-    @property
+    @cached_property
     def n_slack(self) -> int:
         """Number of slack variables (state bounds first, then the soft rows, by group, stage and row)."""
         return self.n_state_slack + self.n_row_slack
@@ -345,6 +346,18 @@ class MPCProblem:
 
     def slack_weights(self) -> tuple[FloatArray, FloatArray]:
         """``(l1, quadratic)`` of every slack, shapes ``(n_slack,)``, in the order of :meth:`slack_values`."""
+        return self._slack_weights
+
+    @cached_property
+    def _uniform_slack_weights(self) -> tuple[float, float] | None:
+        """The one ``(l1, quadratic)`` pair of every slack (the default), else None."""
+        l1, q = self._slack_weights
+        if l1.size and (l1 == l1[0]).all() and (q == q[0]).all():
+            return float(l1[0]), float(q[0])
+        return None
+
+    @cached_property
+    def _slack_weights(self) -> tuple[FloatArray, FloatArray]:
         l1 = [np.tile(self.state_l1, self.horizon)] if self.soft is not None else []
         q = [np.tile(self.state_quadratic, self.horizon)] if self.soft is not None else []
         for g in self.row_groups:
@@ -401,10 +414,12 @@ class MPCProblem:
             return CostEvaluation(J, gx, gu, np.zeros(0))
         if S is None:
             S = self.slack_values(X, U)
-        l1, q = self.slack_weights()
-        if l1.size and (l1 == l1[0]).all() and (q == q[0]).all():  # one weight for all (the default)
-            J += float(l1[0]) * float(S.sum()) + float(q[0]) * float((S * S).sum())
-            return CostEvaluation(J, gx, gu, 0.5 * float(l1[0]) + float(q[0]) * S)
+        uniform = self._uniform_slack_weights
+        if uniform is not None:  # one weight for all (the default)
+            w1, w2 = uniform
+            J += w1 * float(S.sum()) + w2 * float(S @ S)
+            return CostEvaluation(J, gx, gu, 0.5 * w1 + w2 * S)
+        l1, q = self._slack_weights
         J += float(l1 @ S) + float((q * S) @ S)
         return CostEvaluation(J, gx, gu, 0.5 * l1 + q * S)
 
