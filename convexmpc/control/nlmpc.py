@@ -250,7 +250,8 @@ class NLMPC(SQPController):
     the plans agree to 6e-8 m), and a step with the exact Hessian costs about 1.5 times
     as much (its second derivatives and the per-stage eigenvalue clipping).  For a model
     with strong curvature (exponential kinetics, far set-point moves) pass
-    ``sqp=SQPSettings(hessian="exact")``: on the CSTR of the tests Gauss-Newton stops at
-    the cap after each set-point change and ends 10 K from the optimal closed loop, the
-    exact Hessian follows it to 1e-7 K.  See ``docs/how-to/sqp.md``.
+    ``sqp=SQPSettings(hessian="exact")`` (with the filter line search it then uses): on the
+    CSTR of the tests Gauss-Newton stops at the iteration cap on the two steps after the
+    set-point changes, the exact Hessian takes at most 12 QPs on every step and its closed
+    loop equals Ipopt's to 3e-10 K.  See ``docs/how-to/sqp.md``.
     """
