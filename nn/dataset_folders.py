@@ -147,7 +147,7 @@ def _size_mb(folder: Path) -> float:
 
 
 def recover_dataset(path: str | os.PathLike[str]) -> list[str]:
-    """Settle what interrupted :func:`generate_dataset` runs left beside the data set ``path``.
+    """Settle what interrupted :func:`nn.dataset.generate_dataset` runs left beside the data set ``path``.
 
     - A set moved aside (``.<name>.old.<random>/<name>``, the fallback swap killed between
       its two renames): put back at ``path`` when nothing is there, else removed (a newer

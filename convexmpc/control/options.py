@@ -53,7 +53,7 @@ class MPCOptions(TypedDict, total=False):
         Warm start of each step's first QP.
     outputs : array_like or None
         ``C``, ``(ny, nx)``: the tracked outputs ``y = C x`` (default every state); ``Q`` is
-        then ``(ny, ny)`` and :meth:`step` takes output references.
+        then ``(ny, ny)`` and :meth:`~convexmpc.control.controller.MPCController.step` takes output references.
     du_weight : array_like or None
         ``S``, ``(nu, nu)`` or a diagonal: the weight of the input rate ``u_k - u_{k-1}``.
     du_min, du_max : array_like or None

@@ -42,7 +42,7 @@ class SolveStatus(str, Enum):
 
 @dataclass(frozen=True, eq=False)
 class Solution:
-    """Result of :meth:`step` of every controller.
+    """Result of :meth:`~convexmpc.control.controller.MPCController.step` of every controller.
 
     Attributes
     ----------

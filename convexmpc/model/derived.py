@@ -44,7 +44,7 @@ class AffineStepModel(_BoundsOf):
         The model whose dimensions, sampling period and bounds it takes.
     """
 
-    #: the Jacobians do not depend on the point (a declared capability, see :func:`convexmpc.model.is_affine`)
+    #: the Jacobians do not depend on the point (a declared capability, see :func:`convexmpc.model.protocol.is_affine`)
     affine = True
 
     def __init__(self, lin: AffineModel, bounds_of: Model) -> None:
