@@ -29,10 +29,14 @@ class ArrayData(Protocol):
     """Any data set object with 2-D ``inputs`` (M, nu + nx) and ``targets`` (M, nx) arrays."""
 
     @property
-    def inputs(self) -> NDArray[Any]: ...
+    def inputs(self) -> NDArray[Any]:
+        """Network inputs ``cat(u_k, x_k)``, shape ``(M, nu + nx)``."""
+        ...
 
     @property
-    def targets(self) -> NDArray[Any]: ...
+    def targets(self) -> NDArray[Any]:
+        """Network targets ``x_{k+1}``, shape ``(M, nx)``."""
+        ...
 
 
 _DAMAGED = (zipfile.BadZipFile, OSError, ValueError, EOFError, SyntaxError)

@@ -50,6 +50,7 @@ class ExcitationSettings:
     register: int = 10
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name in ("prbs_days", "constant_days"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ConfigurationError(f"{name}: expected a finite length >= 0 days, got {getattr(self, name)!r}")

@@ -78,6 +78,7 @@ class Architecture:
     residual: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "nx", _positive_int(self.nx, "nx"))
         object.__setattr__(self, "nu", _positive_int(self.nu, "nu"))
         if isinstance(self.hidden, (int, np.integer)) or not isinstance(self.hidden, Sequence) or len(self.hidden) == 0:
@@ -177,6 +178,7 @@ class Normalization:
     out_std: tuple[float, ...]
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name in ("in_mean", "in_std", "out_mean", "out_std"):
             vals = tuple(float(v) for v in np.asarray(getattr(self, name), dtype=np.float64).reshape(-1))
             if not all(math.isfinite(v) for v in vals):

@@ -111,6 +111,7 @@ class TrainSettings:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name in ("epochs", "batch_size", "resplit_every", "step_every", "chunk_rows"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:

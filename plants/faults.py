@@ -96,6 +96,7 @@ class PumpFault(_Timed):
     stop: float = math.inf
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "pump", _index("pump", self.pump, 2))
         object.__setattr__(self, "gain", _number("gain", self.gain, 0.0, 1.0, "a flow gain in [0, 1]"))
         object.__setattr__(self, "start", _window(self.start, self.stop)[0])
@@ -116,6 +117,7 @@ class StuckValve(_Timed):
     stop: float = math.inf
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "valve", _index("valve", self.valve, 2))
         object.__setattr__(self, "gamma", _number("gamma", self.gamma, 0.0, 1.0, "a valve split in [0, 1]"))
         object.__setattr__(self, "start", _window(self.start, self.stop)[0])
@@ -135,6 +137,7 @@ class Leak(_Timed):
     stop: float = math.inf
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "tank", _index("tank", self.tank, 4))
         area = _number("area", self.area, 0.0, MAX_LEAK_AREA, f"a leak area in (0, {MAX_LEAK_AREA:g}] m²")
         if area == 0.0:
@@ -158,6 +161,7 @@ class NoiseBurst(_Timed):
     sensors: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         sigma = _number("sigma", self.sigma, 0.0, 1.0, "a standard deviation in (0, 1] m")
         if sigma == 0.0:
             raise BoundsError("sigma: expected a standard deviation in (0, 1] m, got 0")
@@ -180,6 +184,7 @@ class SensorDropout(_Timed):
     stop: float
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "sensors", _sensors(self.sensors, allow_empty=False))
         object.__setattr__(self, "start", _window(self.start, self.stop)[0])
 

@@ -76,6 +76,7 @@ class FineEffects:
     quantisation: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for f in fields(self):
             val = getattr(self, f.name)
             if not isinstance(val, (bool, np.bool_)):
@@ -222,6 +223,7 @@ class FineParameters:
     quantisation_step: float = 1.0e-3
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         if not isinstance(self.tank, TankParameters):
             raise ConfigurationError(f"tank: expected TankParameters, got {type(self.tank).__name__}")
         for name, n in (("pump_dead_zone", 2), ("calibration_levels", 4), ("outlet_pipe_length", 4), ("valve_error", 2)):

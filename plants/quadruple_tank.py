@@ -85,6 +85,7 @@ class TankParameters:
     h_reg: float = 1e-3
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name, n in (("a", 4), ("h_min", 4), ("h_max", 4), ("q_min", 2), ("q_max", 2)):
             object.__setattr__(self, name, _tuple(getattr(self, name), n, name))
         for name in ("S", "g", "h_reg"):
@@ -139,6 +140,7 @@ class QuadrupleTank:
     nu: int = field(default=2, init=False)
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         if not isinstance(self.params, TankParameters):
             raise ConfigurationError(f"params: expected TankParameters, got {type(self.params).__name__}")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):

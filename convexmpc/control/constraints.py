@@ -94,6 +94,7 @@ class SoftConstraints:
     relative: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "l1", _number_or_vector("soft.l1", self.l1))
         object.__setattr__(self, "quadratic", _number_or_vector("soft.quadratic", self.quadratic))
         if not isinstance(self.relative, bool):
@@ -104,6 +105,7 @@ class SoftConstraints:
             )
 
     def __eq__(self, other: object) -> bool:
+        """Equal when the weights (as arrays) and ``relative`` are."""
         if not isinstance(other, SoftConstraints):
             return NotImplemented
         return (
@@ -113,6 +115,7 @@ class SoftConstraints:
         )
 
     def __hash__(self) -> int:
+        """Hash of the weights and ``relative`` (consistent with ``__eq__``)."""
         return hash((np.asarray(self.l1).tobytes(), np.asarray(self.quadratic).tobytes(), self.relative))
 
     def weights(self, name: str, scale: FloatArray) -> tuple[FloatArray, FloatArray]:

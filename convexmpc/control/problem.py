@@ -197,6 +197,7 @@ class MPCProblem:
     terminal_rows: ConstraintRows | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         nx = check_positive_int("nx", self.nx)
         nu = check_positive_int("nu", self.nu)
         N = check_positive_int("horizon", self.horizon)

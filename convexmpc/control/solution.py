@@ -37,6 +37,7 @@ class SolveStatus(str, Enum):
     FALLBACK = "fallback"
 
     def __str__(self) -> str:
+        """The status's value (``"solved"``, ``"fallback"``, ...)."""
         return self.value
 
 

@@ -98,6 +98,7 @@ class SQPSettings:
     damping: float = 0.1
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
         for name in ("tol_step", "tol_defect", "tol_kkt"):

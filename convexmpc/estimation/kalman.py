@@ -97,6 +97,7 @@ class EstimatorSettings:
     relative: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name in ("state_noise", "disturbance_noise", "measurement_noise", "initial_disturbance", "initial_state"):
             object.__setattr__(self, name, _variances(name, getattr(self, name)))
         if not isinstance(self.relative, bool):

@@ -264,22 +264,27 @@ class ModelPlant:
 
     @property
     def nx(self) -> int:
+        """Number of states (the model's)."""
         return int(self.model.nx)
 
     @property
     def nu(self) -> int:
+        """Number of inputs (the model's)."""
         return int(self.model.nu)
 
     @property
     def dt(self) -> float:
+        """Sampling period of the model, seconds."""
         return float(self.model.dt)
 
     @property
     def u_min(self) -> FloatArray:
+        """Lower input bounds of the model, shape ``(nu,)``."""
         return self.model.u_min
 
     @property
     def u_max(self) -> FloatArray:
+        """Upper input bounds of the model, shape ``(nu,)``."""
         return self.model.u_max
 
     def reset(self, x0: FloatArray, *, seed: int | None = None) -> None:

@@ -64,6 +64,7 @@ class OSQPSettings:
     refine: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         for name in ("eps_abs", "eps_rel"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and 0 <= val < 1):

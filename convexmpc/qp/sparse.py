@@ -214,14 +214,17 @@ class SparseLayout:
 
     @property
     def nx(self) -> int:
+        """Number of states."""
         return self.problem.nx
 
     @property
     def nu(self) -> int:
+        """Number of inputs."""
         return self.problem.nu
 
     @property
     def horizon(self) -> int:
+        """Prediction horizon ``N``."""
         return self.problem.horizon
 
     @property

@@ -25,6 +25,7 @@ class Segment:
     u_ref: FloatArray
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         if not (np.isfinite(self.t_start) and np.isfinite(self.t_end) and self.t_end > self.t_start >= 0):
             raise ConfigurationError(f"t_start/t_end: expected 0 <= t_start < t_end, got {self.t_start}, {self.t_end}")
         for name in ("x_ref", "u_ref"):
@@ -42,6 +43,7 @@ class Schedule:
     segments: tuple[Segment, ...]
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         segs = tuple(self.segments)
         if not segs:
             raise ConfigurationError("segments: expected at least one segment")

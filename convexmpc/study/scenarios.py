@@ -66,6 +66,7 @@ class FaultScenario:
     rationale: str
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         if not isinstance(self.name, str) or not re.fullmatch(r"[a-z][a-z0-9_]*", self.name):
             raise ConfigurationError(f"name: expected a lower-case identifier, got {self.name!r}")
         object.__setattr__(self, "faults", tuple(self.faults))

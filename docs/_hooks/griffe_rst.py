@@ -26,8 +26,20 @@ import griffe
 
 OWN_ROOTS = ("convexmpc", "plants", "nn")
 #: special methods that are no part of what a reader uses
-_HIDDEN_DUNDERS = {"__post_init__", "__eq__", "__hash__", "__reduce__", "__repr__", "__str__", "__getstate__",
-                   "__setstate__", "__init_subclass__", "__class_getitem__", "__copy__", "__deepcopy__"}
+_HIDDEN_DUNDERS = {
+    "__post_init__",
+    "__eq__",
+    "__hash__",
+    "__reduce__",
+    "__repr__",
+    "__str__",
+    "__getstate__",
+    "__setstate__",
+    "__init_subclass__",
+    "__class_getitem__",
+    "__copy__",
+    "__deepcopy__",
+}
 #: names that are not the project's: built-ins and the standard library
 _EXTERNAL = set(dir(builtins)) | set(sys.stdlib_module_names)
 
@@ -153,6 +165,15 @@ def _math_blocks(text: str) -> str:
     return "\n".join(out)
 
 
+def _cells(line: str, spans: list[tuple[int, int]]) -> list[str]:
+    """The cells of one row of a simple table, cut at the columns' starts."""
+    found = []
+    for n, (a, _b) in enumerate(spans):
+        end = spans[n + 1][0] if n + 1 < len(spans) else len(line)
+        found.append(line[a:end].strip())
+    return found
+
+
 def _tables(text: str) -> str:
     """Simple reStructuredText tables (``===  ===`` borders) as Markdown tables."""
     lines = text.splitlines()
@@ -178,18 +199,11 @@ def _tables(text: str) -> str:
             k += 1
         body_rows = lines[j + 1 : k]
 
-        def cells(line: str) -> list[str]:
-            found = []
-            for n, (a, _b) in enumerate(spans):
-                end = spans[n + 1][0] if n + 1 < len(spans) else len(line)
-                found.append(line[a:end].strip())
-            return found
-
-        header = cells(header_rows[0]) if header_rows else [""] * len(spans)
+        header = _cells(header_rows[0], spans) if header_rows else [""] * len(spans)
         for line in body_rows:
             if not line.strip():
                 continue
-            c = cells(line)
+            c = _cells(line, spans)
             if rows and not c[0]:
                 rows[-1] = [(p + " " + q).strip() for p, q in zip(rows[-1], c, strict=True)]
             else:

@@ -197,8 +197,18 @@ def example_page(path: Path) -> str:
     doc = ast.get_docstring(ast.parse(src)) or path.stem
     title, _, rest = doc.partition("\n")
     return "\n".join(
-        [f"# {title.strip()}", "", rest.strip(), "", f"`python examples/{path.name}` (from the repository root)", "",
-         "```python", src.rstrip("\n"), "```", ""]
+        [
+            f"# {title.strip()}",
+            "",
+            rest.strip(),
+            "",
+            f"`python examples/{path.name}` (from the repository root)",
+            "",
+            "```python",
+            src.rstrip("\n"),
+            "```",
+            "",
+        ]
     )
 
 
@@ -222,7 +232,6 @@ def on_files(files: Files, config: Any) -> Files:
         text = index.read_text(encoding="utf-8").replace(".py)", ".md)")
         files.append(File.generated(config, "notebooks/index.md", content=text))
     return files
-
 
 
 def on_config(config: Any) -> Any:

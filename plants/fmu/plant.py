@@ -169,22 +169,27 @@ class FMUPlant:
     # ---- protocol ---------------------------------------------------------------------
     @property
     def nx(self) -> int:
+        """Number of measured states (the FMU's level outputs)."""
         return len(self._outputs)
 
     @property
     def nu(self) -> int:
+        """Number of inputs (the FMU's input variables)."""
         return len(self._inputs)
 
     @property
     def dt(self) -> float:
+        """Communication step, seconds."""
         return self._dt
 
     @property
     def u_min(self) -> FloatArray | None:
+        """Lower input bounds (None when not given)."""
         return self._u_min
 
     @property
     def u_max(self) -> FloatArray | None:
+        """Upper input bounds (None when not given)."""
         return self._u_max
 
     @property
@@ -289,12 +294,15 @@ class FMUPlant:
         self._unzipdir = ""
 
     def __enter__(self) -> FMUPlant:
+        """The plant itself (``with FMUPlant(...) as plant:`` closes the FMU at the end)."""
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        """Close the FMU (:meth:`close`)."""
         self.close()
 
     def __del__(self) -> None:
+        """Close the FMU if it is still open."""
         try:
             self.close()
         except Exception:

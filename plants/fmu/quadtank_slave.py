@@ -51,6 +51,7 @@ class QuadrupleTankFMU(Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.output))
 
     def exit_initialization_mode(self):  # type: ignore[no-untyped-def]
+        """Build the plant from the parameters and start it from the initial levels."""
         import numpy as np
 
         from plants.registry import make_plant
@@ -66,6 +67,7 @@ class QuadrupleTankFMU(Fmi2Slave):
         self.y1, self.y2, self.y3, self.y4 = (float(v) for v in y)
 
     def do_step(self, current_time, step_size):  # type: ignore[no-untyped-def]
+        """Advance by ``step_size`` (a whole multiple of ``dt``, else refused: returns False)."""
         import numpy as np
 
         n = round(step_size / self.dt)
