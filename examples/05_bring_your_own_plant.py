@@ -1,14 +1,23 @@
 """Example 5: bring your own model through the model protocol.
 
 Any object with ``nx, nu, dt``, bounds and ``step``/``jacobians`` works with every
-controller. Here: a damped pendulum on a cart-free pivot, torque-controlled, discretised by
-RK4, with Jacobians by finite differences; NLMPC swings it from hanging to 60 degrees.
+controller. Here: a damped pendulum on a fixed pivot, torque-controlled, discretised by
+RK4, with Jacobians by finite differences; NLMPC moves it from hanging (0 degrees) to
+60 degrees and holds it there.
+
+The protocol is *batched*: ``step(x, u)`` takes ``x`` of shape ``(..., nx)`` and ``u`` of
+shape ``(..., nu)`` and returns ``(..., nx)``; ``jacobians(x, u)`` returns
+``(..., nx, nx)`` and ``(..., nx, nu)``.  The SQP linearises the whole horizon in one call
+this way.  So index states as ``x[..., 0]`` (not ``x[0]``, which is the first *point* of a
+batch) and stack along the last axis.  ``check_model`` (which every controller calls)
+evaluates the model on a batch of two points and refuses one that does not batch.
 Run: ``python examples/05_bring_your_own_plant.py``
 """
 
 import numpy as np
 
 from convexmpc import NLMPC
+from convexmpc.model import check_model
 
 
 class Pendulum:
@@ -21,6 +30,7 @@ class Pendulum:
     u_max = np.array([12.0])
 
     def _f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        # batched: x (..., 2), u (..., 1) -> (..., 2); x[..., 0] is theta of every point
         theta, omega = x[..., 0], x[..., 1]
         return np.stack([omega, -9.81 * np.sin(theta) - 0.5 * omega + u[..., 0]], axis=-1)
 
@@ -33,6 +43,7 @@ class Pendulum:
         return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # central differences of the batched step; column j stacked on the last axis: (..., 2, 2) and (..., 2, 1)
         eps = 1e-6
         ex, eu = np.eye(2), np.eye(1)
         a = np.stack([(self.step(x + eps * e, u) - self.step(x - eps * e, u)) / (2 * eps) for e in ex], axis=-1)
@@ -41,6 +52,10 @@ class Pendulum:
 
 
 model = Pendulum()
+check_model(model)  # the controllers call it too: a model that does not batch is refused here, with the rule
+x_batch = np.zeros((3, 2))  # three states at once
+a_batch, b_batch = model.jacobians(x_batch, np.zeros((3, 1)))
+print(f"batched: step {model.step(x_batch, np.zeros((3, 1))).shape}, jacobians {a_batch.shape} and {b_batch.shape}")
 target = np.array([np.pi / 3, 0.0])
 u_target = np.array([9.81 * np.sin(np.pi / 3)])  # torque holding 60 degrees
 ctrl = NLMPC(model, horizon=20, Q=np.diag([10.0, 0.1]), R=[[0.01]], P=np.diag([100.0, 1.0]))

@@ -17,7 +17,10 @@ EXPECTED = {
     "02_lmpc_in_20_lines.py": [r"offset after 3000 s: \[", r"OSQP it\."],
     "03_cvxpy_beside_fast_path.py": [r"largest difference in the plan: \d\.\de-(0[6-9]|1\d)", r"ratio \d+x"],
     "04_ltv_vs_nonlinear.py": [r"NLMPC \(SQP, converged\)\s+sse =\s+0\.00\d\d mm", r"LMPC \(fixed linearisation\)\s+sse ="],
-    "05_bring_your_own_plant.py": [r"final angle 60\.0\d deg \(target 60\), status solved"],
+    "05_bring_your_own_plant.py": [
+        r"batched: step \(3, 2\), jacobians \(3, 2, 2\) and \(3, 2, 1\)",
+        r"final angle 60\.0\d deg \(target 60\), status solved",
+    ],
     "06_train_small_network.py": [r"one-step MSE: train \d\.\d\de-0[5-7]", r"network\s+open-loop MSE after 1 step"],
     "07_nn_mpc.py": [r"NN-MPC \(shipped network\)\s+sse =\s+\d+\.\d\d mm .* fallbacks 0"],
     "09_outputs_and_targets.py": [
