@@ -177,6 +177,8 @@ def notebook_page(path: Path, files: list[tuple[str, bytes]]) -> str:
             lines += [src, ""]
             if first:
                 lines += [note, ""]
+                if with_outputs and "convexmpc_seconds" in ran.get("metadata", {}):
+                    lines += [f"*The outputs below are from an execution of this notebook that took {ran['metadata']['convexmpc_seconds']:.0f} s.*", ""]
                 if not with_outputs:
                     lines += [
                         '!!! note "Outputs"',
@@ -218,7 +220,7 @@ def on_files(files: Files, config: Any) -> Files:
         files.append(File.generated(config, f"examples/{path.stem}.md", content=example_page(path)))
     index = EXAMPLES / "README.md"
     if index.exists():
-        text = index.read_text(encoding="utf-8").replace(".py)", ".md)")
+        text = index.read_text(encoding="utf-8").replace(".py)", ".md)").replace("README.md)", "index.md)")
         files.append(File.generated(config, "examples/index.md", content=text))
     for package in PACKAGES:
         files.append(File.generated(config, f"reference/{package}.md", content=reference_page(package)))
@@ -229,7 +231,7 @@ def on_files(files: Files, config: Any) -> Files:
         files.append(File.generated(config, uri, content=data))
     index = NOTEBOOKS / "README.md"
     if index.exists():
-        text = index.read_text(encoding="utf-8").replace(".py)", ".md)")
+        text = index.read_text(encoding="utf-8").replace(".py)", ".md)").replace("README.md)", "index.md)")
         files.append(File.generated(config, "notebooks/index.md", content=text))
     return files
 
