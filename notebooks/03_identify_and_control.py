@@ -34,6 +34,11 @@
 #    NLMPC with a different `model`.
 
 # %%
+import warnings
+
+# tqdm (progress bars, none shown here) warns in a notebook without ipywidgets, at import
+warnings.filterwarnings("ignore", message="IProgress not found")
+
 import shutil
 import tempfile
 from pathlib import Path

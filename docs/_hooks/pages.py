@@ -236,6 +236,19 @@ def on_files(files: Files, config: Any) -> Files:
     return files
 
 
+def _example_title(path: Path) -> str:
+    """The nav title of an example: its docstring's first line without "Example N:" and the final period."""
+    doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+    title = doc.partition("\n")[0].strip().rstrip(".")
+    if ":" in title and title.lower().startswith("example"):
+        title = title.partition(":")[2].strip()
+    if title.endswith(")") and " (" in title:  # "... (a miniature of section 5.1)": the nav keeps it short
+        title = title[: title.rindex(" (")]
+    if not title:
+        return path.stem[3:].replace("_", " ")
+    return title[0].upper() + title[1:]
+
+
 def on_config(config: Any) -> Any:
     """Fill the nav's Examples section with a page per example script (a new example needs no nav edit)."""
     for item in config["nav"] or []:
@@ -245,5 +258,5 @@ def on_config(config: Any) -> Any:
             for path in sorted(EXAMPLES.glob("[0-9][0-9]_*.py")):
                 uri = f"examples/{path.stem}.md"
                 if uri not in listed:
-                    section.append({f"{int(path.stem[:2])}. " + path.stem[3:].replace("_", " "): uri})
+                    section.append({f"{int(path.stem[:2])}. {_example_title(path)}": uri})
     return config
