@@ -177,8 +177,9 @@ def notebook_page(path: Path, files: list[tuple[str, bytes]]) -> str:
             lines += [src, ""]
             if first:
                 lines += [note, ""]
-                if with_outputs and "convexmpc_seconds" in ran.get("metadata", {}):
-                    lines += [f"*The outputs below are from an execution of this notebook that took {ran['metadata']['convexmpc_seconds']:.0f} s.*", ""]
+                seconds = ran.get("metadata", {}).get("convexmpc_seconds") if with_outputs else None
+                if seconds is not None:
+                    lines += [f"*The outputs below are from an execution of this notebook that took {seconds:.0f} s.*", ""]
                 if not with_outputs:
                     lines += [
                         '!!! note "Outputs"',
