@@ -31,7 +31,11 @@ PAGES: dict[str, tuple[str, set[int], dict[int, type[Exception]]]] = {
     "getting-started/solution.md": (TANK, set(), {}),
     "concepts/problem.md": (TANK + "y_ref = x_ref\ny_preview = np.tile(x_ref, (6, 1))\nd = np.zeros(4)\n", set(), {}),
     "concepts/qp.md": (TANK, set(), {}),
-    "concepts/soft-constraints.md": (TANK + "E, F = np.array([[1.0, 1, 0, 0], [0, 0, 1, 1]]), None\nlo, hi = -np.inf, [1.5, 2.0]\n", set(), {}),
+    "concepts/soft-constraints.md": (
+        TANK + "E, F = np.array([[1.0, 1, 0, 0], [0, 0, 1, 1]]), None\nlo, hi = -np.inf, [1.5, 2.0]\n",
+        set(),
+        {},
+    ),
     "concepts/sqp.md": (TANK, set(), {}),
     "concepts/offset-free.md": (TANK + "y = x\n", set(), {}),
     "how-to/own-plant.md": ("", set(), {0: DimensionError}),
