@@ -112,6 +112,7 @@ nav:
       - Previews and measured disturbances: how-to/previews-and-disturbances.md
       - Online changes and saving: how-to/online-changes-and-saving.md
       - Choose a QP backend: how-to/qp-backend.md
+      - Tune the SQP (Hessian, scaling, budgets): how-to/sqp.md
       - Identify a network and control with it: how-to/network.md
       - Run a sweep on a Dask cluster: how-to/dask.md
       - Export and use an FMU: how-to/fmu.md

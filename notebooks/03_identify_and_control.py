@@ -46,7 +46,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from convexmpc import NLMPC, NNMPC, SQPSettings, simulate
+from convexmpc import NLMPC, NNMPC, simulate
 from convexmpc.model import check_model
 from convexmpc.sim.metrics import steady_state_error
 from convexmpc.study.benchmark import PAPER_X0, schedule_from_levels
@@ -121,7 +121,7 @@ for name, model in (("network", network), ("Torricelli model", torricelli)):
 schedule = schedule_from_levels(torricelli, [(1500.0, 0.50, 0.75)])
 controllers = {
     "NLMPC (Torricelli model)": NLMPC(torricelli),
-    "NN-MPC (this notebook's network)": NNMPC(network, sqp=SQPSettings(hessian="exact")),
+    "NN-MPC (this notebook's network)": NNMPC(network),
     "NN-MPC (shipped network)": NNMPC(load_shipped_model()),
 }
 fig, ax = plt.subplots(figsize=(6, 3.5))
@@ -144,9 +144,9 @@ plt.show()
 # with a wrong model settles where *the model* meets the references.  Notebook 4 removes what
 # is left.
 #
-# The small network's NN-MPC uses the exact Hessian of the SQP (`SQPSettings(hessian="exact")`,
-# with the network's analytic second derivatives): where a network is curved, the default
-# Gauss-Newton Hessian can need many more QPs per step (exercise 2).
+# NN-MPC's SQP uses the exact Hessian by default (the network's analytic second
+# derivatives): where a network is curved, a Gauss-Newton Hessian, which leaves that curvature
+# out, can need many more QPs per step (exercise 2).
 
 # %%
 shutil.rmtree(workdir, ignore_errors=True)  # the data sets of this notebook
@@ -157,8 +157,9 @@ shutil.rmtree(workdir, ignore_errors=True)  # the data sets of this notebook
 # 1. Train for 2 epochs instead of 15, and for 40.  How do the test MSE, the 5-step
 #    prediction error and the closed-loop `sse` move?  Is a lower one-step MSE always a better
 #    controller?
-# 2. Use the default Gauss-Newton Hessian, `NNMPC(network)`.  How many SQP steps stop at the
-#    iteration cap (the `ConvergenceWarning`, the count printed), and how long does the run take?
+# 2. Use the Gauss-Newton Hessian, `NNMPC(network, sqp=SQPSettings(hessian="gauss-newton"))`
+#    (import `SQPSettings` from `convexmpc`).  How many SQP steps stop at the iteration cap
+#    (the `ConvergenceWarning`, the count printed), and how long does the run take?
 # 3. Shrink the experiment to `constant_days=0.3`.  Plot the levels the data visited: which
 #    set-points of the paper's schedule (Table 3) are then outside the data, and what does
 #    NN-MPC do there?

@@ -119,7 +119,7 @@ def _cstr_controller(**sqp):
 
 def test_convexified_qp_is_positive_semidefinite() -> None:
     """Across the unstable band the Lagrangian's Hessian is indefinite; the QP's cost matrix is not."""
-    m, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+    _m, ctrl = _cstr_controller(hessian="exact", max_iter=3)
     x0 = np.array([0.877, 324.5])
     xr, ur = cstr_steady_state(390.0)
     with warnings.catch_warnings():
@@ -158,7 +158,7 @@ def test_exact_sqp_equals_ipopt_across_the_unstable_band() -> None:
     from nlp_oracle import NLPOracle
     from plants_for_tests import cstr_casadi_ode
 
-    m, ctrl = _cstr_controller(hessian="exact", damping=0.0, max_iter=300)
+    _m, ctrl = _cstr_controller(hessian="exact", damping=0.0, max_iter=300)
     orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
     x0 = np.array([0.877, 324.5])
     xr, ur = cstr_steady_state(390.0)

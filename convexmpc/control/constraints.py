@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, WeightError
 
-__all__ = ["ConstraintRows", "LinearConstraint", "SoftConstraints", "bound_scale"]
+__all__ = ["ConstraintRows", "LinearConstraint", "SoftConstraints", "VariableScaling", "bound_scale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -331,7 +331,8 @@ class VariableScaling:
     The QP's variables are divided by these magnitudes (``x_k = D_x \tilde x_k``,
     ``u_k = D_u \tilde u_k``; slacks keep their units) and each constraint row by its
     largest coefficient after that, so the solver sees data of order one and its
-    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution does not depend on the scaling, only the solver's path to it.
+    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution does not
+    depend on the scaling, only the solver's path to it.
 
     Attributes
     ----------
@@ -346,6 +347,7 @@ class VariableScaling:
     u: NDArray[np.float64]
 
     def __post_init__(self) -> None:
+        """Check the magnitudes (finite, positive) and store them as read-only vectors."""
         for name in ("x", "u"):
             raw = getattr(self, name)
             try:
