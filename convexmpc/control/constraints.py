@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, WeightError
 
-__all__ = ["ConstraintRows", "LinearConstraint", "SoftConstraints", "bound_scale"]
+__all__ = ["ConstraintRows", "LinearConstraint", "SoftConstraints", "VariableScaling", "bound_scale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -94,6 +94,7 @@ class SoftConstraints:
     relative: bool = True
 
     def __post_init__(self) -> None:
+        """Check the fields; an error names the field and what it expects."""
         object.__setattr__(self, "l1", _number_or_vector("soft.l1", self.l1))
         object.__setattr__(self, "quadratic", _number_or_vector("soft.quadratic", self.quadratic))
         if not isinstance(self.relative, bool):
@@ -104,6 +105,7 @@ class SoftConstraints:
             )
 
     def __eq__(self, other: object) -> bool:
+        """Equal when the weights (as arrays) and ``relative`` are."""
         if not isinstance(other, SoftConstraints):
             return NotImplemented
         return (
@@ -113,6 +115,7 @@ class SoftConstraints:
         )
 
     def __hash__(self) -> int:
+        """Hash of the weights and ``relative`` (consistent with ``__eq__``)."""
         return hash((np.asarray(self.l1).tobytes(), np.asarray(self.quadratic).tobytes(), self.relative))
 
     def weights(self, name: str, scale: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -328,8 +331,8 @@ class VariableScaling:
     The QP's variables are divided by these magnitudes (``x_k = D_x \tilde x_k``,
     ``u_k = D_u \tilde u_k``; slacks keep their units) and each constraint row by its
     largest coefficient after that, so the solver sees data of order one and its
-    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution
-    does not depend on the scaling, only the solver's path to it.
+    tolerances weigh every variable alike (:mod:`convexmpc.qp.scaling`).  The solution does not
+    depend on the scaling, only the solver's path to it.
 
     Attributes
     ----------
@@ -344,6 +347,7 @@ class VariableScaling:
     u: NDArray[np.float64]
 
     def __post_init__(self) -> None:
+        """Check the magnitudes (finite, positive) and store them as read-only vectors."""
         for name in ("x", "u"):
             raw = getattr(self, name)
             try:

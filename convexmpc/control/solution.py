@@ -46,12 +46,13 @@ class SolveStatus(str, Enum):
         return self in (SolveStatus.MAX_ITER, SolveStatus.MAX_TIME)
 
     def __str__(self) -> str:
+        """The status's value (``"solved"``, ``"fallback"``, ...)."""
         return self.value
 
 
 @dataclass(frozen=True, eq=False)
 class Solution:
-    """Result of :meth:`step` of every controller.
+    """Result of :meth:`~convexmpc.control.controller.MPCController.step` of every controller.
 
     Attributes
     ----------
