@@ -61,9 +61,10 @@ class NNMPC(SQPController):
     Notes
     -----
     The default QP Hessian is ``"exact"`` (the network's analytic second derivatives,
-    convexified per stage): on the fine plant over the paper's schedule it takes 1.41 QPs
-    per step on average (p99 3, max 46, none at the cap) where Gauss-Newton takes 3.04
-    (p99 31, max 198, 2 steps at the cap); the network's tanh/SiLU curvature is what
+    convexified per stage, with the filter line search): on the fine plant over the paper's
+    schedule it takes 1.40 QPs per step on average (p99 3, max 22, none at the cap) where
+    Gauss-Newton with the merit line search takes 3.04 (p99 31, max 198, 2 steps at the
+    cap); the curvature of the network's SiLU layers is what
     Gauss-Newton leaves out.  See ``docs/how-to/sqp.md``.
     """
 
