@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from convexmpc.control.condensed_qp import CondensedMPCQP
 from convexmpc.control.options import ControllerConfig
 from convexmpc.control.problem import References, as_weight
 from convexmpc.control.solution import Solution, SolveStatus
@@ -91,7 +92,7 @@ class MPCController:
         self._spec = dict(spec or {})
         self._q_definite = is_definite(pr.state_weight)
         A, B, c, P = setup
-        self.qp = SparseMPCQP(pr, A, B, c, P, config.settings)
+        self.qp = (CondensedMPCQP if config.backend == "daqp" else SparseMPCQP)(pr, A, B, c, P, config.settings)
         #: the outputs do not fix the steady input (fewer outputs than inputs, or a rank-deficient
         #: steady-state gain at the setup point): the target then depends on the last input
         self._tie_needed = _tie_needed(A if np.ndim(A) == 2 else A[0], B if np.ndim(B) == 2 else B[0], pr.C)

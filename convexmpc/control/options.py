@@ -22,12 +22,15 @@ from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model
 from convexmpc.qp.osqp_backend import OSQPSettings
 
-__all__ = ["DEFAULT_SOFT", "ControllerConfig", "MPCOptions", "WarmStart"]
+__all__ = ["DEFAULT_SOFT", "Backend", "ControllerConfig", "MPCOptions", "WarmStart", "choose_backend"]
 
 FloatArray = NDArray[np.float64]
 
 #: ``"shift"``: the previous solution shifted one stage; ``"previous"``: as it was; ``"none"``: cold.
 WarmStart = Literal["shift", "previous", "none"]
+
+#: ``"osqp"``: the sparse QP and OSQP; ``"daqp"``: the condensed QP and DAQP; ``"auto"``: by size (:func:`choose_backend`).
+Backend = Literal["osqp", "daqp", "auto"]
 
 #: Soft state bounds unless ``soft=None`` is passed (a state outside its bounds still gets a plan).
 DEFAULT_SOFT = SoftConstraints()
@@ -62,6 +65,11 @@ class MPCOptions(TypedDict, total=False):
         General linear constraints ``lower <= E x_k + F u_k <= upper``.
     terminal : None, "equality" or LinearConstraint
         ``x_N = x_s``, or a polytope on ``x_N``.
+    backend : {"osqp", "daqp", "auto"}
+        The QP form and solver: ``"osqp"`` (default) the sparse QP (states and inputs) and
+        OSQP; ``"daqp"`` the condensed QP (inputs and slacks only) and DAQP's dual active-set
+        method, exact and fastest for short horizons and few states; ``"auto"`` picks one by
+        the rule of :func:`choose_backend`.
     """
 
     Q: ArrayLike | None
@@ -76,6 +84,7 @@ class MPCOptions(TypedDict, total=False):
     du_max: ArrayLike | None
     constraints: Sequence[LinearConstraint]
     terminal: str | LinearConstraint | None
+    backend: Backend
 
 
 _OPTION_NAMES = frozenset(MPCOptions.__annotations__)
@@ -89,6 +98,27 @@ def _optional_vector(value: ArrayLike | None) -> FloatArray | None:
         return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise DimensionError(f"du_min/du_max: expected numbers, got {value!r}") from exc
+
+
+#: Largest condensed QP (variables: inputs and slacks) ``"auto"`` gives to DAQP.
+AUTO_MAX_VARIABLES = 60
+#: Largest ``N nx`` (states eliminated) ``"auto"`` condenses.
+AUTO_MAX_STATES = 200
+
+
+def choose_backend(problem: MPCProblem) -> Literal["osqp", "daqp"]:
+    """The backend of ``backend="auto"``: ``"daqp"`` for small condensed QPs, else ``"osqp"``.
+
+    The condensed QP has ``n_v = N nu + n_slack`` variables and a dense Hessian: DAQP's
+    factorisation costs ``O(n_v^3)`` whenever the dynamics or the terminal weight change
+    (every step of LTV-MPC and every SQP iteration), condensing ``O(N^2 nx^2 nu)``; the
+    sparse QP grows only linearly with ``N``.  The rule (from the scaling study in
+    ``benchmarks/README.md``): condense when ``n_v <= 60`` and ``N nx <= 200``.
+    """
+    nv = problem.horizon * problem.nu + problem.n_slack
+    if nv <= AUTO_MAX_VARIABLES and problem.horizon * problem.nx <= AUTO_MAX_STATES:
+        return "daqp"
+    return "osqp"
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,12 +135,15 @@ class ControllerConfig:
         QP solver settings.
     warm_start : str
         ``"shift"``, ``"previous"`` or ``"none"``.
+    backend : str
+        ``"osqp"`` or ``"daqp"`` (``"auto"`` resolved by :func:`choose_backend`).
     """
 
     problem: MPCProblem
     P: FloatArray | None
     settings: OSQPSettings
     warm_start: WarmStart
+    backend: Literal["osqp", "daqp"] = "osqp"
 
     @classmethod
     def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
@@ -130,6 +163,9 @@ class ControllerConfig:
         warm_start = options.get("warm_start", "shift")
         if warm_start not in ("shift", "previous", "none"):
             raise ConfigurationError(f"warm_start: expected 'shift', 'previous' or 'none', got {warm_start!r}")
+        backend = options.get("backend", "osqp")
+        if backend not in ("osqp", "daqp", "auto"):
+            raise ConfigurationError(f"backend: expected 'osqp', 'daqp' or 'auto', got {backend!r}")
         settings = options.get("settings")
         if settings is not None and not isinstance(settings, OSQPSettings):
             raise ConfigurationError(f"settings: expected an OSQPSettings instance or None, got {type(settings).__name__}")
@@ -164,4 +200,5 @@ class ControllerConfig:
             P=None if P is None else problem.check_terminal(P),
             settings=settings or OSQPSettings(),
             warm_start=warm_start,
+            backend=choose_backend(problem) if backend == "auto" else backend,
         )

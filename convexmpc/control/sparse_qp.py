@@ -119,11 +119,6 @@ class SparseMPCQP:
         self._q_stage_x, self._q_stage_u = layout.stage_cost_views(self._q)
         x_guess = np.clip(np.zeros(nx), problem.x_min, problem.x_max)
         self._l, self._u = layout.bounds(x_guess, self._c)
-        A_mat = layout.A_pattern.copy()
-        A_mat.data = self._Ax.copy()
-        P_mat = layout.P_pattern.copy()
-        P_mat.data = self._Px.copy()
-        self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
         pat = layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
         self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
@@ -138,6 +133,16 @@ class SparseMPCQP:
         self._q_dirty = True
         self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        self._setup_solver()
+
+    def _setup_solver(self) -> None:
+        """Set the solver up with the QP as written (OSQP here; the condensed form overrides it)."""
+        layout = self.layout
+        A_mat = layout.A_pattern.copy()
+        A_mat.data = self._Ax.copy()
+        P_mat = layout.P_pattern.copy()
+        P_mat.data = self._Px.copy()
+        self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, self.settings)
 
     def _stage_weights(self) -> None:
         pr = self.problem
@@ -261,9 +266,22 @@ class SparseMPCQP:
     # ---- sending, starting, solving ---------------------------------------------------------
     def flush(self) -> None:
         """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
+        self._write_vectors()
+        backend = self._backend
+        if self._q_dirty or self._lu_dirty:
+            backend.update(
+                q=self._q if self._q_dirty else None,
+                l=self._l if self._lu_dirty else None,
+                u=self._u if self._lu_dirty else None,
+            )
+        if self._Px_dirty or self._Ax_dirty:
+            backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
+        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    def _write_vectors(self) -> None:
+        """Write the references and the terminal target into ``q`` (and ``l, u``), marking what changed."""
         pr = self.problem
         N, nx = pr.horizon, pr.nx
-        backend = self._backend
         refs = self._refs
         if self._q_dirty:  # references changed: the whole linear cost
             yr, ur = refs.y, refs.u
@@ -294,15 +312,7 @@ class SparseMPCQP:
                 self._l[t : t + nx] = xN
                 self._u[t : t + nx] = xN
                 self._lu_dirty = True
-        if self._q_dirty or self._lu_dirty:
-            backend.update(
-                q=self._q if self._q_dirty else None,
-                l=self._l if self._lu_dirty else None,
-                u=self._u if self._lu_dirty else None,
-            )
-        if self._Px_dirty or self._Ax_dirty:
-            backend.update(Px=self._Px if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
-        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        self._qN_dirty = False
 
     def damp(self, weight: float, z_bar: FloatArray) -> None:
         """Add the proximal term ``weight/2 |z - z_bar|^2`` (OSQP units) to the QP in the solver.

@@ -1,0 +1,164 @@
+r"""DAQP backend: a dense QP set up once, its numbers updated in place, the working set kept.
+
+DAQP (Arnström, Bemporad, Axehill) is a dual active-set solver for dense, strictly convex
+QPs
+
+.. math::
+
+    \min_v\; \tfrac12 v^T H v + f^T v \quad\text{s.t.}\quad
+    b^{lo}_i \le v_i \le b^{up}_i\ (i < n),\qquad b^{lo}_{n+j} \le (A v)_j \le b^{up}_{n+j}
+
+(every variable has a simple bound here, ``±inf`` where there is none).  It returns the
+optimum exactly (to rounding) after a few active-set changes when it starts from the
+previous working set, which :class:`DAQPBackend` keeps from one solve to the next unless
+:meth:`DAQPBackend.cold_start` is called.  The multipliers follow OSQP's convention
+(``H v + f + [I; A]^T λ = 0``, ``λ > 0`` where an upper bound is active).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+from numpy.typing import NDArray
+
+from convexmpc.errors import ConfigurationError
+
+__all__ = ["DAQPBackend", "DAQPSettings", "daqp_status"]
+
+FloatArray = NDArray[np.float64]
+
+#: DAQP's infinity: bounds beyond it are absent.
+DAQP_INF = 1e30
+
+_STATUS = {
+    1: "solved",
+    2: "solved",  # optimal with a soft constraint relaxed (not used by the MPC QPs)
+    -1: "primal infeasible",
+    -2: "cycling detected",
+    -3: "dual infeasible",
+    -4: "maximum iterations reached",
+    -5: "non-convex problem",
+    -6: "initial working set overdetermined",
+}
+
+#: DAQP's constraint sense flag of an equality row (active and immutable).
+SENSE_EQUALITY = 5
+
+
+def daqp_status(flag: int) -> str:
+    """OSQP-style status string of a DAQP exit flag (``"solved"`` for an optimum)."""
+    return _STATUS.get(int(flag), f"daqp exit flag {int(flag)}")
+
+
+@dataclass(frozen=True)
+class DAQPSettings:
+    """DAQP settings used by the condensed MPC QP (DAQP's names).
+
+    Attributes
+    ----------
+    primal_tol : float
+        Largest constraint violation accepted (DAQP's default 1e-6; tighter here, so the
+        plan equals the sparse form's polished one to ~1e-9).
+    dual_tol : float
+        Dual feasibility tolerance.
+    iter_limit : int
+        Active-set iterations per solve.
+    """
+
+    primal_tol: float = 1e-9
+    dual_tol: float = 1e-12
+    iter_limit: int = 2000
+
+    def __post_init__(self) -> None:
+        if not (0 < self.primal_tol < 1 and 0 < self.dual_tol < 1):
+            raise ConfigurationError(
+                f"primal_tol, dual_tol: expected tolerances in (0, 1), got {self.primal_tol}, {self.dual_tol}"
+            )
+        if isinstance(self.iter_limit, bool) or not isinstance(self.iter_limit, int) or self.iter_limit < 1:
+            raise ConfigurationError(f"iter_limit: expected an integer >= 1, got {self.iter_limit!r}")
+
+
+class DAQPBackend:
+    """One ``daqp.Model`` for a dense QP of fixed dimensions.
+
+    Parameters
+    ----------
+    H, f
+        Cost ``(n, n)`` (symmetric positive definite; a semi-definite one is regularised by
+        DAQP's proximal iterations) and ``(n,)``.
+    A
+        General rows ``(m, n)`` (C-contiguous), may have no rows.
+    lower, upper
+        ``(n + m,)``: the simple bounds of the ``n`` variables, then those of the rows;
+        ``±inf`` allowed.
+    equality
+        Indices (into the ``n + m`` constraints) of equality rows (``lower == upper``).
+    settings
+        Tolerances and the iteration limit.
+    """
+
+    def __init__(
+        self,
+        H: FloatArray,
+        f: FloatArray,
+        A: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+        equality: NDArray[np.intp],
+        settings: DAQPSettings | None = None,
+    ) -> None:
+        self.settings = settings or DAQPSettings()
+        self.n = int(f.size)
+        self.m = int(A.shape[0])
+        self._sense0 = np.zeros(self.n + self.m, dtype=np.int32)
+        self._sense0[equality] = SENSE_EQUALITY
+        self._model = daqp.Model()
+        self._model.settings = {
+            "primal_tol": self.settings.primal_tol,
+            "dual_tol": self.settings.dual_tol,
+            "iter_limit": self.settings.iter_limit,
+        }
+        self._lo = np.empty(self.n + self.m)
+        self._hi = np.empty(self.n + self.m)
+        self._clip(lower, upper)
+        self._model.setup(
+            np.ascontiguousarray(H), np.ascontiguousarray(f), np.ascontiguousarray(A), self._hi, self._lo, self._sense0.copy()
+        )
+
+    def _clip(self, lower: FloatArray, upper: FloatArray) -> None:
+        np.maximum(lower, -DAQP_INF, out=self._lo)
+        np.minimum(upper, DAQP_INF, out=self._hi)
+
+    def update(
+        self,
+        *,
+        H: FloatArray | None = None,
+        f: FloatArray | None = None,
+        A: FloatArray | None = None,
+        lower: FloatArray | None = None,
+        upper: FloatArray | None = None,
+    ) -> None:
+        """Replace data (same shapes); the working set is kept.  ``lower`` and ``upper`` go together."""
+        if lower is not None and upper is not None:
+            self._clip(lower, upper)
+            self._model.update(H=H, f=f, A=A, bupper=self._hi, blower=self._lo)
+        else:
+            self._model.update(H=H, f=f, A=A)
+
+    def cold_start(self) -> None:
+        """Forget the working set: the next solve starts from the equality rows alone."""
+        self._model.update(sense=self._sense0.copy())
+
+    def solve(self) -> tuple[FloatArray, FloatArray, int, int, float, float]:
+        """Solve: ``(v, λ, exit flag, iterations, solve time in s, objective)`` (copies)."""
+        x, fval, flag, info = self._model.solve()
+        return (
+            np.array(x, dtype=np.float64),
+            np.array(info["lam"], dtype=np.float64),
+            int(flag),
+            int(info["iterations"]),
+            float(info["solve_time"]),
+            float(fval),
+        )
