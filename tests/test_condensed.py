@@ -1,0 +1,163 @@
+"""The condensed QP and DAQP (``backend="daqp"``, issue #17) against the CVXPY oracle and the sparse form.
+
+The cases of ``test_general_problem.py`` (outputs, targets, rates, polytopes, soft rows,
+terminal sets and equalities, per-state soft bounds, on the tank, a CSTR and a double
+integrator) run on the condensed form: LMPC's and LTV-MPC's plans equal the oracle's QP
+solution, a converged SQP plan is a fixed point of it.  Then the parts only the condensed
+form has to get right: the multipliers recovered by the adjoint recursion (the SQP's merit
+function and KKT test use them), the objective, previews, measured disturbances, online
+changes, offset-free MPC, infeasibility, saving, and the ``"auto"`` rule.
+"""
+
+from __future__ import annotations
+
+import pickle
+from typing import Any
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from test_general_problem import CASES, TANK, TANK_REF, _check_against_oracle, _make
+
+from convexmpc import LMPC, LTVMPC, NLMPC, ConfigurationError, OffsetFreeMPC, SolveStatus
+from convexmpc.control.condensed_qp import CondensedMPCQP
+from convexmpc.control.constraints import LinearConstraint
+from convexmpc.control.options import choose_backend
+from convexmpc.control.persistence import load_controller
+from convexmpc.control.sparse_qp import SparseMPCQP
+from convexmpc.model.protocol import step_and_jacobians
+
+
+def _daqp(options: dict[str, Any]) -> dict[str, Any]:
+    return {**options, "backend": "daqp"}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_condensed_lmpc_equals_the_cvxpy_formulation(name: str) -> None:
+    model, options, x0, yr, ur = CASES[name]
+    ctrl = _make(LMPC, model, _daqp(options))
+    assert isinstance(ctrl.qp, CondensedMPCQP)
+    lin = ctrl.linear_model
+    x = np.array(x0)
+    for _k in range(2):  # the first step (no last input yet) and a later one (rate terms at stage 0)
+        sol = ctrl.step(x, yr, ur)
+        _check_against_oracle(ctrl, sol, x, lin.A, lin.B, lin.c)
+        x = model.step(x, sol.u)
+
+
+@pytest.mark.parametrize("name", ["outputs", "rate_limits", "polytope_soft", "terminal_set", "everything", "cstr_rate"])
+def test_condensed_ltv_mpc_equals_the_cvxpy_formulation(name: str) -> None:
+    model, options, x0, yr, ur = CASES[name]
+    ctrl = _make(LTVMPC, model, _daqp(options))
+    x = np.array(x0)
+    for _ in range(2):
+        sol = ctrl.step(x, yr, ur)
+        lin = ctrl.linear_model
+        _check_against_oracle(ctrl, sol, x, lin.A, lin.B, lin.c)
+        x = model.step(x, sol.u)
+
+
+@pytest.mark.parametrize("name", ["outputs_target", "rate_weight", "polytope_hard", "input_rows", "everything", "cstr_polytope"])
+def test_condensed_sqp_plan_is_a_fixed_point_of_the_cvxpy_formulation(name: str) -> None:
+    model, options, x0, yr, ur = CASES[name]
+    ctrl = _make(NLMPC, model, _daqp(options))
+    x = np.array(x0)
+    for _ in range(2):
+        sol = ctrl.step(x, yr, ur)
+        assert sol.status is SolveStatus.SOLVED
+        f, A, B = step_and_jacobians(model, sol.X[:-1], sol.U)
+        c = f - np.einsum("kij,kj->ki", A, sol.X[:-1]) - np.einsum("kij,kj->ki", B, sol.U)
+        _check_against_oracle(ctrl, sol, x, A, B, c, tol=2e-5)
+        x = model.step(x, sol.u)
+
+
+@pytest.mark.parametrize("name", ["everything", "terminal_equality", "soft_per_state", "di_rate_weight"])
+def test_condensed_solution_and_multipliers_equal_the_sparse_form(name: str) -> None:
+    """Primal and dual vectors in the sparse rows: the adjoint recursion gives OSQP's multipliers (polished)."""
+    model, options, x0, yr, ur = CASES[name]
+    sparse, cond = _make(NLMPC, model, options), _make(NLMPC, model, _daqp(options))
+    x = np.array(x0)
+    for _ in range(3):
+        a, b = sparse.step(x, yr, ur), cond.step(x, yr, ur)
+        np.testing.assert_allclose(b.U, a.U, rtol=0, atol=1e-7 * (1 + np.abs(a.U).max()))
+        assert b.sqp_iterations == a.sqp_iterations
+        assert b.objective == pytest.approx(a.objective, rel=1e-7, abs=1e-9)
+        ma, mb = sparse.multipliers(), cond.multipliers()
+        assert ma is not None and mb is not None
+        # the dynamics multipliers (the SQP's) on the tank; elsewhere the active rows can be degenerate
+        # (the double integrator's input bounds), and any multipliers of the KKT conditions will do
+        if model is TANK:
+            np.testing.assert_allclose(mb.dynamics, ma.dynamics, rtol=0, atol=1e-5 * (1 + np.abs(ma.dynamics).max()))
+        # the full dual vector makes the sparse QP's Lagrangian stationary, with the right signs on active rows only
+        data, last = cond.qp.data(), cond._last
+        P = data.P + data.P.T - sp.diags(data.P.diagonal())
+        grad = P @ last.x + data.q + data.A.T @ last.y
+        assert np.abs(grad).max() <= 1e-7 * (1 + np.abs(data.q).max())
+        Az = data.A @ last.x
+        scale = 1e-6 * (1 + np.abs(last.y).max())
+        assert (Az[last.y > scale] >= data.u[last.y > scale] - 1e-7).all()
+        assert (Az[last.y < -scale] <= data.l[last.y < -scale] + 1e-7).all()
+        x = model.step(x, a.u)
+
+
+def test_condensed_closed_loops_equal_the_sparse_ones_with_preview_disturbance_and_rti() -> None:
+    xr, ur = TANK_REF
+    preview = np.tile(xr, (11, 1))
+    preview[6:, 0] += 0.05
+    d = np.array([0.0, 0.0, 0.001, -0.001])
+    from convexmpc.control.sqp import SQPSettings
+
+    for cls, kw in ((LMPC, {}), (LTVMPC, {"relinearize": "trajectory"}), (NLMPC, {"sqp": SQPSettings.rti()})):
+        a, b = cls(TANK, 10, **kw), cls(TANK, 10, backend="daqp", **kw)
+        x = np.full(4, 0.6)
+        for _ in range(6):
+            sa, sb = a.step(x, preview, d=d), b.step(x, preview, d=d)
+            np.testing.assert_allclose(sb.U, sa.U, rtol=0, atol=1e-7)
+            assert sb.objective == pytest.approx(sa.objective, rel=1e-7)
+            x = TANK.step(x, sa.u)
+
+
+def test_condensed_online_changes_and_offset_free() -> None:
+    xr, ur = TANK_REF
+    a, b = LMPC(TANK, du_weight=0.1 * np.eye(2)), LMPC(TANK, du_weight=0.1 * np.eye(2), backend="daqp")
+    x = np.full(4, 0.6)
+    for ctrl in (a, b):
+        ctrl.step(x, xr, ur)
+        ctrl.set_weights(Q=np.diag([2.0, 1.0, 0.5, 0.5]), du_weight=0.3 * np.eye(2))
+        ctrl.set_bounds(x_max=[1.0, 1.36, 1.3, 1.3], u_max=[2.5, 3.0])
+    for _ in range(3):
+        sa, sb = a.step(x, xr, ur), b.step(x, xr, ur)
+        np.testing.assert_allclose(sb.U, sa.U, rtol=0, atol=1e-7)
+        assert (sb.U <= np.array([2.5, 3.0]) + 1e-9).all()
+        x = TANK.step(x, sa.u)
+    of_a, of_b = OffsetFreeMPC(LTVMPC(TANK)), OffsetFreeMPC(LTVMPC(TANK, backend="daqp"))
+    x = np.full(4, 0.6)
+    for _ in range(4):
+        sa, sb = of_a.step(x, xr, ur), of_b.step(x, xr, ur)
+        np.testing.assert_allclose(sb.u, sa.u, rtol=0, atol=1e-7)
+        x = TANK.step(x, sa.u) + np.array([0.0, 0.0, 0.002, 0.0])
+
+
+def test_condensed_infeasible_qp_falls_back_and_hard_bounds_hold() -> None:
+    model, options, x0, yr, _ = CASES["di_terminal_equality"]
+    short = LMPC(model, 3, outputs=[[1.0, 0.0]], Q=[[1.0]], terminal="equality", soft=None, backend="daqp")
+    bad = short.step(x0, yr)  # 3 steps cannot reach 0 from -3
+    assert bad.status is SolveStatus.FALLBACK and "infeasible" in bad.qp_status
+    assert np.abs(bad.u) <= 1.0 + 1e-12
+    ctrl = LMPC(TANK, constraints=[LinearConstraint(E=[[1.0, 1.0, 0.0, 0.0]], upper=1.18)], backend="daqp")
+    sol = ctrl.step(np.full(4, 0.6), *TANK_REF)
+    assert (sol.X[1:, 0] + sol.X[1:, 1]).max() <= 1.18 + 1e-8
+
+
+def test_backend_option_persistence_and_the_auto_rule(tmp_path: Any) -> None:
+    ctrl = LMPC(TANK, backend="daqp")
+    path = tmp_path / "c.json"
+    ctrl.save(str(path))
+    for other in (load_controller(path, TANK), pickle.loads(pickle.dumps(ctrl))):
+        assert isinstance(other.qp, CondensedMPCQP)
+    assert isinstance(LMPC(TANK).qp, SparseMPCQP) and not isinstance(LMPC(TANK).qp, CondensedMPCQP)
+    assert choose_backend(LMPC(TANK).problem) == "daqp"  # the tank: 10 inputs and 20 slacks
+    assert choose_backend(LMPC(TANK, 40).problem) == "osqp"
+    assert isinstance(LMPC(TANK, backend="auto").qp, CondensedMPCQP)
+    with pytest.raises(ConfigurationError, match="backend"):
+        LMPC(TANK, backend="qpoases")  # type: ignore[typeddict-item]
