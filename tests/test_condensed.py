@@ -101,7 +101,7 @@ def test_condensed_solution_and_multipliers_equal_the_sparse_form(name: str) -> 
 
 
 def test_condensed_closed_loops_equal_the_sparse_ones_with_preview_disturbance_and_rti() -> None:
-    xr, ur = TANK_REF
+    xr, _ur = TANK_REF
     preview = np.tile(xr, (11, 1))
     preview[6:, 0] += 0.05
     d = np.array([0.0, 0.0, 0.001, -0.001])
@@ -139,7 +139,7 @@ def test_condensed_online_changes_and_offset_free() -> None:
 
 
 def test_condensed_infeasible_qp_falls_back_and_hard_bounds_hold() -> None:
-    model, options, x0, yr, _ = CASES["di_terminal_equality"]
+    model, _options, x0, yr, _ = CASES["di_terminal_equality"]
     short = LMPC(model, 3, outputs=[[1.0, 0.0]], Q=[[1.0]], terminal="equality", soft=None, backend="daqp")
     bad = short.step(x0, yr)  # 3 steps cannot reach 0 from -3
     assert bad.status is SolveStatus.FALLBACK and "infeasible" in bad.qp_status
