@@ -35,6 +35,15 @@ def _as_float(name: str, value: ArrayLike) -> FloatArray:
     return arr
 
 
+def _all_finite(arr: FloatArray) -> bool:
+    """One pass over ``arr``, no Python-level wrapper (``ndarray.all`` has one): True if every entry is finite."""
+    return bool(_AND(_ISFINITE(arr), axis=None))
+
+
+_AND = np.logical_and.reduce
+_ISFINITE = np.isfinite
+
+
 def _check_finite(name: str, arr: FloatArray) -> None:
     if not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))
@@ -54,7 +63,7 @@ def as_vector(name: str, value: ArrayLike, size: int, *, finite: bool = True) ->
     arr = _as_float(name, value)
     if arr.shape != (size,):
         raise DimensionError(f"{name}: expected shape ({size},), got {arr.shape}")
-    if finite:
+    if finite and not _all_finite(arr):
         _check_finite(name, arr)
     return arr
 

@@ -46,32 +46,52 @@ FloatArray = NDArray[np.float64]
 
 
 class CondensedResult(QPResult):
-    """A :class:`~convexmpc.qp.result.QPResult` whose dual vector ``y`` is computed when first read."""
+    """A :class:`~convexmpc.qp.result.QPResult` of the condensed QP, in the sparse form's variables and rows.
 
-    _dual: Any
-    _y: FloatArray | None
+    ``v`` (the inputs and slacks) is what DAQP returned; the primal vector ``x`` (the states
+    from the prediction), the objective and the dual vector ``y`` (the adjoint recursion)
+    are computed when first read.
+    """
 
-    def __init__(self, x: FloatArray, dual: Any, status: str, iterations: int, solve_time: float, objective: float) -> None:
-        for name, value in (
-            ("x", x),
-            ("status", status),
-            ("iterations", iterations),
-            ("solve_time", solve_time),
-            ("objective", objective),
-            ("polished", status == "solved"),
-            ("refined", False),
-            ("_dual", dual),
-            ("_y", None),
-        ):
-            object.__setattr__(self, name, value)
+    v: FloatArray
+    _snap: _Snapshot
+
+    def __init__(self, v: FloatArray, snap: _Snapshot, status: str, iterations: int, solve_time: float) -> None:
+        self.__dict__.update(
+            v=v,
+            _snap=snap,
+            status=status,
+            iterations=iterations,
+            solve_time=solve_time,
+            polished=status == "solved",
+            refined=False,
+        )
+
+    def _get(self, name: str) -> Any:
+        value = self.__dict__.get(name)
+        if value is None:
+            value = self.__dict__[name] = getattr(self._snap, name)(self)
+        return value
+
+    @property  # type: ignore[misc]
+    def x(self) -> FloatArray:
+        """The sparse primal vector ``z = (X, U, s)``."""
+        return self._get("x")  # type: ignore[no-any-return]
+
+    @property  # type: ignore[misc]
+    def objective(self) -> float:
+        """The sparse QP's objective ``1/2 z'Pz + q'z``."""
+        return self._get("objective")  # type: ignore[no-any-return]
 
     @property  # type: ignore[misc]
     def y(self) -> FloatArray:
         """The dual vector in the sparse QP's rows (OSQP's convention)."""
-        if self._y is None:
-            object.__setattr__(self, "_y", self._dual())
-        assert self._y is not None
-        return self._y
+        return self._get("y")  # type: ignore[no-any-return]
+
+    @property
+    def acceptable(self) -> bool:
+        """Solved (the primal vector of a solve on valid data is finite)."""
+        return self.status == "solved"
 
 
 class CondensedMPCQP(SparseMPCQP):
@@ -99,18 +119,21 @@ class CondensedMPCQP(SparseMPCQP):
     ) -> None:
         self.daqp_settings = daqp_settings or DAQPSettings()
         self._dyn = (np.array(A, dtype=np.float64), np.array(B, dtype=np.float64))
-        self._xm = np.zeros(problem.nx)
         super().__init__(problem, A, B, c, P_terminal, settings)
 
     # ---- setup ------------------------------------------------------------------------------
     def _setup_solver(self) -> None:
         cl = self.cond = CondensedLayout.build(self.layout, self._Ax)
-        nv, mg = cl.nv, cl.mg
+        nv, mg, nx = cl.nv, cl.mg, self.layout.nx
         self._H = np.zeros((nv, nv))
         self._Ac = np.zeros((mg, nv))
-        self._f = np.zeros(nv)
-        self._lo = np.empty(nv + mg)
-        self._hi = np.empty(nv + mg)
+        # f, the lower and the upper bounds in one buffer: affine in the measured state
+        self._data = np.zeros(nv + 2 * (nv + mg))
+        self._f = self._data[:nv]
+        self._lo = self._data[nv : 2 * nv + mg]
+        self._hi = self._data[2 * nv + mg :]
+        self._tmp = np.zeros(self._data.size)
+        self._xv = np.zeros(nx + nv)  # (x_m, v): the primal vector z is affine in it
         self._weight = 0.0  # the proximal weight of damp()
         self._q_eff = self._q
         self._write_vectors()
@@ -118,62 +141,80 @@ class CondensedMPCQP(SparseMPCQP):
         self._vectors()
         self._state_terms()
         self._backend_d = DAQPBackend(self._H, self._f, self._Ac, self._lo, self._hi, cl.equality, self.daqp_settings)
-        self._invalid: str | None = None
+        self._invalid: str | None = self._check(True)
         self._xm_dirty = False
-        self._mat_dirty = self._vec_dirty = False
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     def _matrices(self) -> None:
-        """``Γ``, ``H``, ``A_c`` and the measured state's matrices ``F_x``, ``G_Φ`` for the dynamics and weights."""
+        """``Γ``, ``H``, ``A_c`` and the matrices of the measured state's terms, for the dynamics and weights."""
         cl = self.cond
         lay = self.layout
-        N, nx = lay.horizon, lay.nx
+        N, nx, n = lay.horizon, lay.nx, lay.n
+        nv, mg, nxs = cl.nv, cl.mg, lay.n_states
         self._pred: Prediction = cl.prediction(*self._dyn)
         Hx, Hu, hs = cl.cost_blocks(self._Px, self._weight)
         self._Hx = Hx
         cl.hessian(self._pred, Hx, Hu, hs, self._H)
         cl.rows(self._pred, self._Ac)
         gamma, phi = self._pred.gamma, self._pred.phi
-        self._HG = np.matmul(Hx[1:], gamma.reshape(N, nx, -1)).reshape(N * nx, -1)  # H_X Γ
-        self._Fx = self._HG.T @ phi  # f_U = F_x x_m + ...
-        self._Gphi = cl.G_0 + np.asarray(cl.G_X @ phi)  # G_X b = G_Φ x_m + ...
+        nU = gamma.shape[1]
+        HG = np.matmul(Hx[1:], gamma.reshape(N, nx, -1)).reshape(N * nx, -1)  # H_X Γ
+        self._Hphi = np.matmul(Hx[1:], phi.reshape(N, nx, nx)).reshape(N * nx, nx)
+        self._Cxx = 0.5 * (Hx[0] + phi.T @ self._Hphi)  # the objective's constant: x_m' C x_m + ...
+        Gphi = cl.G_0 + np.asarray(cl.G_X @ phi)  # G_X b = G_Φ x_m + G_X w
+        K = np.zeros((self._data.size, nx))  # (f, lower, upper) = K x_m + (f0, lower0, upper0)
+        K[:nU] = HG.T @ phi
+        K[2 * nv : 2 * nv + mg] = -Gphi
+        K[3 * nv + mg :] = -Gphi
+        self._K = K
+        # z = Z (x_m, v) + z0 (a dense map while small; else the structured products in solve())
+        if n * (nx + nv) <= 60_000:
+            Z = np.zeros((n, nx + nv))
+            Z[:nx, :nx] = np.eye(nx)
+            Z[nx:nxs, :nx] = phi
+            Z[nx:nxs, nx : nx + nU] = gamma
+            Z[nxs:, nx:] = np.eye(nv)
+            self._Z: FloatArray | None = Z
+        else:
+            self._Z = None
 
     def _vectors(self) -> None:
-        """The parts of ``f`` and of the bounds that do not depend on the measured state."""
+        """The parts of ``f``, of the bounds and of the objective's constant that do not depend on the measured state."""
         cl = self.cond
         lay = self.layout
         N, nx, nu = lay.horizon, lay.nx, lay.nu
         nU = N * nu
         nxs = lay.n_states
+        nv, mg = cl.nv, cl.mg
         q = self._q_eff
         e = -self._l[nx : nx + N * nx].reshape(N, nx)
         w = self._pred.free_response(np.zeros(nx), e)
         self._w = w
-        r = np.matmul(self._Hx[1:], w[:, :, None])[:, :, 0].reshape(-1) + q[nx:nxs]
-        self._f0 = np.empty(cl.nv)
-        self._f0[:nU] = self._pred.gamma.T @ r + q[nxs : nxs + nU]
-        self._f0[nU:] = q[nxs + nU :]
-        gw = np.asarray(cl.G_X @ w.reshape(-1))
-        nv = cl.nv
-        self._lo0 = np.empty(nv + cl.mg)
-        self._hi0 = np.empty(nv + cl.mg)
-        self._lo0[:nv] = self._l[cl.simple_rows]
-        self._hi0[:nv] = self._u[cl.simple_rows]
-        self._lo0[nv:] = self._l[cl.general_rows] - gw
-        self._hi0[nv:] = self._u[cl.general_rows] - gw
+        wf = w.reshape(-1)
+        r = np.matmul(self._Hx[1:], w[:, :, None]).reshape(-1) + q[nx:nxs]  # H_X w + q_X (stages 1..N)
+        d0 = np.empty(self._data.size)
+        d0[:nU] = self._pred.gamma.T @ r + q[nxs : nxs + nU]
+        d0[nU:nv] = q[nxs + nU :]
+        gw = np.asarray(cl.G_X @ wf)
+        d0[nv : 2 * nv] = self._l[cl.simple_rows]
+        d0[2 * nv : 2 * nv + mg] = self._l[cl.general_rows] - gw
+        d0[2 * nv + mg : 3 * nv + mg] = self._u[cl.simple_rows]
+        d0[3 * nv + mg :] = self._u[cl.general_rows] - gw
+        self._d0 = d0
+        self._cx = self._pred.phi.T @ r + q[:nx]
+        self._c0 = float(0.5 * (wf @ (r + q[nx:nxs])))  # 1/2 w'H w + q'w
+        z0 = np.zeros(lay.n)
+        z0[nx:nxs] = wf
+        self._z0 = z0
 
     def _state_terms(self) -> None:
-        """``f`` and the bounds at the measured state."""
-        nU = self._Fx.shape[0]
-        xm = self._xm
-        np.copyto(self._f, self._f0)
-        self._f[:nU] += self._Fx @ xm
-        nv = self.cond.nv
-        t = self._Gphi @ xm
-        np.copyto(self._lo, self._lo0)
-        np.copyto(self._hi, self._hi0)
-        self._lo[nv:] -= t
-        self._hi[nv:] -= t
+        """``f`` and the bounds at the measured state: ``K x_m + (f0, lower0, upper0)``."""
+        np.dot(self._K, self._xm, out=self._tmp)
+        np.add(self._d0, self._tmp, out=self._data)
+
+    @property
+    def _xm(self) -> FloatArray:
+        return self._xv[: self.problem.nx]
 
     # ---- what a step writes (besides the parent's data arrays) ----------------------------------
     def set_state(self, x: FloatArray) -> None:
@@ -181,7 +222,7 @@ class CondensedMPCQP(SparseMPCQP):
         nx = self.problem.nx
         self._l[:nx] = x
         self._u[:nx] = x
-        self._xm[:] = x
+        self._xv[:nx] = x
         self._xm_dirty = True
 
     def set_dynamics(self, A: FloatArray, B: FloatArray, c: FloatArray | None) -> None:
@@ -207,9 +248,9 @@ class CondensedMPCQP(SparseMPCQP):
             self._vectors()
         self._state_terms()
         self._xm_dirty = False
-        problem = self._check(mat)
-        self._invalid = problem
-        if problem is not None:
+        if mat or vec:  # a new measured state keeps finite data finite and the bounds ordered
+            self._invalid = self._check(mat)
+        if self._invalid is not None:
             return
         if mat:
             self._backend_d.update(H=self._H, A=self._Ac, f=self._f, lower=self._lo, upper=self._hi)
@@ -218,7 +259,8 @@ class CondensedMPCQP(SparseMPCQP):
 
     def _check(self, mat: bool) -> str | None:
         """What DAQP would not take (non-finite data, crossed bounds); None when valid."""
-        checks = [("f", self._f)]
+        nv = self.cond.nv
+        checks = [("f", self._d0[:nv]), ("K", self._K.reshape(-1))]
         if mat:
             checks += [("H", self._H.reshape(-1)), ("A", self._Ac.reshape(-1))]
         for name, values in checks:
@@ -252,50 +294,66 @@ class CondensedMPCQP(SparseMPCQP):
     def solve(self) -> QPResult:
         """Solve the condensed QP; the result is in the sparse form's variables and rows."""
         lay = self.layout
-        nx, N = lay.nx, lay.horizon
         if self._invalid is not None:
             nan = float("nan")
             return QPResult(np.full(lay.n, nan), np.full(lay.m, nan), f"{INVALID_DATA}: {self._invalid}", 0, 0.0, nan)
-        v, lam, flag, iters, t, fval = self._backend_d.solve()
-        status = daqp_status(flag)
-        pred = self._pred
-        nU = pred.gamma.shape[1]
-        xm = self._xm
-        z = np.empty(lay.n)
+        v, fval, flag, info = self._backend_d.solve()
+        snap = _Snapshot(self, self._xv[: lay.nx].copy(), fval, flag, info["lam"])
+        return CondensedResult(v, snap, daqp_status(flag), int(info["iterations"]), float(info["solve_time"]))
+
+    def plan_inputs(self, res: QPResult) -> FloatArray:
+        """View ``U`` (N, nu) of a solution's inputs (of ``v`` for a condensed result: no states computed)."""
+        if isinstance(res, CondensedResult):
+            return res.v[: self._nz - self._nxs].reshape(self._shape_u)
+        return super().plan_inputs(res)
+
+
+class _Snapshot:
+    """What a condensed solution needs later to give its states, objective and multipliers (the QP moves on)."""
+
+    def __init__(self, qp: CondensedMPCQP, xm: FloatArray, fval: float, flag: int, lam: FloatArray) -> None:
+        self.qp, self.xm, self.fval, self.flag, self.lam = qp, xm, fval, flag, lam
+        self.Z, self.z0, self.pred, self.Hx = qp._Z, qp._z0, qp._pred, qp._Hx
+        self.c0, self.Cxx, self.cx = qp._c0, qp._Cxx, qp._cx
+        self.q = qp._q_eff if qp._q_eff is not qp._q else qp._q.copy()  # the sparse q is rewritten in place next step
+
+    def x(self, res: CondensedResult) -> FloatArray:
+        """``z = (x_m, Φ x_m + Γ U + w, v)``."""
+        qp, xm, v = self.qp, self.xm, res.v
+        lay = qp.layout
+        nx, nxs = lay.nx, lay.n_states
+        if self.flag < 0:  # no optimum: nothing to apply
+            return np.full(lay.n, np.nan)
+        if self.Z is not None:
+            z = self.Z @ np.concatenate([xm, v])
+            z += self.z0
+            return z
+        nU = self.pred.gamma.shape[1]
+        z = self.z0.copy()
         z[:nx] = xm
-        b1 = pred.phi @ xm + self._w.reshape(-1)
-        z[nx : lay.n_states] = b1 + pred.gamma @ v[:nU]
-        z[lay.n_states :] = v
-        # the constant the condensed objective leaves out: 1/2 b'H_X b + q_X'b
-        b = np.concatenate([xm, b1]).reshape(N + 1, nx)
-        qx = self._q_eff[: lay.n_states].reshape(N + 1, nx)
-        const = float(0.5 * np.einsum("ki,kij,kj->", b, self._Hx, b) + (qx * b).sum())
-        if flag < 0:  # no optimum: nothing to apply
-            z[:] = np.nan
-        dual = _Duals(self, z, lam, pred, self._Hx, self._q_eff)
-        return CondensedResult(z, dual, status, iters, t, fval + const)
+        z[nx:nxs] += self.pred.phi @ xm + self.pred.gamma @ v[:nU]
+        z[nxs:] = v
+        return z
 
+    def objective(self, res: CondensedResult) -> float:
+        """DAQP's objective plus the constant it leaves out (``1/2 b'H_X b + q_X'b``)."""
+        xm = self.xm
+        return self.fval + self.c0 + float(xm @ (self.Cxx @ xm + self.cx))
 
-class _Duals:
-    """The sparse dual vector of a condensed solution (the adjoint recursion of :mod:`convexmpc.qp.condensed`)."""
-
-    def __init__(
-        self, qp: CondensedMPCQP, z: FloatArray, lam: FloatArray, pred: Prediction, Hx: FloatArray, q: FloatArray
-    ) -> None:
-        self.qp, self.z, self.lam, self.pred, self.Hx, self.q = qp, z, lam, pred, Hx, q
-
-    def __call__(self) -> FloatArray:
+    def y(self, res: CondensedResult) -> FloatArray:
+        """The sparse dual vector (the adjoint recursion of :mod:`convexmpc.qp.condensed`)."""
         qp = self.qp
         lay, cl = qp.layout, qp.cond
         nx, N, nv = lay.nx, lay.horizon, cl.nv
+        z = res.x
+        if not np.isfinite(z).all():
+            return np.full(lay.m, np.nan)
         y = np.zeros(lay.m)
         lam = self.lam
-        if not np.isfinite(self.z).all():
-            return np.full(lay.m, np.nan)
         y[cl.simple_rows] = lam[:nv]
         mu = lam[nv:]
         y[cl.general_rows] = mu
-        X = self.z[: lay.n_states].reshape(N + 1, nx)
+        X = z[: lay.n_states].reshape(N + 1, nx)
         h = np.matmul(self.Hx, X[:, :, None])[:, :, 0] + self.q[: lay.n_states].reshape(N + 1, nx)
         h[0] += cl.G_0.T @ mu
         h[1:] += np.asarray(cl.G_X.T @ mu).reshape(N, nx)

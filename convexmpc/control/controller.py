@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.control.condensed_qp import CondensedMPCQP
 from convexmpc.control.options import ControllerConfig
 from convexmpc.control.problem import References, as_weight
-from convexmpc.control.solution import Solution, SolveStatus
+from convexmpc.control.solution import Lazy, Solution, SolveStatus
 from convexmpc.control.sparse_qp import SparseMPCQP
 from convexmpc.control.terminal import dlyap_terminal, is_definite, terminal_weight_for
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError
@@ -56,6 +56,22 @@ def _tie_needed(A: FloatArray, B: FloatArray, C: FloatArray) -> bool:
     except np.linalg.LinAlgError:
         return True
     return bool(np.linalg.matrix_rank(G) < nu)
+
+
+#: the clip ufunc itself: np.clip's Python wrapper costs more than the clipping of a small plan
+_clip: Callable[..., FloatArray] = getattr(getattr(np, "_core", None), "umath", np).clip
+
+
+def _plan_states(qp: SparseMPCQP, res: QPResult, x: FloatArray) -> FloatArray:
+    """The states of a QP solution, ``X[0]`` the measured state exactly (a copy)."""
+    X = qp.split(res.x)[0].copy()
+    X[0] = x
+    return X
+
+
+def _largest(s: FloatArray) -> float:
+    """The largest slack (0 without slacks; a slightly negative one from the solver counts as 0)."""
+    return max(float(s.max()), 0.0) if s.size else 0.0
 
 
 class MPCController:
@@ -98,7 +114,7 @@ class MPCController:
         self._tie_needed = _tie_needed(A if np.ndim(A) == 2 else A[0], B if np.ndim(B) == 2 else B[0], pr.C)
         self._last: QPResult | None = None
         self._last_U: FloatArray | None = None
-        self._last_X: FloatArray | None = None
+        self._last_X = None
         self._u_prev: FloatArray | None = None
         self._ref_key: tuple[object, ...] | None = None
         # one comparison per bound for a (x_ref, u_ref) pair of vectors; NaN fails it, and so
@@ -369,38 +385,59 @@ class MPCController:
         pr = self.problem
         qp = self.qp
         if res.acceptable:
-            X, U = qp.split(res.x)
-            X = X.copy()
-            X[0] = x
-            U = np.clip(U, pr.u_min, pr.u_max)
+            U = _clip(qp.plan_inputs(res), pr.u_min, pr.u_max)
             status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
             self._last = res
-            self._last_U, self._last_X = U, X
-            slack = float(np.maximum(qp.slacks(res.x), 0.0).max(initial=0.0)) if pr.n_row_slack == 0 else pr.max_violation(X, U)
-            obj = 2.0 * res.objective + qp.objective_constant  # OSQP minimises half the cost without its constant
-        else:
-            X, U = self._fallback_plan(x, refs.u)
-            status = SolveStatus.FALLBACK
-            self._last = None
-            qp.cold_start()
-            slack = pr.max_violation(X, U)
-            obj = pr.cost(X, U, refs, qp.terminal_weight).value
-        return self._solution(X, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack)
+            self._last_U = U
+            # the plan's states, its cost and its largest slack are computed when read (a closed loop needs only u)
+            x0 = x.copy()
+            const = qp.objective_constant  # OSQP minimises half the cost without its constant
+            states = Lazy(lambda: _plan_states(qp, res, x0))
+            obj = Lazy(lambda: 2.0 * res.objective + const)
+            if pr.n_row_slack == 0:
+                slack = Lazy(lambda: _largest(qp.slacks(res.x)))
+            else:
+                slack = Lazy(lambda: pr.max_violation(sol.X, U))
+            sol = self._solution(states, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack, lazy=True)
+            self._last_X = lambda: sol.X
+            return sol
+        X, U = self._fallback_plan(x, refs.u)
+        self._last = None
+        qp.cold_start()
+        obj_value = pr.cost(X, U, refs, qp.terminal_weight).value
+        return self._solution(
+            X, U, SolveStatus.FALLBACK, res.iterations, res.solve_time, res.description, obj_value, 1, pr.max_violation(X, U)
+        )
+
+    @property
+    def _last_X(self) -> FloatArray | None:
+        """The states of the last plan (None before one); a zero-argument callable may stand for them until read."""
+        value: FloatArray | Callable[[], FloatArray] | None = self.__dict__.get("_last_states")
+        if callable(value):
+            value = self.__dict__["_last_states"] = value()
+        return value
+
+    @_last_X.setter
+    def _last_X(self, value: FloatArray | Callable[[], FloatArray] | None) -> None:
+        self.__dict__["_last_states"] = value
 
     def _solution(
         self,
-        X: FloatArray,
+        X: FloatArray | Lazy,
         U: FloatArray,
         status: SolveStatus,
         iterations: int,
         solve_time: float,
         qp_status: str,
-        objective: float,
+        objective: float | Lazy,
         sqp_iterations: int,
-        max_slack: float,
+        max_slack: float | Lazy,
+        *,
+        lazy: bool = False,
     ) -> Solution:
         target = self._target if self._refs_in[1] is None else None
-        return Solution(
+        return Solution._of(
+            lazy,
             u=U[0].copy(),
             X=X,
             U=U,

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -271,12 +272,12 @@ class MPCProblem:
         assert self.outputs is not None
         return self.outputs
 
-    @property
+    @cached_property  # computed once: read on every step
     def ny(self) -> int:
         """Number of tracked outputs."""
         return int(self.C.shape[0])
 
-    @property
+    @cached_property  # computed once: read on every step
     def identity_outputs(self) -> bool:
         """True when every state is tracked (``C`` is the identity)."""
         return self.ny == self.nx and bool(np.array_equal(self.C, np.eye(self.nx)))
@@ -286,12 +287,12 @@ class MPCProblem:
         """``C^T Q C``: the weight of the stage cost on the state."""
         return self.Q if self.identity_outputs else self.C.T @ self.Q @ self.C
 
-    @property
+    @cached_property  # computed once: read on every step
     def rate_limited(self) -> bool:
         """True when the input rate has limits."""
         return self.du_min is not None
 
-    @property
+    @cached_property  # computed once: read on every step
     def terminal_equality(self) -> bool:
         """True for ``terminal="equality"``: ``x_N = x_s``."""
         return self.terminal == "equality"
@@ -303,17 +304,17 @@ class MPCProblem:
             return (*self.constraint_rows, self.terminal_rows)
         return self.constraint_rows
 
-    @property
+    @cached_property  # computed once: read on every step
     def n_state_slack(self) -> int:
         """Slacks of soft state bounds: ``N nx``, or 0 for hard bounds."""
         return 0 if self.soft is None else self.horizon * self.nx
 
-    @property
+    @cached_property  # computed once: read on every step
     def n_row_slack(self) -> int:
         """Slacks of the soft general rows: one per row and stage."""
         return sum(g.m * len(g.stages) for g in self.row_groups if g.soft)
 
-    @property
+    @cached_property  # computed once: read on every step
     def n_slack(self) -> int:
         """Number of slack variables (state bounds first, then the soft rows, by group, stage and row)."""
         return self.n_state_slack + self.n_row_slack

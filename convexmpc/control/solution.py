@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, fields
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Solution", "SolveStatus"]
+__all__ = ["Lazy", "Solution", "SolveStatus"]
 
 FloatArray = NDArray[np.float64]
 
@@ -99,7 +101,60 @@ class Solution:
     reference_outside: bool = False
     rate_conflict: bool = False
 
+    @staticmethod
+    def _of(lazy: bool, **fields: object) -> Solution:
+        """Build from every field without the frozen dataclass's per-field ``__setattr__`` (the controllers' hot path).
+
+        The caller passes every field, in any order; nothing is checked.  With ``lazy``,
+        ``X``, ``objective`` and ``max_slack`` may be given as :class:`Lazy`, computed when
+        first read (see :class:`_LazySolution`).
+        """
+        sol = _LazySolution.__new__(_LazySolution) if lazy else Solution.__new__(Solution)
+        sol.__dict__.update(fields)
+        return sol
+
     @property
     def success(self) -> bool:
         """True unless the controller had to fall back."""
         return self.status is not SolveStatus.FALLBACK
+
+
+class Lazy:
+    """A field of a :class:`Solution` computed when first read: ``Lazy(f)`` stands for ``f()``."""
+
+    __slots__ = ("compute",)
+
+    def __init__(self, compute: Callable[[], object]) -> None:
+        self.compute = compute
+
+
+def _lazy_field(name: str) -> property:
+    def get(self: Solution) -> Any:
+        value = self.__dict__[name]
+        if type(value) is Lazy:
+            value = self.__dict__[name] = value.compute()
+        return value
+
+    def put(self: Solution, value: Any) -> None:
+        self.__dict__[name] = value
+
+    return property(get, put, doc=f"``{name}``, computed when first read.")
+
+
+class _LazySolution(Solution):
+    """A :class:`Solution` whose costly fields (the predicted states, the objective, the largest slack) are computed when read.
+
+    A closed loop that applies ``u`` and never looks at the plan's states or cost does not
+    pay for them.  Pickled as a plain :class:`Solution` (every field computed).
+    """
+
+    X = _lazy_field("X")  # type: ignore[assignment]
+    objective = _lazy_field("objective")  # type: ignore[assignment]
+    max_slack = _lazy_field("max_slack")  # type: ignore[assignment]
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return _rebuild, ({f.name: getattr(self, f.name) for f in fields(Solution)},)
+
+
+def _rebuild(values: dict[str, Any]) -> Solution:
+    return Solution(**values)

@@ -133,6 +133,11 @@ class SparseMPCQP:
         self._q_dirty = True
         self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        # the split of a primal vector (plain ints: split() runs on every step)
+        self._nxs = layout.n_states
+        self._nz = self._nxs + N * nu
+        self._shape_x = (N + 1, nx)
+        self._shape_u = (N, nu)
         self._setup_solver()
 
     def _setup_solver(self) -> None:
@@ -397,11 +402,15 @@ class SparseMPCQP:
 
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
-        return self.layout.split(z)
+        return z[: self._nxs].reshape(self._shape_x), z[self._nxs : self._nz].reshape(self._shape_u)
 
     def slacks(self, z: FloatArray) -> FloatArray:
         """View of all slacks of a primal vector, shape ``(n_slack,)``."""
-        return self.layout.slacks(z)
+        return z[self._nz :]
+
+    def plan_inputs(self, res: QPResult) -> FloatArray:
+        """View ``U`` (N, nu) of a solution's inputs."""
+        return res.x[self._nxs : self._nz].reshape(self._shape_u)
 
     def dynamics_duals(self, y: FloatArray) -> FloatArray:
         """View ``(N, nx)`` of the dynamics rows' duals of ``y`` (OSQP's scaling: half the MPC's)."""

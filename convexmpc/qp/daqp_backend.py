@@ -18,6 +18,7 @@ previous working set, which :class:`DAQPBackend` keeps from one solve to the nex
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import daqp
 import numpy as np
@@ -28,9 +29,6 @@ from convexmpc.errors import ConfigurationError
 __all__ = ["DAQPBackend", "DAQPSettings", "daqp_status"]
 
 FloatArray = NDArray[np.float64]
-
-#: DAQP's infinity: bounds beyond it are absent.
-DAQP_INF = 1e30
 
 _STATUS = {
     1: "solved",
@@ -120,16 +118,14 @@ class DAQPBackend:
             "dual_tol": self.settings.dual_tol,
             "iter_limit": self.settings.iter_limit,
         }
-        self._lo = np.empty(self.n + self.m)
-        self._hi = np.empty(self.n + self.m)
-        self._clip(lower, upper)
         self._model.setup(
-            np.ascontiguousarray(H), np.ascontiguousarray(f), np.ascontiguousarray(A), self._hi, self._lo, self._sense0.copy()
+            np.ascontiguousarray(H),
+            np.ascontiguousarray(f),
+            np.ascontiguousarray(A),
+            np.ascontiguousarray(upper),
+            np.ascontiguousarray(lower),
+            self._sense0.copy(),
         )
-
-    def _clip(self, lower: FloatArray, upper: FloatArray) -> None:
-        np.maximum(lower, -DAQP_INF, out=self._lo)
-        np.minimum(upper, DAQP_INF, out=self._hi)
 
     def update(
         self,
@@ -140,25 +136,14 @@ class DAQPBackend:
         lower: FloatArray | None = None,
         upper: FloatArray | None = None,
     ) -> None:
-        """Replace data (same shapes); the working set is kept.  ``lower`` and ``upper`` go together."""
-        if lower is not None and upper is not None:
-            self._clip(lower, upper)
-            self._model.update(H=H, f=f, A=A, bupper=self._hi, blower=self._lo)
-        else:
-            self._model.update(H=H, f=f, A=A)
+        """Replace data (same shapes, C-contiguous); the working set is kept.  ``±inf`` bounds are absent."""
+        self._model.update(H=H, f=f, A=A, bupper=upper, blower=lower)
 
     def cold_start(self) -> None:
         """Forget the working set: the next solve starts from the equality rows alone."""
         self._model.update(sense=self._sense0.copy())
 
-    def solve(self) -> tuple[FloatArray, FloatArray, int, int, float, float]:
-        """Solve: ``(v, λ, exit flag, iterations, solve time in s, objective)`` (copies)."""
+    def solve(self) -> tuple[FloatArray, float, int, dict[str, Any]]:
+        """Solve: ``(v, objective, exit flag, info)``; ``info`` has ``lam`` (the multipliers), ``iterations``, ``solve_time``."""
         x, fval, flag, info = self._model.solve()
-        return (
-            np.array(x, dtype=np.float64),
-            np.array(info["lam"], dtype=np.float64),
-            int(flag),
-            int(info["iterations"]),
-            float(info["solve_time"]),
-            float(fval),
-        )
+        return x, float(fval), int(flag), info
