@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -26,12 +28,54 @@ def is_definite(M: FloatArray) -> bool:
     return True
 
 
+#: Up to this state dimension the Kronecker system (``nx² x nx²``, O(nx⁶)) is solved; above it, the doubling iteration.
+KRONECKER_MAX_NX = 8
+#: Doubling steps before giving up (each squares the horizon of the series: 2^60 terms).
+_DOUBLING_STEPS = 60
+
+
+def _kronecker(A: FloatArray, Q: FloatArray) -> FloatArray | None:
+    """``(I - A^T (x) A^T) vec(P) = vec(Q)`` (row-major vec); None if singular."""
+    nx = A.shape[0]
+    at = A.T
+    kron = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
+    lhs = -kron
+    lhs.flat[:: nx * nx + 1] += 1.0
+    try:
+        return np.asarray(np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx))
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _doubling(A: FloatArray, Q: FloatArray) -> FloatArray | None:
+    """``P = sum_k (A^T)^k Q A^k`` by doubling: ``P <- P + A_j^T P A_j``, ``A_j <- A_j^2``; None if it does not converge.
+
+    Matrix products only (no LAPACK call, so no thread-pool stall), O(nx³) per step; the
+    number of steps grows with ``log2(1 / (1 - rho(A)))`` (about 10-12 for the tank's 0.98).
+    """
+    P = np.array(Q, dtype=np.float64)
+    Ak = np.array(A, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(_DOUBLING_STEPS):
+            step = Ak.T @ P @ Ak
+            P += step
+            size = float(np.abs(step).max())
+            if not math.isfinite(size):  # A not Schur stable: the series diverges
+                return None
+            if size <= 1e-15 * float(np.abs(P).max()):
+                return P
+            Ak = Ak @ Ak
+    return None
+
+
 def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = None) -> FloatArray:
     """Solve ``P - A^T P A = Q`` for ``P`` (the paper's terminal weight).
 
-    Solved through its Kronecker form ``(I - A^T (x) A^T) vec(P) = vec(Q)``, which for the
-    small state dimensions of an MPC costs a few microseconds (it is checked against
-    ``control.dlyap`` in the tests).  The solution is PSD only if ``A`` is Schur stable.
+    For ``nx <= 8`` through its Kronecker form ``(I - A^T (x) A^T) vec(P) = vec(Q)``, which
+    for the small state dimensions of an MPC costs a few microseconds; above, by the
+    doubling iteration (matrix products, ``O(nx³)`` each; the Kronecker system would be
+    ``O(nx⁶)``: 37 ms at nx = 20 on this machine against 0.2 ms).  Both are checked against
+    ``control.dlyap`` in the tests.  The solution is PSD only if ``A`` is Schur stable.
 
     ``q_definite`` may pass the known answer to "is Q positive definite?" (controllers
     check it once), which saves a factorisation per call.
@@ -43,15 +87,7 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = No
         PSD solution; pass an explicit terminal weight ``P`` instead.
     """
     nx = A.shape[0]
-    at = A.T
-    # row-major vec: vec(A^T P A) = kron(A^T, A^T) vec(P)
-    kron = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
-    lhs = -kron
-    lhs.flat[:: nx * nx + 1] += 1.0
-    try:
-        p = np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx)
-    except np.linalg.LinAlgError:
-        p = None
+    p = _kronecker(A, Q) if nx <= KRONECKER_MAX_NX else _doubling(A, Q)
     if p is not None:
         p = 0.5 * (p + p.T)
         # Lyapunov: with Q positive definite, a positive definite solution exists iff A is

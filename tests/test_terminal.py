@@ -1,0 +1,53 @@
+"""The terminal weight ``P - A^T P A = Q``: both solvers (Kronecker up to ``KRONECKER_MAX_NX``, doubling above) against SciPy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from convexmpc.control.terminal import KRONECKER_MAX_NX, _doubling, _kronecker, dlyap_terminal
+from convexmpc.errors import BoundsError
+
+
+def _random_stable(nx: int, rho: float, seed: int) -> np.ndarray:
+    M = np.random.default_rng(seed).standard_normal((nx, nx))
+    return rho * M / np.abs(np.linalg.eigvals(M)).max()
+
+
+@pytest.mark.parametrize("nx", [1, 4, KRONECKER_MAX_NX, KRONECKER_MAX_NX + 1, 20, 50])
+@pytest.mark.parametrize("rho", [0.3, 0.98, 0.9999])
+def test_dlyap_equals_scipy(nx: int, rho: float) -> None:
+    A = _random_stable(nx, rho, seed=nx)
+    Q = np.diag(np.linspace(1.0, 2.0, nx))
+    P = dlyap_terminal(A, Q)
+    oracle = scipy.linalg.solve_discrete_lyapunov(A.T, Q)  # A'PA - P + Q = 0
+    scale = np.abs(oracle).max()
+    np.testing.assert_allclose(P, oracle, rtol=0, atol=1e-10 * scale)
+    np.testing.assert_allclose(P - A.T @ P @ A, Q, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_array_equal(P, P.T)
+
+
+@pytest.mark.parametrize("nx", [3, 8])
+def test_kronecker_and_doubling_agree(nx: int) -> None:
+    A = _random_stable(nx, 0.95, seed=7)
+    Q = np.eye(nx)
+    Pk, Pd = _kronecker(A, Q), _doubling(A, Q)
+    assert Pk is not None and Pd is not None
+    np.testing.assert_allclose(Pd, Pk, rtol=0, atol=1e-11 * np.abs(Pk).max())
+
+
+def test_semidefinite_q_gives_the_psd_solution() -> None:
+    A = _random_stable(12, 0.9, seed=3)
+    Q = np.zeros((12, 12))
+    Q[0, 0] = 1.0
+    P = dlyap_terminal(A, Q)
+    np.testing.assert_allclose(P, scipy.linalg.solve_discrete_lyapunov(A.T, Q), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("nx", [4, 12])
+def test_unstable_a_is_refused(nx: int) -> None:
+    A = np.diag(np.r_[1.05, np.full(nx - 1, 0.5)])
+    assert _doubling(A, np.eye(nx)) is None
+    with pytest.raises(BoundsError, match="Schur-stable"):
+        dlyap_terminal(A, np.eye(nx))
