@@ -71,10 +71,27 @@ def test_condensed_sqp_plan_is_a_fixed_point_of_the_cvxpy_formulation(name: str)
         x = model.step(x, sol.u)
 
 
-@pytest.mark.parametrize("name", ["everything", "terminal_equality", "soft_per_state", "di_rate_weight"])
-def test_condensed_solution_and_multipliers_equal_the_sparse_form(name: str) -> None:
-    """Primal and dual vectors in the sparse rows: the adjoint recursion gives OSQP's multipliers (polished)."""
+@pytest.mark.parametrize(
+    ("name", "hessian"),
+    [
+        ("everything", "gauss-newton"),
+        ("terminal_equality", "gauss-newton"),
+        ("soft_per_state", "gauss-newton"),
+        ("di_rate_weight", "gauss-newton"),
+        ("everything", "exact"),
+        ("cstr_polytope", "exact"),
+    ],
+)
+def test_condensed_solution_and_multipliers_equal_the_sparse_form(name: str, hessian: str) -> None:
+    """Primal and dual vectors in the sparse rows: the adjoint recursion gives OSQP's multipliers (polished).
+
+    With the exact Hessian the QP's cost couples ``x_k`` and ``u_k`` (the condensed ``H``
+    and ``f`` gain the cross blocks, the adjoint recursion their term).
+    """
+    from convexmpc.control.sqp import SQPSettings
+
     model, options, x0, yr, ur = CASES[name]
+    options = {**options, "sqp": SQPSettings(hessian=hessian)}  # type: ignore[arg-type]
     sparse, cond = _make(NLMPC, model, options), _make(NLMPC, model, _daqp(options))
     x = np.array(x0)
     for _ in range(3):

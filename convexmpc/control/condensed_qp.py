@@ -116,10 +116,12 @@ class CondensedMPCQP(SparseMPCQP):
         P_terminal: FloatArray,
         settings: OSQPSettings,
         daqp_settings: DAQPSettings | None = None,
+        *,
+        curvature: bool = False,
     ) -> None:
         self.daqp_settings = daqp_settings or DAQPSettings()
         self._dyn = (np.array(A, dtype=np.float64), np.array(B, dtype=np.float64))
-        super().__init__(problem, A, B, c, P_terminal, settings)
+        super().__init__(problem, A, B, c, P_terminal, settings, curvature=curvature)
 
     # ---- setup ------------------------------------------------------------------------------
     def _setup_solver(self) -> None:
@@ -135,7 +137,8 @@ class CondensedMPCQP(SparseMPCQP):
         self._tmp = np.zeros(self._data.size)
         self._xv = np.zeros(nx + nv)  # (x_m, v): the primal vector z is affine in it
         self._weight = 0.0  # the proximal weight of damp()
-        self._q_eff = self._q
+        self._q_damp: FloatArray | None = None  # and its linear term, weight * z_bar
+        self._q_used = self._q  # the sparse q of the condensed data (curvature and damping included)
         self._write_vectors()
         self._matrices()
         self._vectors()
@@ -152,9 +155,11 @@ class CondensedMPCQP(SparseMPCQP):
         N, nx, n = lay.horizon, lay.nx, lay.n
         nv, mg, nxs = cl.nv, cl.mg, lay.n_states
         self._pred: Prediction = cl.prediction(*self._dyn)
-        Hx, Hu, hs = cl.cost_blocks(self._Px, self._weight)
+        Px = self._P_sent()
+        Hx, Hu, hs = cl.cost_blocks(Px, self._weight)
         self._Hx = Hx
         cl.hessian(self._pred, Hx, Hu, hs, self._H)
+        S = self._S = cl.cross_block(Px)
         cl.rows(self._pred, self._Ac)
         gamma, phi = self._pred.gamma, self._pred.phi
         nU = gamma.shape[1]
@@ -164,6 +169,10 @@ class CondensedMPCQP(SparseMPCQP):
         Gphi = cl.G_0 + np.asarray(cl.G_X @ phi)  # G_X b = G_Φ x_m + G_X w
         K = np.zeros((self._data.size, nx))  # (f, lower, upper) = K x_m + (f0, lower0, upper0)
         K[:nU] = HG.T @ phi
+        if S is not None:  # X'S U with X = (x_m, Φ x_m + Γ U + w)
+            SG = S[nx:].T @ gamma
+            self._H[:nU, :nU] += SG + SG.T
+            K[:nU] += S[:nx].T + S[nx:].T @ phi
         K[2 * nv : 2 * nv + mg] = -Gphi
         K[3 * nv + mg :] = -Gphi
         self._K = K
@@ -186,7 +195,10 @@ class CondensedMPCQP(SparseMPCQP):
         nU = N * nu
         nxs = lay.n_states
         nv, mg = cl.nv, cl.mg
-        q = self._q_eff
+        q = self._q_sent()
+        if self._q_damp is not None:
+            q = q - self._q_damp
+        self._q_used = q
         e = -self._l[nx : nx + N * nx].reshape(N, nx)
         w = self._pred.free_response(np.zeros(nx), e)
         self._w = w
@@ -194,6 +206,8 @@ class CondensedMPCQP(SparseMPCQP):
         r = np.matmul(self._Hx[1:], w[:, :, None]).reshape(-1) + q[nx:nxs]  # H_X w + q_X (stages 1..N)
         d0 = np.empty(self._data.size)
         d0[:nU] = self._pred.gamma.T @ r + q[nxs : nxs + nU]
+        if self._S is not None:
+            d0[:nU] += self._S[nx:].T @ wf
         d0[nU:nv] = q[nxs + nU :]
         gw = np.asarray(cl.G_X @ wf)
         d0[nv : 2 * nv] = self._l[cl.simple_rows]
@@ -272,7 +286,7 @@ class CondensedMPCQP(SparseMPCQP):
     def damp(self, weight: float, z_bar: FloatArray) -> None:
         """Add the proximal term ``weight/2 |z - z_bar|^2`` (``z`` the sparse variables) to the QP in the solver."""
         self._weight = float(weight)
-        self._q_eff = self._q - weight * z_bar
+        self._q_damp = weight * z_bar
         self._damped = True
         self._send(True, True)
 
@@ -280,7 +294,7 @@ class CondensedMPCQP(SparseMPCQP):
         """Remove the proximal term of :meth:`damp` (nothing if there is none)."""
         if self._damped:
             self._weight = 0.0
-            self._q_eff = self._q
+            self._q_damp = None
             self._damped = False
             self._send(True, True)
 
@@ -313,9 +327,9 @@ class _Snapshot:
 
     def __init__(self, qp: CondensedMPCQP, xm: FloatArray, fval: float, flag: int, lam: FloatArray) -> None:
         self.qp, self.xm, self.fval, self.flag, self.lam = qp, xm, fval, flag, lam
-        self.Z, self.z0, self.pred, self.Hx = qp._Z, qp._z0, qp._pred, qp._Hx
+        self.Z, self.z0, self.pred, self.Hx, self.S = qp._Z, qp._z0, qp._pred, qp._Hx, qp._S
         self.c0, self.Cxx, self.cx = qp._c0, qp._Cxx, qp._cx
-        self.q = qp._q_eff if qp._q_eff is not qp._q else qp._q.copy()  # the sparse q is rewritten in place next step
+        self.q = qp._q_used if qp._q_used is not qp._q else qp._q.copy()  # the sparse q is rewritten in place next step
 
     def x(self, res: CondensedResult) -> FloatArray:
         """``z = (x_m, Φ x_m + Γ U + w, v)``."""
@@ -355,6 +369,8 @@ class _Snapshot:
         y[cl.general_rows] = mu
         X = z[: lay.n_states].reshape(N + 1, nx)
         h = np.matmul(self.Hx, X[:, :, None])[:, :, 0] + self.q[: lay.n_states].reshape(N + 1, nx)
+        if self.S is not None:
+            h += (self.S @ z[lay.n_states : lay.n_states + self.S.shape[1]]).reshape(N + 1, nx)
         h[0] += cl.G_0.T @ mu
         h[1:] += np.asarray(cl.G_X.T @ mu).reshape(N, nx)
         lam_dyn = self.pred.adjoint(h[1:])

@@ -21,6 +21,7 @@ from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.model.check import check_model
 from convexmpc.model.protocol import Model
 from convexmpc.qp.osqp_backend import OSQPSettings
+from convexmpc.validation import as_vector
 
 __all__ = ["DEFAULT_SOFT", "Backend", "ControllerConfig", "MPCOptions", "WarmStart", "choose_backend"]
 
@@ -70,6 +71,11 @@ class MPCOptions(TypedDict, total=False):
         OSQP; ``"daqp"`` the condensed QP (inputs and slacks only) and DAQP's dual active-set
         method, exact and fastest for short horizons and few states; ``"auto"`` picks one by
         the rule of :func:`choose_backend`.
+    x_setup : array_like or None
+        The state ``(nx,)`` at which the QP is set up (its linearisation fixes OSQP's data
+        scaling; LMPC's model is this linearisation).  Default: the model's
+        ``nominal_state``; without one, the SQP controllers set up at the first measured
+        state and the others at the middle of the finite state bounds.
     """
 
     Q: ArrayLike | None
@@ -85,6 +91,7 @@ class MPCOptions(TypedDict, total=False):
     constraints: Sequence[LinearConstraint]
     terminal: str | LinearConstraint | None
     backend: Backend
+    x_setup: ArrayLike | None
 
 
 _OPTION_NAMES = frozenset(MPCOptions.__annotations__)
@@ -137,6 +144,8 @@ class ControllerConfig:
         ``"shift"``, ``"previous"`` or ``"none"``.
     backend : str
         ``"osqp"`` or ``"daqp"`` (``"auto"`` resolved by :func:`choose_backend`).
+    x_setup : ndarray or None
+        The setup state given by the user.
     """
 
     problem: MPCProblem
@@ -144,6 +153,7 @@ class ControllerConfig:
     settings: OSQPSettings
     warm_start: WarmStart
     backend: Literal["osqp", "daqp"] = "osqp"
+    x_setup: FloatArray | None = None
 
     @classmethod
     def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
@@ -195,10 +205,14 @@ class ControllerConfig:
             terminal=options.get("terminal"),
         )
         P = options.get("P")
+        x_setup = options.get("x_setup")
+        if x_setup is not None:
+            x_setup = as_vector("x_setup", x_setup, nx).copy()
         return cls(
             problem=problem,
             P=None if P is None else problem.check_terminal(P),
             settings=settings or OSQPSettings(),
             warm_start=warm_start,
             backend=choose_backend(problem) if backend == "auto" else backend,
+            x_setup=x_setup,
         )

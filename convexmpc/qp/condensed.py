@@ -18,13 +18,15 @@ turns it into the condensed QP in ``v = (U, s)`` alone
 
 with ``H = [[Γᵀ H_X Γ + H_U, 0], [0, H_s]]``, ``f = [Γᵀ (H_X b + q_X) + q_U; q_s]``, where
 ``H_X`` (block diagonal per stage), ``H_U`` (inputs, with the rate blocks) and ``H_s``
-(diagonal) are the blocks of the sparse cost matrix and ``G`` the sparse rows that involve
+(diagonal) are the blocks of the sparse cost matrix (an exact-Hessian SQP adds the blocks
+``S`` between ``x_k`` and ``u_k``: ``H`` then gains ``ΓᵀS_X + S_Xᵀ Γ`` and ``f`` the term
+``S_Xᵀ b + S_0ᵀ x_m``) and ``G`` the sparse rows that involve
 states (the state bounds with their slacks, the soft upper rows, the rate rows, the general
 constraints, the terminal set or equality).  The objective differs from the sparse one by
 the constant ``½ bᵀ H_X b + q_Xᵀ b``.
 
 The multipliers of the eliminated rows follow from the stationarity of the sparse
-Lagrangian in the states (the adjoint recursion): with ``h_k = (H_X X + q_X + G_Xᵀ μ)_k``,
+Lagrangian in the states (the adjoint recursion): with ``h_k = (H_X X + S U + q_X + G_Xᵀ μ)_k``,
 ``λ_{N-1} = h_N``, ``λ_{k-1} = h_k + A_kᵀ λ_k`` and the multiplier of ``x_0 = x_m`` is
 ``-(h_0 + A_0ᵀ λ_0)``; so a condensed solution gives the same primal and dual vectors as
 the sparse QP would.
@@ -123,6 +125,8 @@ class CondensedLayout:
     p_state: tuple[IntArray, IntArray, IntArray, IntArray]
     p_input: tuple[IntArray, IntArray, IntArray]
     p_slack: tuple[IntArray, IntArray]
+    #: and the blocks between states and inputs (exact-Hessian SQP layouts; empty otherwise)
+    p_cross: tuple[IntArray, IntArray, IntArray]
     #: gather indices of the block Toeplitz matrices of time-invariant dynamics, ``(N, N)`` (N: the zero block)
     toeplitz: IntArray
 
@@ -158,11 +162,13 @@ class CondensedLayout:
             raise AssertionError("the sparse cost couples states of different stages")  # a layout bug, not user input
         us = (pr >= nxs) & (pr < nz) & (pc >= nxs) & (pc < nz)
         ss = (pr >= nz) & (pc >= nz)
-        if np.any(ss & (pr != pc)) or int(xs.sum() + us.sum() + ss.sum()) != pr.size:
+        xu = (pr < nxs) & (pc >= nxs) & (pc < nz)  # (x_k, u_k) blocks of a curvature layout
+        if np.any(ss & (pr != pc)) or int(xs.sum() + us.sum() + ss.sum() + xu.sum()) != pr.size:
             raise AssertionError("the sparse cost couples states, inputs and slacks")  # a layout bug
         p_state = (pos[xs], pr[xs] // nx, pr[xs] % nx, pc[xs] % nx)
         p_input = (pos[us], pr[us] - nxs, pc[us] - nxs)
         p_slack = (pos[ss], pr[ss] - nz)
+        p_cross = (pos[xu], pr[xu], pc[xu] - nxs)
         k = np.arange(N)
         lag = k[:, None] - k[None, :]
         toeplitz = np.where(lag >= 0, lag, N).astype(np.intp)
@@ -179,6 +185,7 @@ class CondensedLayout:
             p_state=p_state,
             p_input=p_input,
             p_slack=p_slack,
+            p_cross=p_cross,
             toeplitz=toeplitz,
         )
 
@@ -206,6 +213,16 @@ class CondensedLayout:
             Hu.flat[:: N * nu + 1] += damping
             hs += damping
         return Hx, Hu, hs
+
+    def cross_block(self, Px: FloatArray) -> FloatArray | None:
+        """``S`` ``((N+1) nx, N nu)``: the cost's term ``Xᵀ S U`` between states and inputs; None without such blocks."""
+        pos, i, j = self.p_cross
+        if pos.size == 0:
+            return None
+        lay = self.sparse
+        S = np.zeros((lay.n_states, lay.horizon * lay.nu))
+        S[i, j] = Px[pos]
+        return S
 
     # ---- the prediction -----------------------------------------------------------------
     def prediction(self, A: FloatArray, B: FloatArray) -> Prediction:
