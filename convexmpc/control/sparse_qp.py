@@ -448,6 +448,8 @@ class SparseMPCQP:
         res = self._backend.solve()
         if res.exact or not self.settings.refine:
             return res
+        if res.solved and not self.settings.polishing:  # ADMM to eps asked for: accurate as requested
+            return res
         data = self.data()
         ref = solve_clarabel(data.P, data.q, data.A, data.l, data.u)
         if ref.status == "solved" and np.isfinite(ref.x).all():
