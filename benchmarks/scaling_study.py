@@ -52,6 +52,10 @@ from convexmpc.qp.osqp_backend import OSQPSettings  # noqa: E402
 
 FloatArray = np.ndarray
 
+#: the figure the tables and plots show: the median CPU time of the step (``time.thread_time``),
+#: which a loaded machine disturbs far less than the wall time (also recorded, ``median_us``)
+METRIC = "cpu_median_us"
+
 DEFAULT_SIZES = [(nx, N) for nx in (4, 10, 20, 50) for N in (5, 20, 50, 100)]
 
 
@@ -197,7 +201,7 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
             print(f"  {name}: not built ({type(exc).__name__}: {str(exc)[:120]})", flush=True)
             continue
         build = time.perf_counter() - t0
-        runners[name] = {"step": step, "obj": obj, "x": x0.copy(), "t": [], "c": [], "X": [x0.copy()], "build_s": build}
+        runners[name] = {"step": step, "obj": obj, "x": x0.copy(), "t": [], "cpu": [], "c": [], "X": [x0.copy()], "build_s": build}
     order = list(runners)
     for k in range(steps):
         live = [n for n in order if n in runners and not runners[n].get("stopped")]
@@ -205,6 +209,7 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
             break
         for name in live[k % len(live) :] + live[: k % len(live)]:  # rotate who goes first
             r = runners[name]
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             try:
                 u = r["step"](r["x"])
@@ -212,6 +217,7 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
                 r["stopped"] = f"step {k}: {type(exc).__name__}: {exc}"[:300]
                 continue
             r["t"].append(time.perf_counter() - t0)
+            r["cpu"].append(time.thread_time() - c0)
             if hasattr(r["obj"], "read_stats"):
                 r["obj"].read_stats()
                 r["c"].append(r["obj"].last_c_time)
@@ -234,6 +240,7 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
             "steps": int(t.size),
             "median_us": float(np.median(t) * 1e6) if t.size else None,
             "p95_us": float(np.percentile(t, 95) * 1e6) if t.size else None,
+            "cpu_median_us": float(np.median(r["cpu"]) * 1e6) if t.size else None,
         }
         if r["c"]:
             rec["c_time_median_us"] = float(np.median(r["c"]) * 1e6)
@@ -255,7 +262,7 @@ def _table(results: list[dict[str, Any]], names: list[str]) -> str:
         c = res["contenders"]
 
         def med(n: str) -> float | None:
-            return c.get(n, {}).get("median_us")
+            return c.get(n, {}).get(METRIC)
 
         cells = []
         for n in names:
@@ -284,15 +291,15 @@ def plot(results: list[dict[str, Any]], names: list[str], path: Path, title: str
     markers = dict(zip(names, "os^vDx*+<>", strict=False))
     for n in names:
         pts = sorted(
-            (r[xkey], r["contenders"][n]["median_us"])
+            (r[xkey], r["contenders"][n][METRIC])
             for r in results
-            if r["contenders"].get(n, {}).get("median_us") is not None
+            if r["contenders"].get(n, {}).get(METRIC) is not None
         )
         if pts:
             xs, ys = zip(*pts, strict=True)
             ax.loglog(xs, ys, marker=markers.get(n, "o"), linestyle="-", label=n)
     ax.set_xlabel({"n_qp_vars": "QP variables N (nx + nu) + nx", "nx": "states nx"}.get(xkey, xkey))
-    ax.set_ylabel("median step time (µs)")
+    ax.set_ylabel("median step CPU time (µs)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()

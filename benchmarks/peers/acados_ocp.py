@@ -151,7 +151,9 @@ class AcadosMPC:
             ocp.solver_options.N_horizon = N
         else:  # older acados_template
             ocp.dims.N = N
-        ocp.solver_options.tf = N * dt
+        # acados scales each stage cost by its time step: with a discrete model, steps of 1 keep
+        # the cost as written (dt only labels the model)
+        ocp.solver_options.tf = float(N)
         ny = nx + nu
         ocp.cost.cost_type = ocp.cost.cost_type_e = "LINEAR_LS"
         W = np.zeros((ny, ny))
@@ -205,6 +207,7 @@ class AcadosMPC:
         self.cython = cython
         self._yref = np.zeros(ny)
         self.last_status = 0
+        self._started = False
         self.last_c_time = 0.0
         self.last_sqp_iter = 0
 
@@ -222,6 +225,10 @@ class AcadosMPC:
     def step(self, x: FloatArray) -> FloatArray:
         """Solve from ``x`` (warm-started from the last solution, acados's default) and return ``u_0``."""
         s = self.solver
+        if not self._started:  # a first guess at the measured state (zeros may be singular points of the model)
+            for k in range(self.N + 1):
+                s.set(k, "x", x)
+            self._started = True
         s.set(0, "lbx", x)
         s.set(0, "ubx", x)
         self.last_status = s.solve()
