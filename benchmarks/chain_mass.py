@@ -251,7 +251,8 @@ def run_chain(masses: int, N: int, steps: int, names: list[str], build_dir: Path
             recs[name] = {"error": f"{type(item).__name__}: {item}"[:300]}
             continue
         step, obj, build = item
-        runs[name] = {"step": step, "obj": obj, "build_s": build, "x": x0.copy(), "X": [x0.copy()], "t": [], "cpu": [], "c": [], "it": []}
+        runs[name] = {"step": step, "obj": obj, "build_s": build, "x": x0.copy(), "X": [x0.copy()]}
+        runs[name].update(t=[], cpu=[], c=[], it=[])
     order = list(runs)
     for k in range(steps):
         live = [n for n in order if not runs[n].get("stopped")]

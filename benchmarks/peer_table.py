@@ -46,12 +46,12 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, SQPSettings  # noqa: E402
-from convexmpc.control.condensed_qp import CondensedMPCQP  # noqa: E402
-from convexmpc.control.terminal import dlyap_terminal  # noqa: E402
-from convexmpc.sim.closed_loop import simulate  # noqa: E402
-from convexmpc.study.benchmark import PAPER_X0, paper_schedule  # noqa: E402
-from plants import QuadrupleTank  # noqa: E402
+from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, SQPSettings
+from convexmpc.control.condensed_qp import CondensedMPCQP
+from convexmpc.control.terminal import dlyap_terminal
+from convexmpc.sim.closed_loop import simulate
+from convexmpc.study.benchmark import PAPER_X0, paper_schedule
+from plants import QuadrupleTank
 
 FloatArray = np.ndarray
 Step = Callable[[FloatArray, FloatArray, FloatArray], FloatArray]

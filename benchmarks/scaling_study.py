@@ -47,8 +47,8 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from convexmpc import LMPC  # noqa: E402
-from convexmpc.qp.osqp_backend import OSQPSettings  # noqa: E402
+from convexmpc import LMPC
+from convexmpc.qp.osqp_backend import OSQPSettings
 
 FloatArray = np.ndarray
 
@@ -201,7 +201,8 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
             print(f"  {name}: not built ({type(exc).__name__}: {str(exc)[:120]})", flush=True)
             continue
         build = time.perf_counter() - t0
-        runners[name] = {"step": step, "obj": obj, "x": x0.copy(), "t": [], "cpu": [], "c": [], "X": [x0.copy()], "build_s": build}
+        runners[name] = {"step": step, "obj": obj, "x": x0.copy(), "X": [x0.copy()], "build_s": build}
+        runners[name].update(t=[], cpu=[], c=[])
     order = list(runners)
     for k in range(steps):
         live = [n for n in order if n in runners and not runners[n].get("stopped")]
@@ -261,7 +262,7 @@ def _table(results: list[dict[str, Any]], names: list[str]) -> str:
     for res in results:
         c = res["contenders"]
 
-        def med(n: str) -> float | None:
+        def med(n: str, c: dict[str, Any] = c) -> float | None:
             return c.get(n, {}).get(METRIC)
 
         cells = []
@@ -276,7 +277,8 @@ def _table(results: list[dict[str, Any]], names: list[str]) -> str:
         cv, ac = med("cvxpy"), med("acados")
         r1 = f"{cv / best:.1f}x" if best and cv else "-"
         r2 = f"{best / ac:.2f}x" if best and ac else "-"
-        lines.append(f"| {res['nx']} | {res['nu']} | {res['N']} | {res['n_qp_vars']} | " + " | ".join(cells) + f" | {r1} | {r2} |")
+        size = f"| {res['nx']} | {res['nu']} | {res['N']} | {res['n_qp_vars']} | "
+        lines.append(size + " | ".join(cells) + f" | {r1} | {r2} |")
     return "\n".join(lines)
 
 
@@ -290,11 +292,7 @@ def plot(results: list[dict[str, Any]], names: list[str], path: Path, title: str
     fig, ax = plt.subplots(figsize=(7.5, 5))
     markers = dict(zip(names, "os^vDx*+<>", strict=False))
     for n in names:
-        pts = sorted(
-            (r[xkey], r["contenders"][n][METRIC])
-            for r in results
-            if r["contenders"].get(n, {}).get(METRIC) is not None
-        )
+        pts = sorted((r[xkey], r["contenders"][n][METRIC]) for r in results if r["contenders"].get(n, {}).get(METRIC) is not None)
         if pts:
             xs, ys = zip(*pts, strict=True)
             ax.loglog(xs, ys, marker=markers.get(n, "o"), linestyle="-", label=n)

@@ -1,4 +1,4 @@
-"""The terminal weight ``P - A^T P A = Q``: both solvers (Kronecker up to ``KRONECKER_MAX_NX``, doubling above) against SciPy."""
+"""Against SciPy: the terminal weight ``P - A^T P A = Q`` (Kronecker and doubling) and the product-only expm."""
 
 from __future__ import annotations
 
@@ -51,3 +51,15 @@ def test_unstable_a_is_refused(nx: int) -> None:
     assert _doubling(A, np.eye(nx)) is None
     with pytest.raises(BoundsError, match="Schur-stable"):
         dlyap_terminal(A, np.eye(nx))
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-3, 0.1, 1.0, 8.0])
+def test_product_only_expm_equals_scipy(scale: float) -> None:
+    from convexmpc.model.expm import expm
+
+    rng = np.random.default_rng(int(scale * 10))
+    M = scale * rng.standard_normal((7, 7))
+    stack = scale * rng.standard_normal((5, 4, 4))
+    for X in (M, stack):  # relative to the largest entry: both methods lose digits with |M|
+        ref = scipy.linalg.expm(X)
+        assert np.abs(expm(X) - ref).max() <= 1e-11 * np.abs(ref).max()

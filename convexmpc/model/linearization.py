@@ -11,10 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.model.expm import expm
 from convexmpc.model.protocol import ContinuousModel, Model, SteadyInput, as_continuous, derivatives_and_jacobians
 
 __all__ = [
@@ -71,7 +71,7 @@ def zoh(a: FloatArray, b: FloatArray, dt: float, f0: FloatArray | None = None) -
     m[:nx, nx : nx + nu] = b
     if f0 is not None:
         m[:nx, -1] = f0
-    e = scipy.linalg.expm(m * dt)
+    e = expm(m * dt)
     return e[:nx, :nx], e[:nx, nx : nx + nu], e[:nx, -1]
 
 
@@ -149,7 +149,7 @@ def linearize_zoh_batch(model: ContinuousModel, x0: FloatArray, u0: FloatArray) 
     m[:, :nx, :nx] = ac
     m[:, :nx, nx : nx + nu] = bc
     m[:, :nx, -1] = f0
-    e = scipy.linalg.expm(m * model.dt)
+    e = expm(m * model.dt)
     ad, bd, ed = e[:, :nx, :nx], e[:, :nx, nx : nx + nu], e[:, :nx, -1]
     c = x0 - np.einsum("kij,kj->ki", ad, x0) - np.einsum("kij,kj->ki", bd, u0) + ed
     return ad, bd, c
