@@ -56,6 +56,10 @@ FloatArray = np.ndarray
 #: which a loaded machine disturbs far less than the wall time (also recorded, ``median_us``)
 METRIC = "cpu_median_us"
 
+#: the dense condensed form is skipped above this many inputs over the horizon (its setup
+#: took 66 s at nx = 20, N = 100: 1,000 inputs)
+DAQP_MAX_INPUTS = 500
+
 DEFAULT_SIZES = [(nx, N) for nx in (4, 10, 20, 50) for N in (5, 20, 50, 100)]
 
 
@@ -193,6 +197,11 @@ def run_size(nx: int, N: int, steps: int, names: list[str], build_dir: Path, bud
     out: dict[str, Any] = {"nx": nx, "nu": model.nu, "N": N, "n_qp_vars": N * (nx + model.nu) + nx, "contenders": {}}
     runners: dict[str, Any] = {}
     for name in names:
+        if name == "daqp" and N * model.nu > DAQP_MAX_INPUTS:
+            out["contenders"][name] = {
+                "error": f"skipped: N nu = {N * model.nu} > {DAQP_MAX_INPUTS} (dense condensed QP too large)"
+            }
+            continue
         t0 = time.perf_counter()
         try:
             step, obj = CONTENDERS[name](model, N, build_dir)
@@ -349,6 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown contenders {unknown}; expected some of {list(CONTENDERS)}")
     results = []
+    title = "LMPC step time, random stable systems (nu = nx/2), interleaved"
     with tempfile.TemporaryDirectory(prefix="convexmpc-acados-") as build, threadpool_limits(1):
         for nx, N in _parse_sizes(args.sizes):
             print(f"nx={nx} N={N}", flush=True)
@@ -356,9 +366,10 @@ def main(argv: list[str] | None = None) -> int:
             for n, rec in res["contenders"].items():
                 print(f"  {n}: {json.dumps(rec)}", flush=True)
             results.append(res)
+            if args.json:  # after every size, so an interrupted run keeps what it measured
+                args.json.write_text(json.dumps({"title": title, "contenders": names, "results": results}, indent=1))
     print()
     print(_table(results, names))
-    title = "LMPC step time, random stable systems (nu = nx/2), interleaved"
     if args.json:
         args.json.write_text(json.dumps({"title": title, "contenders": names, "results": results}, indent=1))
     if args.figure:
