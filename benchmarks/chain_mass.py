@@ -13,7 +13,9 @@ the rest shape with the end at (1, 0, 0) m; cost ``Σ (x_k - x_r)'(x_k - x_r) + 
 plus ``(x_N - x_r)' P (x_N - x_r)``, ``P = 10 I`` fixed (the chain is not Schur stable: the
 end is an integrator); no state bounds.  Contenders, each in its own closed loop, stepped in
 turn: ``nlmpc`` (SQP, Gauss-Newton, OSQP, converged), ``nlmpc-daqp`` (the same on the
-condensed form), ``rti`` (one QP per step), ``acados`` (SQP to 1e-6, HPIPM, ctypes),
+condensed form), ``rti`` (one QP per step), ``nlmpc-hard`` and ``rti-hard`` (``soft=None``:
+the default soft state bounds add a slack per state and stage even where the bound is
+infinite, as here, doubling the QP), ``acados`` (SQP to 1e-6, HPIPM, ctypes),
 ``acados-rti``, ``casadi`` (multiple shooting, Ipopt, warm-started).
 """
 
@@ -197,6 +199,8 @@ def _contenders(chain: Chain, N: int, x_ref: FloatArray, build_dir: Path, names:
     makers = {
         "nlmpc": lambda: ours(),
         "nlmpc-daqp": lambda: ours(backend="daqp"),
+        "nlmpc-hard": lambda: ours(soft=None),  # no state bound is finite: the default slacks only double the QP
+        "rti-hard": lambda: ours(soft=None, sqp=SQPSettings.rti()),
         "rti": lambda: ours(sqp=SQPSettings.rti()),
         "casadi": lambda: ((c := IpoptNMPC(chain, N, x_ref, P)).step, c),
     }

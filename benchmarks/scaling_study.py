@@ -27,6 +27,7 @@ Usage::
     python benchmarks/scaling_study.py lmpc --sizes 4x5,20x50 --steps 20 --contenders osqp,daqp,cvxpy
     python benchmarks/scaling_study.py nmpc --masses 3,4,6,8,10 --json chain.json --figure benchmarks/figures/scaling_nmpc.png
     python benchmarks/scaling_study.py plot scaling.json --figure benchmarks/figures/scaling_lmpc.png
+    python benchmarks/scaling_study.py table scaling.json
 
 Run with ``OPENBLAS_NUM_THREADS=1`` (the script also limits BLAS with threadpoolctl).
 """
@@ -292,27 +293,41 @@ def _table(results: list[dict[str, Any]], names: list[str]) -> str:
 
 
 def plot(results: list[dict[str, Any]], names: list[str], path: Path, title: str, xkey: str = "n_qp_vars") -> None:
-    """Log-log step time against the size, one line per contender (and per horizon for LMPC)."""
+    """Log-log step time against the size: for LMPC one panel per ``nx`` against ``N``; for NMPC against ``nx``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 5))
     markers = dict(zip(names, "os^vDx*+<>", strict=False))
-    for n in names:
-        pts = sorted((r[xkey], r["contenders"][n][METRIC]) for r in results if r["contenders"].get(n, {}).get(METRIC) is not None)
-        if pts:
-            xs, ys = zip(*pts, strict=True)
-            ax.loglog(xs, ys, marker=markers.get(n, "o"), linestyle="-", label=n)
-    ax.set_xlabel({"n_qp_vars": "QP variables N (nx + nu) + nx", "nx": "states nx"}.get(xkey, xkey))
-    ax.set_ylabel("median step CPU time (µs)")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    if xkey == "n_qp_vars":
+        panels = sorted({r["nx"] for r in results})
+        groups = [([r for r in results if r["nx"] == nx], f"nx = {nx}, nu = {max(1, nx // 2)}") for nx in panels]
+        key, label = "N", "horizon N"
+    else:
+        groups, key, label = [(results, "")], xkey, "states nx"
+    cols = min(len(groups), 2)
+    rows = (len(groups) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(6.0 * cols, 4.2 * rows), squeeze=False)
+    for ax, (group, sub) in zip(axes.ravel(), groups, strict=False):
+        for n in names:
+            pts = sorted(
+                (r[key], r["contenders"][n][METRIC]) for r in group if r["contenders"].get(n, {}).get(METRIC) is not None
+            )
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                ax.loglog(xs, ys, marker=markers.get(n, "o"), linestyle="-", label=n)
+        ax.set_xlabel(label)
+        ax.set_ylabel("median step CPU time (µs)")
+        ax.set_title(sub)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    for ax in axes.ravel()[len(groups) :]:
+        ax.set_visible(False)
+    fig.suptitle(title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     print(f"figure: {path}")
 
 
@@ -343,7 +358,18 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("plot", help="redraw a figure from a JSON of lmpc or nmpc")
     r.add_argument("json_in", type=Path)
     r.add_argument("--figure", type=Path, required=True)
+    t = sub.add_parser("table", help="print the markdown table of a JSON of lmpc or nmpc")
+    t.add_argument("json_in", type=Path)
     args = ap.parse_args(argv)
+    if args.cmd == "table":
+        data = json.loads(args.json_in.read_text())
+        if data.get("xkey") == "nx":
+            from chain_mass import _table as chain_table
+
+            print(chain_table(data["results"], data["contenders"]))
+        else:
+            print(_table(data["results"], data["contenders"]))
+        return 0
     if args.cmd == "plot":
         data = json.loads(args.json_in.read_text())
         names = data["contenders"]
