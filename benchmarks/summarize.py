@@ -20,6 +20,7 @@ TARGETS = {
     "test_ltvmpc_step_osqp": 200.0,
     "test_nlmpc_step_osqp": 500.0,
     "test_nnmpc_step_osqp": 700.0,
+    "test_lmpc_step_daqp": 25.0,  # issue #17 (quiet machine)
 }
 #: (ours, peer, minimum speed-up) pairs measured in the same run.
 RATIOS = [
@@ -34,7 +35,7 @@ SLOWDOWNS = [
     (f"test_offset_free_step[{n}-{target}] plain", f"test_offset_free_step[{n}-{target}]", 1.5)
     for target in ("setpoints", "references", "references-l1")
     for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
-]
+] + [("test_lmpc_step_daqp_vs_bare plain", "test_lmpc_step_daqp_vs_bare", 1.6)]  # issue #17: ours / bare DAQP loop
 
 
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
