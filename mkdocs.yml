@@ -117,6 +117,7 @@ nav:
       - Run a sweep on a Dask cluster: how-to/dask.md
       - Export and use an FMU: how-to/fmu.md
       - Speed tips: how-to/speed.md
+      - Speed and size: how-to/speed-and-size.md
   - The quadruple-tank study:
       - The paper in a page: study/paper.md
       - Our Table 5 and figures: results/report.md

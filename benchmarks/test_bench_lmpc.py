@@ -41,3 +41,21 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
         return ocp.solve(x, x_ref, u_ref, lin.A, lin.B, lin.c, P, solver="OSQP", **opts)
 
     run_cyclic(benchmark, step, recorded, rounds=600)
+
+
+@pytest.mark.benchmark(group="lmpc-step")
+def test_lmpc_step_rate_and_polytope(benchmark, plant: QuadrupleTank, recorded: Recorded) -> None:
+    """The general problem on the tank: an input-rate weight and limit and one polytopic row
+    (h1 + h2 <= 1.9 m) on every stage; the issue's budget is 1.3x the plain step."""
+    import numpy as np
+
+    from convexmpc import LinearConstraint
+
+    ctrl = LMPC(
+        plant,
+        du_weight=0.1 * np.eye(2),
+        du_min=-0.5,
+        du_max=0.5,
+        constraints=[LinearConstraint(E=[[1.0, 1.0, 0.0, 0.0]], upper=[1.9])],
+    )
+    run_cyclic(benchmark, ctrl.step, recorded)

@@ -13,7 +13,7 @@ from convexmpc.control.controller import MPCController, Target, _tie_needed
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import Solution, SolveStatus
-from convexmpc.control.sparse_qp import Multipliers, SparseMPCQP
+from convexmpc.control.sparse_qp import Multipliers
 from convexmpc.control.sqp import HessianChoice, Iterate, SQPSettings, solve_sqp
 from convexmpc.errors import ConfigurationError, ConvergenceWarning
 from convexmpc.model.linearization import AffineModel
@@ -196,8 +196,7 @@ class SQPController(MPCController):
             model, self.config, lambda xx, u: _step_linearization(model, xx, u), (x, "the first measured state")
         )
         old = self.qp
-        scale = self.variable_scale(self.config, (x, "the first measured state"))
-        qp = SparseMPCQP(self.problem, A, B, c, P, self.settings, curvature=self._exact, scale=scale)
+        qp = self._new_qp(A, B, c, P, curvature=self._exact, at=(x, "the first measured state"))
         qp.set_disturbance(old.disturbance, old._d_preview)
         self.qp = qp
         self._refs = None

@@ -136,20 +136,6 @@ class SparseMPCQP:
         self._q_stage_x, self._q_stage_u = layout.stage_cost_views(self._q)
         x_guess = np.clip(np.zeros(nx), problem.x_min, problem.x_max)
         self._l, self._u = layout.bounds(x_guess, self._c)
-        A_mat = layout.A_pattern.copy()
-        A_mat.data = self._Ax.copy()
-        P_mat = layout.P_pattern.copy()
-        P_mat.data = self._Px.copy()
-        self._backend: Backend
-        if scale is None:
-            self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
-        else:
-            d = np.ones(layout.n)
-            d[: layout.n_states] = np.tile(scale[0], N + 1)
-            d[layout.n_states : layout.n_states + N * nu] = np.tile(scale[1], N)
-            self._backend = ScaledBackend(
-                lambda P_, q_, A_, l_, u_: OSQPBackend(P_, q_, A_, l_, u_, settings), P_mat, self._q, A_mat, self._l, self._u, d
-            )
         pat = layout.P_pattern
         cols = np.repeat(np.arange(pat.shape[1]), np.diff(pat.indptr))
         self._diag_pos = np.flatnonzero(pat.indices == cols)  # data positions of P's diagonal, by column
@@ -164,6 +150,32 @@ class SparseMPCQP:
         self._q_dirty = True
         self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        # the split of a primal vector (plain ints: split() runs on every step)
+        self._nxs = layout.n_states
+        self._nz = self._nxs + N * nu
+        self._shape_x = (N + 1, nx)
+        self._shape_u = (N, nu)
+        self._setup_solver()
+
+    def _setup_solver(self) -> None:
+        """Set the solver up with the QP as written (OSQP here; the condensed form overrides it)."""
+        layout = self.layout
+        A_mat = layout.A_pattern.copy()
+        A_mat.data = self._Ax.copy()
+        P_mat = layout.P_pattern.copy()
+        P_mat.data = self._Px.copy()
+        self._backend: Backend
+        scale, settings = self.scale, self.settings
+        if scale is None:
+            self._backend = OSQPBackend(P_mat, self._q, A_mat, self._l, self._u, settings)
+        else:  # solve in scaled variables (convexmpc.qp.scaling); slacks keep their units
+            pr = self.problem
+            d = np.ones(layout.n)
+            d[: layout.n_states] = np.tile(scale[0], pr.horizon + 1)
+            d[layout.n_states : layout.n_states + pr.horizon * pr.nu] = np.tile(scale[1], pr.horizon)
+            self._backend = ScaledBackend(
+                lambda P_, q_, A_, l_, u_: OSQPBackend(P_, q_, A_, l_, u_, settings), P_mat, self._q, A_mat, self._l, self._u, d
+            )
 
     def _stage_weights(self) -> None:
         pr = self.problem
@@ -291,9 +303,22 @@ class SparseMPCQP:
     # ---- sending, starting, solving ---------------------------------------------------------
     def flush(self) -> None:
         """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
+        self._write_vectors()
+        backend = self._backend
+        if self._q_dirty or self._lu_dirty:
+            backend.update(
+                q=self._q_sent() if self._q_dirty else None,
+                l=self._l if self._lu_dirty else None,
+                u=self._u if self._lu_dirty else None,
+            )
+        if self._Px_dirty or self._Ax_dirty:
+            backend.update(Px=self._P_sent() if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
+        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+
+    def _write_vectors(self) -> None:
+        """Write the references and the terminal target into ``q`` (and ``l, u``), marking what changed."""
         pr = self.problem
         N, nx = pr.horizon, pr.nx
-        backend = self._backend
         refs = self._refs
         if self._q_dirty:  # references changed: the whole linear cost
             yr, ur = refs.y, refs.u
@@ -324,15 +349,7 @@ class SparseMPCQP:
                 self._l[t : t + nx] = xN
                 self._u[t : t + nx] = xN
                 self._lu_dirty = True
-        if self._q_dirty or self._lu_dirty:
-            backend.update(
-                q=self._q_sent() if self._q_dirty else None,
-                l=self._l if self._lu_dirty else None,
-                u=self._u if self._lu_dirty else None,
-            )
-        if self._Px_dirty or self._Ax_dirty:
-            backend.update(Px=self._P_sent() if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
-        self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
+        self._qN_dirty = False
 
     def _P_sent(self) -> FloatArray:
         """The cost matrix's values with the curvature (what the solver holds undamped)."""
@@ -445,6 +462,8 @@ class SparseMPCQP:
         res = self._backend.solve()
         if res.exact or not self.settings.refine:
             return res
+        if res.solved and not self.settings.polishing:  # ADMM to eps asked for: accurate as requested
+            return res
         data = self.data()
         ref = solve_clarabel(data.P, data.q, data.A, data.l, data.u)
         if ref.status == "solved" and np.isfinite(ref.x).all():
@@ -481,11 +500,15 @@ class SparseMPCQP:
 
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""
-        return self.layout.split(z)
+        return z[: self._nxs].reshape(self._shape_x), z[self._nxs : self._nz].reshape(self._shape_u)
 
     def slacks(self, z: FloatArray) -> FloatArray:
         """View of all slacks of a primal vector, shape ``(n_slack,)``."""
-        return self.layout.slacks(z)
+        return z[self._nz :]
+
+    def plan_inputs(self, res: QPResult) -> FloatArray:
+        """View ``U`` (N, nu) of a solution's inputs."""
+        return res.x[self._nxs : self._nz].reshape(self._shape_u)
 
     def dynamics_duals(self, y: FloatArray) -> FloatArray:
         """View ``(N, nx)`` of the dynamics rows' duals of ``y`` (OSQP's scaling: half the MPC's)."""
