@@ -144,6 +144,7 @@ class _Core:
         self.r1, self.r1sq = row4(r1), row4(r1 * r1)
         self.r3 = row4((hc - r1 * qc) / qc**2)  # = 1/(2 g a²) without the laminar loss
         self.inv_hv, self.dlog = row4(-1.0 / p.vortex_submergence), row4(2.0 / p.vortex_submergence)
+        self.deficit = None if p.low_level_deficit == 1.0 else row4(p.low_level_deficit)  # C(h) = 1 - d exp(-|h|/h_v)
         self.one, self.eps = row4(1.0), row4(_CV_EPS)
         self.crest, self.crest_min = row4(t.h_max), min(t.h_max)
         self.kw = row4(p.overflow_discharge_coefficient * (2.0 / 3.0) * math.sqrt(2.0 * t.g) * p.overflow_crest_length / s)
@@ -194,12 +195,15 @@ class _Core:
         """Quasi-steady outlet flows ``Q*(h)`` (m³/s), optionally ``dQ*/dh``, and ``r3/C(h)²``.
 
         ``Q*`` solves ``h = r1 Q + r3 Q|Q| / C(h)²`` (the Torricelli ``C k phi(h)`` without
-        the laminar term); ``C(h) = 1 - exp(-|h|/h_v)`` with ``low_level_discharge``, else 1.
+        the laminar term); ``C(h) = 1 - d exp(-|h|/h_v)`` with ``low_level_discharge``, else 1
+        (``d``: ``low_level_deficit``; ``ex`` below is ``d exp(-|h|/h_v)``, so ``C' = sign(h) ex / h_v``).
         """
         e = self.effects
         ah = np.abs(h)
         if e.low_level_discharge:
             ex = np.exp(ah * self.inv_hv)
+            if self.deficit is not None:
+                ex = ex * self.deficit
             cv = self.one - ex
             cv2 = cv * cv + self.eps
             r3 = self.r3 / cv2

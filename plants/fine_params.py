@@ -179,6 +179,9 @@ class FineParameters:
                                                                       < 0.3 % above 0.3 m.  The paper: Torricelli fails below
                                                                       0.2 m from eddy effects (sec. 4.2); order of the critical
                                                                       submergence of intake-vortex correlations (~0.05-0.1 m).
+    low_level_deficit               1.0                      --       Depth d of that loss, C(h) = 1 - d exp(-h/h_v): 1 is the
+                                                                      full vortex law above; the mismatch dial
+                                                                      (:mod:`plants.mismatch`) scales it linearly.
     overflow_crest_length           0.08                     m        Weir perimeter of a 25 mm overflow standpipe.
     overflow_discharge_coefficient  0.62                     --       Sharp-crested weir (Rehbock-type, 0.6-0.65).
     tank_freeboard                  0.10                     m        Rim above the overflow crest (crest = Table 1 h_max: the
@@ -214,6 +217,7 @@ class FineParameters:
     outlet_pipe_diameter: float = 0.020
     kinematic_viscosity: float = 1.0e-6
     vortex_submergence: float = 0.05
+    low_level_deficit: float = 1.0
     overflow_crest_length: float = 0.08
     overflow_discharge_coefficient: float = 0.62
     tank_freeboard: float = 0.10
@@ -239,8 +243,10 @@ class FineParameters:
             "quantisation_step",
         ):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
-        for name in ("lower_inlet_elevation", "upper_inlet_elevation", "noise_variance"):
+        for name in ("lower_inlet_elevation", "upper_inlet_elevation", "noise_variance", "low_level_deficit"):
             object.__setattr__(self, name, _nonneg(name, getattr(self, name)))
+        if self.low_level_deficit > 1.0:
+            raise BoundsError(f"low_level_deficit: expected a depth in [0, 1], got {self.low_level_deficit!r}")
         if min(self.pump_dead_zone) < 0:
             raise BoundsError(f"pump_dead_zone: expected non-negative thresholds, got {self.pump_dead_zone}")
         if min(self.outlet_pipe_length) <= 0:
@@ -346,11 +352,18 @@ class FineParameters:
         return cls(valve_error=(float(err[0]), float(err[1])), **kwargs)
 
 
+#: Parameters added after the first shipped network, with the value that reproduces the
+#: plant as it was before them: at that value they are left out of the fingerprint, so the
+#: fingerprints of earlier plants (and the networks whose cards hold them) stay valid.
+LATER_PARAMETERS: dict[str, float] = {"low_level_deficit": 1.0}
+
+
 def fingerprint_material(params: FineParameters, effects: FineEffects, **numerics: Any) -> dict[str, Any]:
     """Canonical dictionary of everything that determines the plant's output.
 
     Floats are written with ``repr`` (exact round trip), so equal parameters give equal
-    material and any change gives a different one.
+    material and any change gives a different one.  A parameter of
+    :data:`LATER_PARAMETERS` at its neutral value is left out (it does not change the plant).
     """
 
     def canon(value: Any) -> Any:
@@ -364,7 +377,7 @@ def fingerprint_material(params: FineParameters, effects: FineEffects, **numeric
 
     return {
         "model": "plants.fine_tank/1",
-        "params": canon(asdict(params)),
+        "params": canon({k: v for k, v in asdict(params).items() if LATER_PARAMETERS.get(k) != v}),
         "effects": canon(asdict(effects)),
         "numerics": canon(dict(numerics)),
     }

@@ -21,7 +21,8 @@ Model (each item is one switch of :class:`~plants.fine_params.FineEffects`)
   (Hagen-Poiseuille) friction ``r1`` (otherwise 0); the quadratic ``r3`` (orifice,
   entrance, bends, turbulent friction) is calibrated so that the outlet passes the
   Torricelli flow at the calibration level (``r3 = 1/(2 g a²)`` when ``r1 = 0``).
-  ``low_level_discharge``: ``C(h) = 1 - exp(-|h|/h_v)`` (vortex, air entrainment; else 1).
+  ``low_level_discharge``: ``C(h) = 1 - d exp(-|h|/h_v)`` (vortex, air entrainment; else 1;
+  ``d = 1`` except on the mismatch dial, :mod:`plants.mismatch`).
   ``outlet_inertia``: the water column makes ``Q`` a state,
   ``(L/(g A)) dQ/dt = h - r1 Q - r3 Q|Q|/C²``; otherwise ``Q = Q*(h)`` solves the balance:
   ``2h/(r1 + sqrt(r1² + 4 r3 |h|/C²))``, or ``C k phi(h)`` with ``phi`` the regularised root

@@ -6,7 +6,7 @@ model (``model.steady_state(h1, h2)``: all four levels and both pump flows), as 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Protocol
@@ -21,11 +21,14 @@ __all__ = [
     "PAPER_LEVELS",
     "PAPER_TABLE5",
     "PAPER_X0",
+    "SCHEDULES",
     "TABLE3_SETPOINTS",
+    "WIDE_LEVELS",
     "PaperRow",
     "SteadyStateModel",
     "paper_schedule",
     "schedule_from_levels",
+    "wide_schedule",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -95,3 +98,32 @@ def schedule_from_levels(model: object, levels: Sequence[tuple[float, float, flo
 def paper_schedule(model: object) -> Schedule:
     """The paper's benchmark schedule (Table 3): 12,000 s, four set-points, references from ``model``."""
     return schedule_from_levels(model, PAPER_LEVELS)
+
+
+#: A wider schedule than Table 3 (set-points 0.22-1.20 m against 0.30-0.90 m), for the paper's
+#: closing claim ("this advantage would be even more marked if the process were more highly
+#: non-linear"): the same 3000 s segments, from the same start, with the lowest and highest
+#: levels the Torricelli static model keeps inside the bounds (h4 = 1.226 m at (1.2, 1.2),
+#: h3 = 1.254 m at (0.9, 0.6), h3 = 0.206 m at (0.25, 0.3)).
+WIDE_LEVELS: tuple[tuple[float, float, float], ...] = (
+    (3000.0, 0.65, 0.65),
+    (6000.0, 0.22, 0.22),
+    (9000.0, 1.20, 1.20),
+    (12000.0, 0.40, 0.60),
+    (15000.0, 0.90, 0.60),
+    (18000.0, 0.25, 0.30),
+)
+
+
+def wide_schedule(model: object) -> Schedule:
+    """The wide-range schedule (:data:`WIDE_LEVELS`): 18,000 s, six set-points, references from ``model``."""
+    return schedule_from_levels(model, WIDE_LEVELS)
+
+
+#: Schedules by command-line name: (description, builder from a steady-state model).
+SCHEDULES: Mapping[str, tuple[str, Callable[[object], Schedule]]] = MappingProxyType(
+    {
+        "paper": ("paper Table 3", paper_schedule),
+        "wide": ("wide range (set-points 0.22-1.20 m)", wide_schedule),
+    }
+)

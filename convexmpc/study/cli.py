@@ -9,13 +9,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from convexmpc.errors import ConfigurationError, ConvexMPCError
+from convexmpc.study import cli_mismatch
 
 __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``convexmpc`` (one sub-command per job)."""
-    from convexmpc.study.registry import CONTROLLERS, DEFAULT_CONTROLLERS, PLANT_KEYS
+    from convexmpc.study.benchmark import SCHEDULES
+    from convexmpc.study.registry import CONTROLLERS, DEFAULT_CONTROLLERS, DEFAULT_PLANT, PLANT_KEYS
     from convexmpc.study.scenarios import FAULT_PLANTS, FAULT_SCENARIOS
 
     parser = argparse.ArgumentParser(
@@ -44,12 +46,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cmp_.add_argument(
         "--plant",
-        default="fine",
+        default=DEFAULT_PLANT,
         metavar="PLANT",
         help=(
-            f"simulated plant: {', '.join(sorted(PLANT_KEYS))} or fmu:PATH (an FMU exported by 'convexmpc export-fmu'); "
-            "default: fine, the fine-scale multi-physics tank"
+            f"simulated plant: {', '.join(sorted(PLANT_KEYS))}, alpha:A (the fine plant at mismatch A in [0, 1]) or "
+            "fmu:PATH (an FMU exported by 'convexmpc export-fmu'); default: paper, the fine-scale plant at the mismatch "
+            "calibrated on NLMPC's 2.720 mm (rig, alias fine: the full fine-scale plant, alpha = 1)"
         ),
+    )
+    cmp_.add_argument(
+        "--schedule",
+        default="paper",
+        choices=tuple(SCHEDULES),
+        help="set-point schedule: paper (Table 3, default) or wide (set-points from 0.22 m to 1.2 m, 18,000 s)",
+    )
+    cmp_.add_argument(
+        "--network",
+        metavar="STEM",
+        default=None,
+        help="NN-MPC's network (default: the one shipped for the plant, else the rig's); refused if identified on another plant",
     )
     cmp_.add_argument("--noise", action="store_true", help="switch the fine plant's level-sensor noise and quantisation on")
     cmp_.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
@@ -122,8 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulate the identification experiment (paper Table 2) on the fine plant and write a data set",
         description=(
             "Excite both pumps with a PRBS (switching every 500 s between q_min and q_max), then random constant "
-            "levels (uniform, held 1200 s), on the fine-scale plant with every effect on (sensor noise and "
-            "quantisation included), sampled every 5 s. Writes OUT/inputs.npy (rows cat(u_k, y_k)), "
+            "levels (uniform, held 1200 s), on the fine-scale plant (--plant; the rig by default, with every effect on, "
+            "sensor noise and quantisation included), sampled every 5 s. Writes OUT/inputs.npy (rows cat(u_k, y_k)), "
             "OUT/targets.npy (rows y_(k+1)) and OUT/card.json, y being the measured levels."
         ),
     )
@@ -135,6 +150,13 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0, help="seed of the excitation, initial levels and sensor noise (default 0)")
     gen.add_argument("--prbs-days", type=float, default=None, help="override the profile's PRBS length, days")
     gen.add_argument("--constant-days", type=float, default=None, help="override the profile's random-constant length, days")
+    gen.add_argument("--plant", default="rig", metavar="PLANT", help="plant the data come from: rig (default), paper or alpha:A")
+    gen.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="sensor noise and quantisation in the data (default: the plant's: on for rig, off for paper and alpha:A)",
+    )
     gen.add_argument("--force", action="store_true", help="replace an existing data set")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -179,8 +201,17 @@ def build_parser() -> argparse.ArgumentParser:
     idf.add_argument("--seed", type=int, default=0, help="training seed (splits, initial weights, batches)")
     idf.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     idf.add_argument("--dask", metavar="ADDRESS", default=None, help="run the sweep on the Dask cluster at ADDRESS")
+    idf.add_argument("--plant", default="rig", metavar="PLANT", help="plant the data came from: rig (default), paper or alpha:A")
+    idf.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="whether the data carry sensor noise (default: the plant's, as in generate-data)",
+    )
     idf.add_argument("--force", action="store_true", help="replace existing model files")
     idf.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    cli_mismatch.add_parsers(sub)
     return parser
 
 
@@ -197,16 +228,33 @@ def _compare(args: argparse.Namespace) -> int:
         if existing:
             names = ", ".join(p.name for p in existing[:3])
             raise ConfigurationError(f"--out: {args.out} already holds a report ({names}); pass --force to replace it")
+    from convexmpc.study.benchmark import SCHEDULES
+    from convexmpc.study.registry import plant_label, prediction_model
+
+    schedule_in = SCHEDULES[args.schedule][1](prediction_model())
     _plant, schedule, results = run_comparison(
-        keys, args.plant, horizon=args.horizon, noise=args.noise, seed=args.seed, progress=args.progress
+        keys,
+        args.plant,
+        horizon=args.horizon,
+        noise=args.noise,
+        seed=args.seed,
+        progress=args.progress,
+        schedule=schedule_in,
+        network=args.network,
     )
-    plant_desc = f"{args.plant}{' (sensor noise on)' if args.noise else ''}"
-    print(f"plant: {plant_desc}   schedule: paper Table 3, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
+    plant_desc = f"{plant_label(args.plant)}{' (sensor noise on)' if args.noise else ''}"
+    sched_desc = SCHEDULES[args.schedule][0]
+    print(f"plant: {plant_desc}   schedule: {sched_desc}, {schedule.duration:.0f} s, dt = 5 s, N = {args.horizon}")
+    notes = sorted({r.note for r in results if r.note})
+    for note in notes:
+        print(note)
     table = format_table(results)
     print(table)
     print("paper columns: Table 5 of the study (Julia/JuMP/Ipopt, Modelica plant), for comparison only")
     data = {
         "plant": args.plant,
+        "plant_label": plant_label(args.plant),
+        "schedule": args.schedule,
         "noise": args.noise,
         "seed": args.seed,
         "horizon": args.horizon,
@@ -220,7 +268,9 @@ def _compare(args: argparse.Namespace) -> int:
         from convexmpc.study.report import write_report
 
         write_json(Path(args.out) / "results.json", data, overwrite=args.force)
-        report = write_report(results, schedule, args.out, plant_name=plant_desc, table=table, overwrite=args.force)
+        report = write_report(
+            results, schedule, args.out, plant_name=plant_desc, table="\n".join([*notes, table]), overwrite=args.force
+        )
         print(f"wrote {report} (with results.json, trajectory CSVs and Figures 2-5)")
     return 0
 
@@ -322,6 +372,8 @@ def _generate(args: argparse.Namespace) -> int:
         constant_days=args.constant_days,
         overwrite=args.force,
         progress=not args.no_progress,
+        plant=args.plant,
+        noise=args.noise,
     )
     card = ds.card
     print(
@@ -346,6 +398,8 @@ def _identify(args: argparse.Namespace) -> int:
         address=args.dask,
         overwrite=args.force,
         progress=not args.no_progress,
+        plant=args.plant,
+        noise=args.noise,
     )
     print(result.format_table(compare_paper=True))
     print(f"wrote {card}")
@@ -377,6 +431,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _generate(args)
         if args.command == "identify":
             return _identify(args)
+        if args.command in cli_mismatch.COMMANDS:
+            return cli_mismatch.run(args)
         if args.command == "export-fmu":
             from plants.fmu.export import export_fmu
 

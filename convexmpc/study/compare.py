@@ -6,13 +6,21 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.model.protocol import Model, Plant
 from convexmpc.sim.closed_loop import Trajectory, simulate
 from convexmpc.sim.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
 from convexmpc.sim.schedule import Schedule
 from convexmpc.study.benchmark import PAPER_TABLE5, PAPER_X0, paper_schedule
-from convexmpc.study.registry import CONTROLLERS, make_plant, prediction_model
+from convexmpc.study.registry import (
+    CONTROLLERS,
+    DEFAULT_PLANT,
+    NETWORK_CONTROLLERS,
+    make_plant,
+    network_note,
+    prediction_model,
+)
 
-__all__ = ["ControllerResult", "format_table", "result_to_json", "run_comparison"]
+__all__ = ["ControllerResult", "format_table", "result_to_json", "run_comparison", "run_controller"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -23,22 +31,27 @@ class ControllerResult:
     trajectory: Trajectory
     error: TrackingError
     timing: TimingStats
+    note: str | None = None  # NN-MPC: which network it predicted with
 
 
 def run_comparison(
     controllers: Sequence[str],
-    plant_key: str = "fine",
+    plant_key: str = DEFAULT_PLANT,
     *,
     horizon: int = 5,
     noise: bool = False,
     seed: int | None = 0,
     progress: bool = False,
+    schedule: Schedule | None = None,
+    network: str | None = None,
 ) -> tuple[object, Schedule, list[ControllerResult]]:
-    """Run each controller on the paper's schedule and collect its metrics.
+    """Run each controller on the paper's schedule (or ``schedule``) and collect its metrics.
 
     The references come from the Torricelli static model (paper Table 3) whatever the
     plant; the controllers' prediction models are the Torricelli model (LMPC, LTV-MPC,
-    NLMPC) and the shipped network (NN-MPC); the simulated plant is ``plant_key``.
+    NLMPC) and a network (NN-MPC: the one identified on ``plant_key`` when one ships, else
+    the rig's, or the stem ``network``; see :func:`~convexmpc.study.registry.prediction_model`);
+    the simulated plant is ``plant_key``.
     """
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
@@ -46,15 +59,54 @@ def run_comparison(
     if not controllers:
         raise ConfigurationError("controllers: expected at least one controller")
     plant = make_plant(plant_key, noise=noise)
-    model = prediction_model()
-    schedule = paper_schedule(model)
+    if schedule is None:
+        schedule = paper_schedule(prediction_model())
+    note = network_note(controllers, plant_key, network=network)
     results = []
     for key in controllers:
-        name, factory = CONTROLLERS[key]
-        ctrl = factory(model, horizon)
-        traj = simulate(plant, ctrl, schedule, PAPER_X0, seed=seed, progress=progress)
-        results.append(ControllerResult(name, traj, steady_state_error(traj, schedule), step_time_stats(traj)))
+        model = prediction_model(key, plant_key, network=network)
+        own_note = note if key in NETWORK_CONTROLLERS else None
+        results.append(run_controller(key, plant, model, schedule, horizon=horizon, seed=seed, progress=progress, note=own_note))
     return plant, schedule, results
+
+
+def run_controller(
+    key: str,
+    plant: Plant,
+    model: Model,
+    schedule: Schedule,
+    *,
+    horizon: int = 5,
+    seed: int | None = 0,
+    progress: bool = False,
+    note: str | None = None,
+) -> ControllerResult:
+    """One closed loop of controller ``key`` predicting with ``model`` on ``plant`` from the paper's x0.
+
+    Parameters
+    ----------
+    key
+        Registry key (:data:`~convexmpc.study.registry.CONTROLLERS`).
+    plant, model
+        The simulated plant and the controller's prediction model
+        (:func:`~convexmpc.study.registry.prediction_model`).
+    schedule
+        The references.
+    horizon, seed, progress
+        As :func:`run_comparison`.
+    note
+        Kept in the result (which network NN-MPC used).
+
+    Raises
+    ------
+    ConfigurationError
+        For an unknown ``key``.
+    """
+    if key not in CONTROLLERS:
+        raise ConfigurationError(f"key: unknown controller {key!r}; expected one of {sorted(CONTROLLERS)}")
+    name, factory = CONTROLLERS[key]
+    traj = simulate(plant, factory(model, horizon), schedule, PAPER_X0, seed=seed, progress=progress)
+    return ControllerResult(name, traj, steady_state_error(traj, schedule), step_time_stats(traj), note)
 
 
 def format_table(results: Sequence[ControllerResult]) -> str:
@@ -91,4 +143,5 @@ def result_to_json(r: ControllerResult) -> dict[str, object]:
         "fallbacks": r.trajectory.fallbacks,
         "paper_sse_mm": paper.sse_mm if paper else None,
         "paper_step_s": paper.step_s if paper else None,
+        **({"network": r.note} if r.note else {}),
     }

@@ -18,10 +18,11 @@ from typing import Any
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.io import atomic_write_text
+from convexmpc.study import networks
 from nn.excitation import ExcitationSettings
 from nn.training import LRSchedule, TrainSettings
-from plants.fine_params import FineEffects
-from plants.fine_tank import BatchSimulator, FinePlant
+from plants.fine_tank import BatchSimulator
+from plants.registry import canonical_plant
 
 __all__ = [
     "PROFILES",
@@ -64,24 +65,33 @@ PROFILES: Mapping[str, Profile] = MappingProxyType(
 )
 
 
-def data_simulator() -> BatchSimulator:
-    """The plant the data come from: the fine plant with every effect on, sensors included."""
-    return BatchSimulator(effects=FineEffects.all_on())
+def data_simulator(plant: str = "rig", *, noise: bool | None = None) -> BatchSimulator:
+    """The plant the data come from (default: the rig, every effect on, sensors included).
+
+    See :func:`convexmpc.study.networks.data_simulator` (``noise``: the plant's data-noise
+    setting by default; the ``paper`` preset's data are noise-free).
+    """
+    return networks.data_simulator(plant, noise=noise)
 
 
-def shipped_model_path() -> Path:
-    """Stem of the network that ships with the package (``nn/models/``)."""
-    return Path(__file__).resolve().parents[2] / "nn" / "models" / "fnn_paper_15x3"
+def shipped_model_path(plant: str = "rig") -> Path:
+    """Stem of the network that ships for ``plant`` (``nn/models/``; default: the rig's).
+
+    Raises
+    ------
+    ConfigurationError
+        If no network ships for ``plant`` (see :func:`convexmpc.study.networks.choose_network`
+        for the fallback the study uses).
+    """
+    key = canonical_plant(plant)
+    if key not in networks.SHIPPED_NETWORKS:
+        raise ConfigurationError(f"plant: no network ships for {key!r}; shipped: {sorted(networks.SHIPPED_NETWORKS)}")
+    return networks.MODELS_DIR / networks.SHIPPED_NETWORKS[key]
 
 
-def load_shipped_model() -> Any:
-    """The shipped network as a :class:`nn.NetworkModel` of the fine plant (refused if stale)."""
-    from nn.artifact import load_network
-    from nn.model import NetworkModel
-
-    sim = data_simulator()
-    network, _ = load_network(shipped_model_path(), plant_fingerprint=sim.fingerprint(), dt=float(sim.dt))
-    return NetworkModel.like(FinePlant(), network)
+def load_shipped_model(plant: str = "rig") -> Any:
+    """The network shipped for ``plant`` as a :class:`nn.NetworkModel` of it (refused if stale or another plant's)."""
+    return networks.load_plant_network(shipped_model_path(plant), plant)
 
 
 def _profile(name: str) -> Profile:
@@ -100,8 +110,13 @@ def run_generate(
     constant_days: float | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    plant: str = "rig",
+    noise: bool | None = None,
 ) -> Any:
-    """Generate the identification data set of ``profile`` (lengths overridable) into the folder ``out``."""
+    """Generate the identification data set of ``profile`` (lengths overridable) into the folder ``out``.
+
+    ``plant`` and ``noise``: the simulator the data come from (:func:`data_simulator`).
+    """
     from nn.dataset import generate_dataset
 
     prof = _profile(profile)
@@ -110,7 +125,8 @@ def run_generate(
         exc = replace(exc, prbs_days=prbs_days)
     if constant_days is not None:
         exc = replace(exc, constant_days=constant_days)
-    return generate_dataset(data_simulator(), out, exc, runs=runs or prof.runs, seed=seed, overwrite=overwrite, progress=progress)
+    sim = data_simulator(plant, noise=noise)
+    return generate_dataset(sim, out, exc, runs=runs or prof.runs, seed=seed, overwrite=overwrite, progress=progress)
 
 
 def run_identify(
@@ -126,10 +142,16 @@ def run_identify(
     address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    plant: str = "rig",
+    noise: bool | None = None,
+    executor: Any = None,
 ) -> tuple[Any, Path]:
     """Sweep the 9 architectures (or ``grid``) on the data set ``data``; save the selected network at ``out``.
 
-    ``epochs`` and ``lr_schedule`` override the profile's training settings.
+    ``epochs`` and ``lr_schedule`` override the profile's training settings.  ``plant`` and
+    ``noise`` name the simulator the data must come from (:func:`data_simulator`: the data
+    set's card must carry its fingerprint, which the network's card then holds);
+    ``executor`` runs the sweep's jobs (default: ``workers`` local processes, or ``address``).
 
     Writes ``<out>.safetensors``, ``<out>.json`` (the card, with the profile and the sweep
     table) and ``<out>.sweep.json``.  Returns the sweep result and the card path.
@@ -146,13 +168,20 @@ def run_identify(
     existing = [p for p in (paths.weights, paths.card, sweep_path) if p.exists()]
     if existing and not overwrite:
         raise ConfigurationError(f"out: {existing[0]} exists ({stem} already holds a model); pass --force to replace it")
-    sim = data_simulator()
+    sim = data_simulator(plant, noise=noise)
     ds = load_dataset(data, plant_fingerprint=sim.fingerprint())
     settings = replace(prof.train, seed=seed, epochs=epochs or prof.train.epochs)
     if lr_schedule is not None:
         settings = replace(settings, lr_schedule=lr_schedule)
     result = sweep(
-        ds, grid=grid, residual=prof.residual, settings=settings, address=address, max_workers=workers, progress=progress
+        ds,
+        grid=grid,
+        residual=prof.residual,
+        settings=settings,
+        executor=executor,
+        address=address,
+        max_workers=workers,
+        progress=progress,
     )
     best = result.selected
     saved = save_network(
@@ -165,6 +194,9 @@ def run_identify(
         overwrite=overwrite,
     )
     record = {
+        "plant": canonical_plant(plant),
+        "plant_fingerprint": sim.fingerprint(),
+        "data_noise": bool(sim.effects.sensor_noise),
         "profile": prof.name,
         "data": {"path": str(Path(data)), "rows": ds.rows, "hash": ds.data_hash, "excitation": ds.card.get("excitation")},
         "train_settings": {k: v for k, v in vars(settings).items()},

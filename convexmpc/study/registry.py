@@ -2,14 +2,17 @@
 
 One table of controllers (command-line key -> display name and factory) serves
 ``convexmpc compare`` and ``convexmpc faults``; the plants are those of
-:func:`plants.registry.make_plant`, plus ``fmu:PATH`` for an FMU exported by
-``convexmpc export-fmu``.
+:func:`plants.registry.make_plant` (``paper``, ``rig`` alias ``fine``, ``torricelli``,
+``alpha:A``), plus ``fmu:PATH`` for an FMU exported by ``convexmpc export-fmu``.
+Each controller predicts with :func:`prediction_model`: the Torricelli model, or for NN-MPC
+the network identified on the plant it runs on (:mod:`convexmpc.study.networks`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from types import MappingProxyType
+from typing import cast
 
 from convexmpc.control.lmpc import LMPC
 from convexmpc.control.ltvmpc import LTVMPC
@@ -20,10 +23,22 @@ from convexmpc.estimation.offset_free import OffsetFreeMPC
 from convexmpc.model.protocol import Model, Plant
 from convexmpc.sim.closed_loop import Controller
 from plants.quadruple_tank import QuadrupleTank
-from plants.registry import PLANT_NAMES
+from plants.registry import PLANT_NAMES, canonical_plant
 from plants.registry import make_plant as make_registered_plant
+from plants.registry import plant_label as registered_plant_label
 
-__all__ = ["CONTROLLERS", "DEFAULT_CONTROLLERS", "PLANT_KEYS", "ControllerFactory", "make_plant", "prediction_model"]
+__all__ = [
+    "CONTROLLERS",
+    "DEFAULT_CONTROLLERS",
+    "DEFAULT_PLANT",
+    "NETWORK_CONTROLLERS",
+    "PLANT_KEYS",
+    "ControllerFactory",
+    "make_plant",
+    "network_note",
+    "plant_label",
+    "prediction_model",
+]
 
 #: ``factory(model, horizon)``: a controller for the Torricelli model ``model``.
 ControllerFactory = Callable[[Model, int], Controller]
@@ -45,9 +60,7 @@ def _nlmpc(model: Model, horizon: int) -> Controller:
 
 
 def _nnmpc(model: Model, horizon: int) -> Controller:
-    from convexmpc.study.identify import load_shipped_model
-
-    return NNMPC(load_shipped_model(), horizon=horizon)
+    return NNMPC(model, horizon=horizon)  # model: the network (prediction_model(key, plant))
 
 
 def _offset_free(factory: ControllerFactory, target: str = "setpoints") -> ControllerFactory:
@@ -57,8 +70,9 @@ def _offset_free(factory: ControllerFactory, target: str = "setpoints") -> Contr
     return make
 
 
-#: Controllers the comparison knows: command-line key -> (display name, factory(Torricelli model, horizon)).
-#: LMPC, LTV-MPC and NLMPC predict with the Torricelli model; NN-MPC with the shipped network.
+#: Controllers the comparison knows: command-line key -> (display name, factory(prediction model, horizon)).
+#: LMPC, LTV-MPC and NLMPC predict with the Torricelli model; NN-MPC with a network
+#: (:func:`prediction_model` gives each its model; :data:`NETWORK_CONTROLLERS` are the latter).
 CONTROLLERS: Mapping[str, tuple[str, ControllerFactory]] = MappingProxyType(
     {
         "lmpc": ("LMPC", _lmpc),
@@ -85,17 +99,55 @@ CONTROLLERS: Mapping[str, tuple[str, ControllerFactory]] = MappingProxyType(
 #: What ``convexmpc compare`` runs without ``--controllers``: the paper's four.
 DEFAULT_CONTROLLERS: tuple[str, ...] = ("lmpc", "ltv", "nlmpc", "nnmpc")
 
-#: Plant keys of the study (``fmu:PATH`` besides).
+#: Controllers that predict with a network (the one identified on the plant, see :mod:`convexmpc.study.networks`).
+NETWORK_CONTROLLERS: frozenset[str] = frozenset(k for k in CONTROLLERS if k.startswith("nnmpc"))
+
+#: Plant keys of the study (``alpha:A`` and ``fmu:PATH`` besides).
 PLANT_KEYS: tuple[str, ...] = PLANT_NAMES
 
+#: The plant ``convexmpc compare`` runs on by default (see the README: the preset calibrated on NLMPC's 2.720 mm).
+DEFAULT_PLANT = "paper"
 
-def prediction_model() -> Model:
-    """The Torricelli model the model-based controllers predict with (paper Table 1)."""
-    return QuadrupleTank()
+
+def prediction_model(key: str | None = None, plant: str = DEFAULT_PLANT, *, network: str | None = None) -> Model:
+    """The model controller ``key`` predicts with on ``plant``.
+
+    Without ``key``, or for a model-based controller: the Torricelli model (paper Table 1).
+    For NN-MPC (:data:`NETWORK_CONTROLLERS`): the network at ``network`` (a stem, loaded as
+    ``plant``'s model: refused if identified on another plant), by default the one
+    :func:`~convexmpc.study.networks.choose_network` picks (``plant``'s own when one ships,
+    else the rig's).
+    """
+    if key is None or key not in NETWORK_CONTROLLERS:
+        return QuadrupleTank()
+    from convexmpc.study.networks import choose_network, load_plant_network
+
+    if network is not None:
+        return cast(Model, load_plant_network(network, plant))
+    choice = choose_network(plant)
+    return cast(Model, load_plant_network(choice.path, choice.source))
+
+
+def network_note(controllers: Sequence[str], plant: str, *, network: str | None = None) -> str | None:
+    """What the output says about NN-MPC's network on ``plant`` (None when no controller uses one)."""
+    if not any(k in NETWORK_CONTROLLERS for k in controllers):
+        return None
+    if network is not None:
+        return f"NN-MPC predicts with {network} (given), loaded as the {canonical_plant(plant)!r} plant's model"
+    from convexmpc.study.networks import choose_network
+
+    return choose_network(plant).note
+
+
+def plant_label(key: str) -> str:
+    """What outputs say about plant ``key`` (``fmu:PATH``: an FMU of the rig)."""
+    if key.startswith("fmu:"):
+        return f"{key} (an FMU of the rig)"
+    return registered_plant_label(key)
 
 
 def make_plant(key: str, *, noise: bool = False) -> Plant:
-    """The simulated plant: a key of :data:`PLANT_KEYS`, or ``"fmu:PATH"`` (an FMU of the fine plant).
+    """The simulated plant: a key of :data:`PLANT_KEYS`, ``alpha:A``, or ``"fmu:PATH"`` (an FMU of the rig).
 
     ``noise`` switches the fine plant's level-sensor noise and quantisation on (off by
     default, like the paper's simulated plant); the Torricelli plant is exact.
@@ -104,6 +156,8 @@ def make_plant(key: str, *, noise: bool = False) -> Plant:
         from plants.fmu.plant import FMUPlant
 
         return FMUPlant(key[4:], parameters={"plant": "fine", "noise": noise})
-    if key not in PLANT_KEYS:
-        raise ConfigurationError(f"plant: unknown {key!r}; expected one of {sorted(PLANT_KEYS)} or fmu:PATH")
+    try:
+        canonical_plant(key)
+    except ConfigurationError as exc:
+        raise ConfigurationError(f"plant: unknown {key!r}; expected one of {sorted(PLANT_KEYS)}, alpha:A or fmu:PATH") from exc
     return make_registered_plant(key, noise=noise)

@@ -197,9 +197,8 @@ def _run_one(
     model = prediction_model()
     sched = paper_schedule(model) if schedule is None else schedule
     name, factory = CONTROLLERS[key]
-    traj = simulate(
-        make_fault_plant(plant_key, scenario.faults), factory(model, horizon), sched, PAPER_X0, seed=seed, progress=progress
-    )
+    ctrl = factory(prediction_model(key, plant_key), horizon)
+    traj = simulate(make_fault_plant(plant_key, scenario.faults), ctrl, sched, PAPER_X0, seed=seed, progress=progress)
     lo, hi = model.x_min, model.x_max
     outside = ((traj.x[1:] < lo - BOUND_TOLERANCE) | (traj.x[1:] > hi + BOUND_TOLERANCE)).any(axis=1)
     u = traj.u
