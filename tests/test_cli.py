@@ -39,7 +39,7 @@ def check_results(path: Path) -> dict[str, object]:
 
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int, str, str]:
-    """One in-process ``convexmpc compare --json PATH`` (the default: all four controllers, fine plant)."""
+    """One in-process ``convexmpc compare --json PATH`` (the default: all four controllers, the paper preset)."""
     path = tmp_path_factory.mktemp("cli") / "results.json"
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
@@ -55,6 +55,8 @@ def test_compare_exit_code_and_table(first_run: tuple[Path, int, str, str]) -> N
     assert code == 0
     assert "LMPC" in out
     assert "22.189" in out  # the paper's Table 5 figure beside ours
+    assert "calibrated on NLMPC's 2.720 mm" in out  # the preset says how it was made
+    assert "identified on the 'paper' plant" in out  # NN-MPC says which network it predicts with
     assert str(path) in out
 
 
@@ -62,7 +64,8 @@ def test_compare_json_content(first_run: tuple[Path, int, str, str]) -> None:
     path, _, _, _ = first_run
     data = check_results(path)
     assert sorted(data["controllers"]) == ["LMPC", "LTV-MPC", "NLMPC", "NN-MPC"]  # type: ignore[call-overload]
-    assert data["plant"] == "fine"
+    assert data["plant"] == "paper"  # the default plant (was "fine", the rig, before issue #18)
+    assert "calibrated on NLMPC's 2.720 mm" in data["plant_label"]  # type: ignore[operator]
     row = data["controllers"]["LMPC"]  # type: ignore[index]
     assert row["paper_sse_mm"] == pytest.approx(22.189)
     assert row["steps"] == 2400

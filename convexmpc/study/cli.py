@@ -129,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
             "goes below this figure (up to the search, which tests check against random inputs). About a minute."
         ),
     )
+    bnd.add_argument("--plant", default="rig", metavar="PLANT", help="fine plant: rig (default, alias fine), paper or alpha:A")
     bnd.add_argument("--json", metavar="PATH", help="also write the bound as JSON to PATH")
     bnd.add_argument("--force", action="store_true", help="allow --json to replace an existing file")
 
@@ -337,14 +338,17 @@ def _steady_bound(args: argparse.Namespace) -> int:
     from convexmpc.io import write_json
     from convexmpc.study.benchmark import TABLE3_SETPOINTS
     from convexmpc.study.steady_bound import schedule_references, steady_error_bound
+    from plants.registry import make_plant, plant_label
 
     _refuse_existing("--json", args.json, args.force)
-    bound = steady_error_bound(schedule_references(TABLE3_SETPOINTS))
-    print("least steady-state error at constant inputs, noise-free fine plant, paper Table 3 references:")
+    fine = make_plant(args.plant)
+    bound = steady_error_bound(schedule_references(TABLE3_SETPOINTS), fine.params, fine.effects)
+    print(f"least steady-state error at constant inputs, noise-free {plant_label(args.plant)}, paper Table 3 references:")
     print(bound.table())
     print("per tank (mm): " + ", ".join(f"h{i + 1} {v:.2f}" for i, v in enumerate(bound.per_tank_mm())))
     if args.json:
         data = {
+            "plant": args.plant,
             "setpoints": [list(sp) for sp in TABLE3_SETPOINTS],
             "references": bound.references.tolist(),
             "inputs": bound.inputs.tolist(),

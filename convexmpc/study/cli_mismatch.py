@@ -1,4 +1,4 @@
-"""The mismatch sub-commands of ``convexmpc``: ``calibrate`` and ``mismatch-sweep``.
+"""The mismatch sub-commands of ``convexmpc``: ``calibrate``, ``mismatch-sweep`` and ``side-by-side``.
 
 Kept beside :mod:`convexmpc.study.cli` (which registers them) so that the main parser stays
 one page per job.
@@ -14,11 +14,11 @@ from convexmpc.errors import ConfigurationError
 
 __all__ = ["add_parsers", "run"]
 
-COMMANDS: tuple[str, ...] = ("calibrate", "mismatch-sweep")
+COMMANDS: tuple[str, ...] = ("calibrate", "mismatch-sweep", "side-by-side")
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add ``calibrate`` and ``mismatch-sweep`` to the sub-command parsers ``sub``."""
+    """Add ``calibrate``, ``mismatch-sweep`` and ``side-by-side`` to the sub-command parsers ``sub``."""
     from convexmpc.study.registry import CONTROLLERS
 
     cal = sub.add_parser(
@@ -79,11 +79,30 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-a
     swp.add_argument("--force", action="store_true", help="allow --figure and --markdown to replace existing files")
     swp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    sbs = sub.add_parser(
+        "side-by-side",
+        help="Figures 2-5 of several comparison reports side by side (e.g. the paper preset beside the rig)",
+        description=(
+            "Read the reports written by 'convexmpc compare --out DIR' (results.json and the trajectory CSVs) and "
+            "draw each of Figures 2-5 once, one column per report, every controller in its own colour and line style."
+        ),
+    )
+    sbs.add_argument("reports", nargs="+", metavar="DIR", help="report folders, one column each, left to right")
+    sbs.add_argument("--out", required=True, metavar="DIR", help="folder for the figures")
+    sbs.add_argument("--suffix", default="side_by_side", help="file names fig2_h1_h2_SUFFIX.png, ... (default side_by_side)")
+    sbs.add_argument("--force", action="store_true", help="replace existing figures")
+
 
 def run(args: argparse.Namespace) -> int:
     """Run the sub-command ``args.command`` (one of :data:`COMMANDS`)."""
     if args.command == "calibrate":
         return _calibrate(args)
+    if args.command == "side-by-side":
+        from convexmpc.study.side_by_side import plot_side_by_side, read_report
+
+        for path in plot_side_by_side([read_report(r) for r in args.reports], args.out, suffix=args.suffix, overwrite=args.force):
+            print(f"wrote {path}")
+        return 0
     return _sweep(args)
 
 
