@@ -90,7 +90,8 @@ PLANT_NAMES: tuple[str, ...] = ("paper", "rig", "fine", "torricelli")
 def canonical_plant(name: str) -> str:
     """The registry key of ``name``: aliases resolved (``fine`` -> ``rig``), ``alpha:A`` normalised.
 
-    ``alpha:1`` is ``rig``; another ``alpha:A`` is written ``alpha:`` + ``repr(A)``.
+    ``alpha:A`` at a preset's mismatch is that preset (``alpha:1`` is ``rig``, ``alpha:`` +
+    :data:`PAPER_ALPHA` is ``paper``); another is written ``alpha:`` + ``repr(A)``.
 
     Raises
     ------
@@ -109,7 +110,8 @@ def canonical_plant(name: str) -> str:
         except ValueError as exc:
             raise ConfigurationError(f"plant: expected alpha:A with a number A in [0, 1], got {name!r}") from exc
         a = check_alpha(value)
-        return "rig" if a == 1.0 else f"alpha:{a!r}"
+        named = [k for k, p in PRESETS.items() if p.alpha == a]
+        return named[0] if named else f"alpha:{a!r}"
     raise ConfigurationError(f"plant: expected one of {', '.join(PLANT_NAMES)} or alpha:A, got {name!r}")
 
 

@@ -112,7 +112,7 @@ def test_low_level_deficit_enters_the_fingerprint_only_away_from_one() -> None:
 
 def test_presets() -> None:
     assert canonical_plant("fine") == "rig" and canonical_plant("alpha:1.0") == "rig"
-    assert canonical_plant("alpha:0.25") == "alpha:0.25"
+    assert canonical_plant("alpha:0.25") == "alpha:0.25" and canonical_plant(f"alpha:{PAPER_ALPHA}") == "paper"
     assert plant_alpha("rig") == 1.0 and plant_alpha("paper") == PAPER_ALPHA and plant_alpha("torricelli") is None
     assert 0.0 < PAPER_ALPHA < 1.0
     assert "calibrated on NLMPC's 2.720 mm" in plant_label("paper")

@@ -53,6 +53,9 @@ SWEEP_CONTROLLERS: tuple[str, ...] = ("lmpc", "ltv", "nlmpc", "nnmpc", "lmpc+ofl
 #: Format of the results file.
 RESULTS_FORMAT = 1
 
+#: Simulated settling time of the floor's runs, s: 50 of the slowest level time constants (~400 s).
+BOUND_SETTLE_S = 20_000.0
+
 
 @dataclass(frozen=True)
 class SweepConfig:
@@ -264,7 +267,9 @@ def _bound_cell(alpha: float, config: SweepConfig) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     refs = schedule_references([(a, b) for _, a, b in config.levels])
-    bound = steady_error_bound(refs, mismatch_parameters(alpha), mismatch_effects(alpha))
+    # settling capped at BOUND_SETTLE_S: at alpha = 0 (no laminar friction) a drained tank's water column
+    # sloshes on at micrometre amplitude, so the grid's empty-tank runs never meet the tolerance
+    bound = steady_error_bound(refs, mismatch_parameters(alpha), mismatch_effects(alpha), max_time=BOUND_SETTLE_S)
     return {"sse_mm": bound.sse_mm, "mean_abs_mm": bound.mean_abs_mm.tolist(), "seconds": time.perf_counter() - t0}
 
 
@@ -310,6 +315,12 @@ def _make_executor(workers: int, address: str | None) -> tuple[Executor, Any]:
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigurationError(f"workers: expected an integer >= 1, got {workers!r}")
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")), None
+
+
+def _terminate(ex: ProcessPoolExecutor) -> None:
+    """Stop the pool's workers now (best effort: the pool keeps them in a private mapping)."""
+    for proc in list(getattr(ex, "_processes", {}).values()):
+        proc.terminate()
 
 
 def run_sweep(
@@ -374,6 +385,10 @@ def run_sweep(
     try:
         if todo and ex is not None:
             _drive(ex, todo, cells, config, folder, path, bar, on_cell)
+    except BaseException:
+        if own and isinstance(ex, ProcessPoolExecutor):
+            _terminate(ex)  # an interrupt does not wait for the running cells (they are rerun on resume)
+        raise
     finally:
         bar.close()
         if own and ex is not None:
