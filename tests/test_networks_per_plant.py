@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -56,7 +57,7 @@ def test_a_network_of_another_plant_is_refused(tmp_path: Path) -> None:
         load_plant_network(RIG, "paper")
     with pytest.raises(ArtifactError, match="identified on the 'paper' plant, not on 'rig'"):
         load_plant_network(PAPER, "fine")
-    with pytest.raises(ArtifactError, match="identified on the 'rig' plant, not on 'alpha:0.5'"):
+    with pytest.raises(ArtifactError, match=re.escape("identified on the 'rig' plant, not on 'alpha:0.5'")):
         load_plant_network(RIG, "alpha:0.5")
     # a copy whose card was edited to name a plant nobody knows: refused too, the fingerprint named
     for suffix in (".safetensors", ".json"):
@@ -64,6 +65,6 @@ def test_a_network_of_another_plant_is_refused(tmp_path: Path) -> None:
     card = json.loads((tmp_path / "net.json").read_text(encoding="utf-8"))
     card["plant_fingerprint"] = "0123456789abcdef"
     (tmp_path / "net.json").write_text(json.dumps(card), encoding="utf-8")
-    with pytest.raises(ArtifactError, match="an unknown plant \\(0123456789abcdef\\)"):
+    with pytest.raises(ArtifactError, match=re.escape("an unknown plant (0123456789abcdef)")):
         load_plant_network(tmp_path / "net", "rig")
     assert load_plant_network(RIG, "rig").nx == 4  # as its own plant's model: accepted
