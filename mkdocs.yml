@@ -121,8 +121,10 @@ nav:
   - The quadruple-tank study:
       - The paper in a page: study/paper.md
       - Our Table 5 and figures: results/report.md
+      - Table 5 on the rig: results/rig/report.md
       - The fine-scale plant: fine_plant.md
       - The mismatch dial: study/mismatch-dial.md
+      - The comparison along the dial: mismatch.md
       - Offset-free on the rig: offset_free.md
       - Fault scenarios: faults.md
       - Reliability: reliability.md
