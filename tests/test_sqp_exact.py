@@ -249,3 +249,47 @@ def test_cstr_closed_loop_with_exact_hessian_and_filter_matches_ipopt() -> None:
 def test_filter_setting_is_checked() -> None:
     with pytest.raises(ConfigurationError, match="globalization"):
         SQPSettings(globalization="trust-region")
+
+
+@pytest.mark.parametrize("hessian", ["gauss-newton", "exact"])
+def test_far_cold_starts_end_at_a_local_optimum_of_the_nlp(hessian) -> None:
+    """Cold starts far from the set-point, on each side of the unstable band.
+
+    The plan is a KKT point of the NLP: Ipopt started at it stays there (same cost, same
+    plan).  From (0.1, 410 K) towards 324.5 K the NLP has two local optima and the SQP,
+    started cold, ends at the other one than Ipopt's own start
+    (cost 36488 vs 19484): non-convexity, not a failure; from (0.95, 305 K) both find the same.
+    """
+    pytest.importorskip("casadi")
+    from nlp_oracle import NLPOracle
+    from plants_for_tests import cstr_casadi_ode
+
+    _, ctrl = _cstr_controller(hessian=hessian, globalization="filter", max_iter=200)
+    orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
+    for x0, T_ref, same_as_ipopt in ((np.array([0.1, 410.0]), 324.5, False), (np.array([0.95, 305.0]), 390.0, True)):
+        ctrl.reset()
+        xr, ur = cstr_steady_state(T_ref)
+        sol = ctrl.step(x0, xr, ur)
+        assert sol.status is SolveStatus.SOLVED, (x0, sol.status)
+        Xw, Uw, stw = orc.solve(x0, xr, ur, (sol.X, sol.U))  # Ipopt from the SQP's plan
+        assert stw.success
+        assert sol.objective == pytest.approx(orc.cost(Xw, Uw, xr, ur), rel=1e-7)
+        # the applied input to 1e-4 K; later inputs lie along a flat valley of the cost (equal to 1e-7)
+        np.testing.assert_allclose(sol.U[0], Uw[0], atol=1e-4)
+        np.testing.assert_allclose(sol.U, Uw, atol=1e-2)
+        if same_as_ipopt:
+            _, U, st = orc.solve(x0, xr, ur)
+            assert st.success
+            np.testing.assert_allclose(sol.U, U, atol=1e-3)
+
+
+def test_tank_far_cold_start_both_hessians_agree() -> None:
+    tank = QuadrupleTank()
+    x0 = np.array([1.3, 0.25, 0.2, 1.25])  # far from the set-point, near the bounds
+    xr, ur = tank.steady_state(0.5, 0.75)
+    plans = []
+    for h in ("gauss-newton", "exact"):
+        sol = NLMPC(tank, sqp=SQPSettings(hessian=h, tol_step=1e-9, tol_kkt=1e-9)).step(x0, xr, ur)
+        assert sol.status is SolveStatus.SOLVED
+        plans.append(sol.U)
+    np.testing.assert_allclose(plans[1], plans[0], atol=1e-6)
