@@ -9,8 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from convexmpc.errors import ConfigurationError, ConvexMPCError
-from convexmpc.study.cli_checks import OneLineParser, check_count, check_days, check_seed, check_writable, install_notes
 from convexmpc.study import cli_mismatch
+from convexmpc.study.cli_checks import OneLineParser, check_count, check_days, check_seed, check_writable, install_notes
 
 __all__ = ["build_parser", "main"]
 

@@ -98,6 +98,7 @@ class SweepConfig:
     constant_days: float | None = None
 
     def __post_init__(self) -> None:
+        """Check the mismatches, controllers, profile, network sizes, schedule and horizon; normalise them to tuples."""
         alphas = tuple(check_alpha(a) for a in self.alphas)
         if not alphas or len(set(alphas)) != len(alphas):
             raise ConfigurationError(f"alphas: expected distinct mismatches in [0, 1], got {self.alphas!r}")
