@@ -355,10 +355,14 @@ class _Merit:
             self.mu * defect0
         )
 
+    def evaluate(self, point: Iterate, prediction: FloatArray) -> tuple[CostEvaluation, float]:
+        """The cost evaluation and the l1 dynamics defect at a trial point."""
+        return self.cost(point.X, point.U, point.S), float(np.abs(point.X[1:] - prediction).sum())
+
     def trial(self, point: Iterate, prediction: FloatArray) -> tuple[float, CostEvaluation]:
         """``phi`` at a trial point (``inf`` where the model overflowed) and its cost evaluation."""
-        c = self.cost(point.X, point.U, point.S)
-        phi = c.value + self.mu * float(np.abs(point.X[1:] - prediction).sum())
+        c, defect = self.evaluate(point, prediction)
+        phi = c.value + self.mu * defect
         return (phi if np.isfinite(phi) else np.inf), c
 
     def remember(self, point: Iterate, prediction: FloatArray, y: FloatArray | None) -> None:
@@ -684,8 +688,7 @@ class _Iterations:
                 self.filter.append((D0, J0))
             merit.here = cost
 
-        _, cost_t = merit.trial(full, lin_full[0])
-        D_t = float(np.abs(full.X[1:] - lin_full[0]).sum())
+        cost_t, D_t = merit.evaluate(full, lin_full[0])
         ok, f_type = acceptable(cost_t.value, D_t, 1.0)
         if ok:
             take(full, 1.0, f_type, cost_t)
@@ -695,8 +698,8 @@ class _Iterations:
             if corrected is not None:
                 point, soc_res = corrected
                 pred = self.predict(point.X[:-1], point.U)
-                _, cost_c = merit.trial(point, pred)
-                ok, f_type = acceptable(cost_c.value, float(np.abs(point.X[1:] - pred).sum()), 1.0)
+                cost_c, D_c = merit.evaluate(point, pred)
+                ok, f_type = acceptable(cost_c.value, D_c, 1.0)
                 if ok:
                     take(point, 1.0, f_type, cost_c)
                     return point, 1.0, None, pred, soc_res
@@ -705,8 +708,7 @@ class _Iterations:
             alpha *= 0.5
             trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
             pred = self.predict(trial.X[:-1], trial.U)
-            _, cost_t = merit.trial(trial, pred)
-            D_t = float(np.abs(trial.X[1:] - pred).sum())
+            cost_t, D_t = merit.evaluate(trial, pred)
             finite = bool(np.isfinite(cost_t.value) and np.isfinite(D_t))
             ok, f_type = acceptable(cost_t.value, D_t, alpha)
             if ok or (finite and alpha <= s.min_alpha):
