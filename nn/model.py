@@ -241,27 +241,31 @@ class NetworkModel:
         wa = np.broadcast_to(np.asarray(w, dtype=np.float64), (*batch, nx)).reshape(-1, nx)
         wt, b, ws = self._wt, self._b, self._w
         last = len(wt) - 1
-        zs: list[FloatArray] = []
-        sig: list[FloatArray] = []
+        d1: list[FloatArray] = []  # silu'(z_l)
+        d2: list[FloatArray] = []  # silu''(z_l) = s (1 - s) (2 + z - 2 silu(z))
         h = v
         for i in range(last):
-            z = h @ wt[i] + b[i]
+            z = h @ wt[i]
+            z += b[i]
             s = expit(z)
-            zs.append(z)
-            sig.append(s)
+            ds = s - s * s
             h = z * s
-        jac = [np.broadcast_to(ws[0], (v.shape[0], *ws[0].shape))]  # dz_0/dv
-        for i in range(1, last):
-            slope = sig[i - 1] * (1.0 + zs[i - 1] * (1.0 - sig[i - 1]))
-            jac.append(ws[i] @ (slope[:, :, None] * jac[i - 1]))
+            d1.append(s + z * ds)
+            t = z - 2.0 * h
+            t += 2.0
+            t *= ds
+            d2.append(t)
         adj = wa @ ws[last]  # adjoint of the last hidden output
+        jac: list[FloatArray] = [ws[0]]  # dz_l/dv: shared by the batch at l = 0, (n, width, n_in) after
+        for i in range(1, last):
+            jac.append(ws[i] @ (d1[i - 1][:, :, None] * jac[i - 1]))
         H = np.zeros((v.shape[0], nu + nx, nu + nx))
         for i in range(last - 1, -1, -1):
-            z, s = zs[i], sig[i]
-            curv = adj * s * (1.0 - s) * (2.0 + z * (1.0 - 2.0 * s))
-            H += np.einsum("nji,nj,njk->nik", jac[i], curv, jac[i])
+            curv = adj * d2[i]
+            J = jac[i]
+            H += np.swapaxes(J * curv[:, :, None], -1, -2) @ J  # J^T diag(curv) J, batched
             if i > 0:
-                adj = (adj * s * (1.0 + z * (1.0 - s))) @ ws[i]
+                adj = (adj * d1[i]) @ ws[i]
         H = 0.5 * (H + np.swapaxes(H, -1, -2))
         n_in = nu + nx
         H = H.reshape(*batch, n_in, n_in)

@@ -38,6 +38,7 @@ from convexmpc.qp.sparse import SparseLayout
 __all__ = ["Multipliers", "QPData", "SparseMPCQP"]
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,6 +123,8 @@ class SparseMPCQP:
         self.layout = layout = SparseLayout.build(problem, curvature=curvature)
         self._Pc: FloatArray | None = None  # convexified curvature, added to the cost matrix's values
         self._qc: FloatArray | None = None  # and its linear term
+        self._curv_base: FloatArray | None = None  # diag(C^T Q C, R), built on first use
+        self._curv_dst = self._curv_src = np.zeros(0, dtype=np.intp)
         nx, nu, N = problem.nx, problem.nu, problem.horizon
         self._Ax = layout.A_pattern.data.copy()
         layout.write_dynamics(self._Ax, A, B)
@@ -358,6 +361,24 @@ class SparseMPCQP:
     def _q_sent(self) -> FloatArray:
         return self._q if self._qc is None else self._q + self._qc
 
+    def _curvature_maps(self) -> tuple[FloatArray, IntArray, IntArray]:
+        """The stage cost block ``diag(C^T Q C, R)`` and where each stage block's entries go in P."""
+        pr, lay = self.problem, self.layout
+        nx, nu, N = pr.nx, pr.nu, pr.horizon
+        n = nx + nu
+        base = np.zeros((n, n))
+        base[:nx, :nx] = pr.state_weight
+        base[nx:, nx:] = pr.R
+        flat = np.arange(N * n * n).reshape(N, n, n)
+        tx, tu = lay.triu_x, lay.triu_u
+        src = [flat[:, :nx, :nx][:, tx[0], tx[1]], flat[:, nx:, nx:][:, tu[0], tu[1]], flat[:, :nx, nx:]]
+        dst = [lay.Q_idx, lay.R_idx, lay.XU_idx]
+        return (
+            base,
+            np.concatenate([np.asarray(a).reshape(-1) for a in dst]).astype(np.intp),
+            np.concatenate([a.reshape(-1) for a in src]).astype(np.intp),
+        )
+
     def set_curvature(self, H: FloatArray, z_bar: FloatArray) -> FloatArray:
         r"""Add the stage Hessians ``H`` of the dynamics' Lagrangian around ``z_bar``, convexified.
 
@@ -372,33 +393,30 @@ class SparseMPCQP:
         """
         pr = self.problem
         lay = self.layout
-        nx, nu = pr.nx, pr.nu
-        n = nx + nu
-        base = np.zeros((n, n))
-        base[:nx, :nx] = pr.state_weight
-        base[nx:, nx:] = pr.R
+        nx = pr.nx
+        if self._curv_base is None:
+            self._curv_base, self._curv_dst, self._curv_src = self._curvature_maps()
+        base = self._curv_base
         M = base + H
         M[0, :nx, :] = 0.0
         M[0, :, :nx] = 0.0
         M[0, nx:, nx:] = base[nx:, nx:] + H[0, nx:, nx:]
-        lam, V = np.linalg.eigh(M)
-        floor = 1e-8 * np.maximum(1.0, np.abs(lam).max(axis=-1, keepdims=True))
-        if (lam < floor).any():
-            M = np.einsum("kij,kj,klj->kil", V, np.maximum(lam, floor), V)
+        if not _above_floor(M, nx):
+            lam, V = np.linalg.eigh(M)
+            floor = 1e-8 * np.maximum(1.0, np.abs(lam).max(axis=-1, keepdims=True))
+            if (lam < floor).any():
+                M = (V * np.maximum(lam, floor)[:, None, :]) @ np.swapaxes(V, -1, -2)
         M[0, :nx, :] = base[:nx, :]  # stage 0: only the input block is curved (x_0 is fixed)
         M[0, nx:, :nx] = 0.0
         C = M - base  # the curvature as the QP adds it
         C = 0.5 * (C + np.swapaxes(C, -1, -2))
         Pc = self._Pc if self._Pc is not None else np.zeros_like(self._Px)
-        tx, tu = lay.triu_x, lay.triu_u
-        Pc[lay.Q_idx] = C[:, :nx, :nx][:, tx[0], tx[1]]
-        Pc[lay.R_idx] = C[:, nx:, nx:][:, tu[0], tu[1]]
-        Pc[lay.XU_idx] = C[:, :nx, nx:]
+        Pc[self._curv_dst] = C.reshape(-1)[self._curv_src]
         self._Pc = Pc
         X, U = lay.split(z_bar)
         qc = self._qc if self._qc is not None else np.zeros(lay.n)
         w = np.concatenate([X[:-1], U], axis=-1)
-        g = -np.einsum("kij,kj->ki", C, w)
+        g = -(C @ w[:, :, None])[:, :, 0]
         qx, qu = lay.split(qc)
         qx[:-1] = g[:, :nx]
         qu[:] = g[:, nx:]
@@ -532,3 +550,22 @@ class SparseMPCQP:
             states=states,
             inputs=y[off + (N + 1) * nx : off + (N + 1) * nx + N * nu].reshape(N, nu).copy(),
         )
+
+
+def _above_floor(M: FloatArray, nx: int) -> bool:
+    """Whether every stage block is positive definite beyond the clipping floor (no eigh needed).
+
+    The floor of :meth:`SparseMPCQP.set_curvature` is ``1e-8 max(1, |lambda|_max)``; the
+    largest absolute row sum bounds ``|lambda|_max``, so a Cholesky factorisation of each
+    block shifted by that bound's floor proves that clipping would leave the block as it is.
+    Stage 0 is tested on its input block only.
+    """
+    shift = 1e-8 * np.maximum(1.0, np.abs(M).sum(axis=-1).max(axis=-1))
+    eye = np.eye(M.shape[-1])
+    try:
+        np.linalg.cholesky(M[1:] - shift[1:, None, None] * eye)
+        uu = M[0, nx:, nx:]
+        np.linalg.cholesky(uu - shift[0] * eye[nx:, nx:])
+    except np.linalg.LinAlgError:
+        return False
+    return True
