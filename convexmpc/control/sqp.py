@@ -323,6 +323,80 @@ def _kkt_residual(
     return float(stat), float(np.abs(X[1:] - fn).max())
 
 
+class _Acceptance(Protocol):
+    """When the backtracking line search accepts a trial point ``(J, D)`` (cost, l1 defect)."""
+
+    def accepts(self, J: float, D: float, alpha: float, full: bool) -> tuple[bool, bool]:
+        """``(accepted, f_type)`` at step fraction ``alpha`` (``full``: the uncorrected full step)."""
+        ...
+
+    def corrects(self, J: float, D: float) -> bool:
+        """Whether a rejected full step is worth a second-order correction."""
+        ...
+
+    def taken(self, f_type: bool) -> None:
+        """Record that a trial point was taken."""
+        ...
+
+
+class _ArmijoRule:
+    """Armijo's condition on the merit ``phi = J + mu D``: ``phi <= phi_0 + armijo alpha dphi``.
+
+    The uncorrected full step is also taken when the QP direction does not descend ``phi``
+    (``dphi >= 0``), where no fraction of it would.
+    """
+
+    def __init__(self, phi0: float, dphi: float, mu: float, armijo: float) -> None:
+        self.phi0, self.dphi, self.mu, self.armijo = phi0, dphi, mu, armijo
+
+    def accepts(self, J: float, D: float, alpha: float, full: bool) -> tuple[bool, bool]:
+        phi = J + self.mu * D
+        if not np.isfinite(phi):
+            return False, False
+        return (full and self.dphi >= 0) or phi <= self.phi0 + self.armijo * alpha * self.dphi, False
+
+    def corrects(self, J: float, D: float) -> bool:
+        return bool(np.isfinite(J + self.mu * D))
+
+    def taken(self, f_type: bool) -> None:
+        return None
+
+
+class _FilterRule:
+    """The filter line search's acceptance (Wachter and Biegler 2006, without the restoration phase).
+
+    With ``theta`` the l1 dynamics defect and ``J`` the cost: a trial point must not be
+    dominated by the filter; if the step descends the cost enough relative to ``theta``
+    (the switching condition) it must satisfy Armijo on ``J``, otherwise reduce ``theta``
+    or ``J`` by a margin of ``theta``, and the current pair then enters the filter.
+    """
+
+    g_theta, g_phi, delta, s_theta, s_phi = 1e-5, 1e-5, 1.0, 1.1, 2.3
+
+    def __init__(self, pairs: list[tuple[float, float]], J0: float, D0: float, dJ: float, theta_max: float, armijo: float) -> None:
+        self.pairs, self.J0, self.D0, self.dJ = pairs, J0, D0, dJ
+        self.theta_max, self.armijo = theta_max, armijo
+
+    def accepts(self, J: float, D: float, alpha: float, full: bool) -> tuple[bool, bool]:
+        if not (np.isfinite(J) and np.isfinite(D)) or D > self.theta_max:
+            return False, False
+        g_theta, g_phi = self.g_theta, self.g_phi
+        for Df, Jf in self.pairs:
+            if not (D < (1.0 - g_theta) * Df or J < Jf - g_phi * Df):
+                return False, False
+        dJ, J0, D0 = self.dJ, self.J0, self.D0
+        if dJ < 0 and alpha * (-dJ) ** self.s_phi > self.delta * D0**self.s_theta:  # switching condition
+            return J <= J0 + self.armijo * alpha * dJ, True
+        return D <= (1.0 - g_theta) * D0 or J <= J0 - g_phi * D0, False
+
+    def corrects(self, J: float, D: float) -> bool:
+        return bool(np.isfinite(J)) and D >= self.D0
+
+    def taken(self, f_type: bool) -> None:
+        if not f_type:
+            self.pairs.append((self.D0, self.J0))
+
+
 class _Merit:
     """The exact-penalty merit ``phi = J + mu sum_k |x_{k+1} - f(x_k, u_k)|_1`` over one control step.
 
@@ -358,12 +432,6 @@ class _Merit:
     def evaluate(self, point: Iterate, prediction: FloatArray) -> tuple[CostEvaluation, float]:
         """The cost evaluation and the l1 dynamics defect at a trial point."""
         return self.cost(point.X, point.U, point.S), float(np.abs(point.X[1:] - prediction).sum())
-
-    def trial(self, point: Iterate, prediction: FloatArray) -> tuple[float, CostEvaluation]:
-        """``phi`` at a trial point (``inf`` where the model overflowed) and its cost evaluation."""
-        c, defect = self.evaluate(point, prediction)
-        phi = c.value + self.mu * defect
-        return (phi if np.isfinite(phi) else np.inf), c
 
     def remember(self, point: Iterate, prediction: FloatArray, y: FloatArray | None) -> None:
         """Record an iterate (for the best iterate of an unconverged stop)."""
@@ -615,37 +683,16 @@ class _Iterations:
         if not merit.history:
             merit.remember(at, lin[0], None)
         J0, D0 = merit.at(at, lin[0])
+        rule: _Acceptance
         if self.use_filter:
-            return self._filter_search(at, step, full, lin, lin_full, c, J0, D0)
-        phi0 = J0 + merit.mu * D0
-        dphi = merit.slope(step, D0)
-        phi_t, cost_t = merit.trial(full, lin_full[0])
-        if np.isfinite(phi_t) and (dphi >= 0 or phi_t <= phi0 + s.armijo * dphi):
-            merit.here = cost_t
-            return full, 1.0, lin_full, lin_full[0], None
-        if s.second_order_correction and np.isfinite(phi_t):
-            corrected = self._second_order_correction(at, full, lin, lin_full, c)
-            if corrected is not None:
-                point, soc_res = corrected
-                pred = self.predict(point.X[:-1], point.U)
-                phi_c, cost_c = merit.trial(point, pred)
-                if np.isfinite(phi_c) and phi_c <= phi0 + s.armijo * dphi:
-                    merit.here = cost_c
-                    return point, 1.0, None, pred, soc_res
-        alpha = 1.0
-        while True:
-            alpha *= 0.5
-            trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
-            pred = self.predict(trial.X[:-1], trial.U)
-            phi_t, cost_t = merit.trial(trial, pred)
-            finite = bool(np.isfinite(phi_t))
-            if finite and (phi_t <= phi0 + s.armijo * alpha * dphi or alpha <= s.min_alpha):
-                merit.here = cost_t
-                return trial, alpha, None, pred, None
-            if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
-                return at, 0.0, lin, lin[0], None
+            if self.theta_max is None:
+                self.theta_max = 1e4 * max(1.0, D0)
+            rule = _FilterRule(self.filter, J0, D0, merit.slope(step, 0.0), self.theta_max, s.armijo)
+        else:
+            rule = _ArmijoRule(J0 + merit.mu * D0, merit.slope(step, D0), merit.mu, s.armijo)
+        return self._backtrack(at, step, full, lin, lin_full, c, rule)
 
-    def _filter_search(
+    def _backtrack(
         self,
         at: Iterate,
         step: Iterate,
@@ -653,55 +700,30 @@ class _Iterations:
         lin: Linearization,
         lin_full: Linearization,
         c: FloatArray,
-        J0: float,
-        D0: float,
+        rule: _Acceptance,
     ) -> tuple[Iterate, float, Linearization | None, FloatArray, QPResult | None]:
-        """The filter line search (Wachter and Biegler 2006, without the restoration phase).
+        """The full step, then the second-order correction, then halving down to ``min_alpha``.
 
-        With ``theta`` the l1 dynamics defect and ``J`` the cost: a trial point must not be
-        dominated by the filter; if the step descends the cost enough relative to
-        ``theta`` (the switching condition) it must satisfy Armijo on ``J``, otherwise
-        reduce ``theta`` or ``J`` by a margin of ``theta``, and the current pair then
-        enters the filter.  Backtracking halves the step down to ``min_alpha`` (taken then).
+        ``rule`` decides which trial point is accepted; at ``min_alpha`` a finite trial point
+        is taken regardless.
         """
         s, merit = self.settings, self.merit
-        g_theta, g_phi, delta, s_theta, s_phi = 1e-5, 1e-5, 1.0, 1.1, 2.3
-        if self.theta_max is None:
-            self.theta_max = 1e4 * max(1.0, D0)
-        theta_max = self.theta_max
-        dJ = merit.slope(step, 0.0)  # directional derivative of the cost alone
-
-        def acceptable(J: float, D: float, alpha: float) -> tuple[bool, bool]:
-            """(accepted, f-type) for the pair ``(J, D)`` at step fraction ``alpha``."""
-            if not (np.isfinite(J) and np.isfinite(D)) or D > theta_max:
-                return False, False
-            for Df, Jf in self.filter:
-                if not (D < (1.0 - g_theta) * Df or J < Jf - g_phi * Df):
-                    return False, False
-            switching = dJ < 0 and alpha * (-dJ) ** s_phi > delta * D0**s_theta
-            if switching:
-                return J <= J0 + s.armijo * alpha * dJ, True
-            return D <= (1.0 - g_theta) * D0 or J <= J0 - g_phi * D0, False
-
-        def take(point: Iterate, alpha: float, f_type: bool, cost: CostEvaluation) -> None:
-            if not f_type:
-                self.filter.append((D0, J0))
-            merit.here = cost
-
         cost_t, D_t = merit.evaluate(full, lin_full[0])
-        ok, f_type = acceptable(cost_t.value, D_t, 1.0)
+        ok, f_type = rule.accepts(cost_t.value, D_t, 1.0, True)
         if ok:
-            take(full, 1.0, f_type, cost_t)
+            rule.taken(f_type)
+            merit.here = cost_t
             return full, 1.0, lin_full, lin_full[0], None
-        if s.second_order_correction and np.isfinite(cost_t.value) and D_t >= D0:
+        if s.second_order_correction and rule.corrects(cost_t.value, D_t):
             corrected = self._second_order_correction(at, full, lin, lin_full, c)
             if corrected is not None:
                 point, soc_res = corrected
                 pred = self.predict(point.X[:-1], point.U)
                 cost_c, D_c = merit.evaluate(point, pred)
-                ok, f_type = acceptable(cost_c.value, D_c, 1.0)
+                ok, f_type = rule.accepts(cost_c.value, D_c, 1.0, False)
                 if ok:
-                    take(point, 1.0, f_type, cost_c)
+                    rule.taken(f_type)
+                    merit.here = cost_c
                     return point, 1.0, None, pred, soc_res
         alpha = 1.0
         while True:
@@ -709,12 +731,13 @@ class _Iterations:
             trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
             pred = self.predict(trial.X[:-1], trial.U)
             cost_t, D_t = merit.evaluate(trial, pred)
-            finite = bool(np.isfinite(cost_t.value) and np.isfinite(D_t))
-            ok, f_type = acceptable(cost_t.value, D_t, alpha)
+            finite = bool(np.isfinite(cost_t.value + merit.mu * D_t))
+            ok, f_type = rule.accepts(cost_t.value, D_t, alpha, False)
             if ok or (finite and alpha <= s.min_alpha):
-                take(trial, alpha, f_type and ok, cost_t)
+                rule.taken(f_type and ok)
+                merit.here = cost_t
                 return trial, alpha, None, pred, None
-            if not finite and alpha <= s.min_alpha:
+            if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
                 return at, 0.0, lin, lin[0], None
 
     def _second_order_correction(
