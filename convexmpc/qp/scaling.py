@@ -17,6 +17,7 @@ so a variable of order 10^4 next to one of order 1 no longer decides them alone.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -103,7 +104,7 @@ class ScaledBackend:
 
     def __init__(
         self,
-        make: object,
+        make: Callable[[sp.csc_matrix, FloatArray, sp.csc_matrix, FloatArray, FloatArray], Backend],
         P: sp.csc_matrix,
         q: FloatArray,
         A: sp.csc_matrix,
@@ -123,7 +124,7 @@ class ScaledBackend:
         As = A.copy()
         As.data = A.data * self._af
         ls, us = _scale_bounds(self.e, l), _scale_bounds(self.e, u)
-        self._inner: Backend = make(Ps, self.d * q, As, ls, us)  # type: ignore[operator]
+        self._inner: Backend = make(Ps, self.d * q, As, ls, us)
         self.n, self.m = self._inner.n, self._inner.m
 
     @property
