@@ -223,32 +223,64 @@ def test_max_time_stops_with_the_best_iterate_and_warns_once() -> None:
         ctrl.step(x0, xr, ur)
 
 
-def test_cstr_closed_loop_with_exact_hessian_and_filter_matches_ipopt() -> None:
-    """Both crossings of the unstable band: every step converges within 15 QPs, the loop is Ipopt's."""
+@pytest.mark.parametrize(("hessian", "max_qps"), [("exact", 15), ("gauss-newton", 20)])
+def test_cstr_closed_loop_with_the_filter_matches_ipopt(hessian, max_qps) -> None:
+    """Both crossings of the unstable band: every step converges, the loop is Ipopt's.
+
+    The filter is the default line search; with Gauss-Newton this is NLMPC's default SQP,
+    which takes 18 QPs on the step after the jump to 390 K (linear convergence) and at most
+    15 on every other step.
+    """
     pytest.importorskip("casadi")
     from nlp_oracle import NLPOracle, closed_loop
     from plants_for_tests import cstr_casadi_ode
 
-    m, ctrl = _cstr_controller(hessian="exact", globalization="filter")
+    m, ctrl = _cstr_controller(hessian=hessian)
+    assert ctrl.sqp_settings.globalization == "filter"
     orc = NLPOracle.for_controller(ctrl, cstr_casadi_ode())
     x0 = np.array([0.877, 324.5])
     refs = [cstr_steady_state(324.5)] * 3 + [cstr_steady_state(390.0)] * 20 + [cstr_steady_state(324.5)] * 20
     loop = closed_loop(orc, m, x0, refs)
     x = x0
+    above_15 = 0
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConvergenceWarning)
         for k, (xr, ur) in enumerate(refs):
             sol = ctrl.step(x, xr, ur)
             assert sol.status is SolveStatus.SOLVED, (k, sol.status)
-            assert sol.sqp_iterations <= 15, (k, sol.sqp_iterations)
+            assert sol.sqp_iterations <= max_qps, (k, sol.sqp_iterations)
+            above_15 += sol.sqp_iterations > 15
             assert abs(sol.u[0] - loop.u[k][0]) <= 1e-2, k
             x = m.step(x, sol.u)
             assert abs(x[1] - loop.x[k + 1][1]) <= 1e-3, k
+    assert above_15 <= 1
 
 
 def test_filter_setting_is_checked() -> None:
     with pytest.raises(ConfigurationError, match="globalization"):
         SQPSettings(globalization="trust-region")
+    with pytest.raises(ConfigurationError, match="globalization"):
+        SQPSettings(globalization=None)  # type: ignore[arg-type]
+
+
+def test_merit_line_search_stops_honestly_where_the_filter_converges() -> None:
+    """Gauss-Newton after the jump to 390 K, warm-started at 324.5 K: the merit function crawls, the filter does not."""
+    statuses = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for name in ("merit", "filter"):
+            m, ctrl = _cstr_controller(globalization=name, max_iter=60)
+            x = np.array([0.877, 324.5])
+            seen = []
+            for T_ref in (324.5, 324.5, 324.5, 390.0):
+                xr, ur = cstr_steady_state(T_ref)
+                sol = ctrl.step(x, xr, ur)
+                seen.append((sol.status, sol.sqp_iterations))
+                x = m.step(x, sol.u)
+            statuses[name] = seen
+    assert statuses["merit"][-1][0] is SolveStatus.MAX_ITER
+    assert statuses["filter"][-1][0] is SolveStatus.SOLVED
+    assert statuses["filter"][-1][1] <= 20
 
 
 @pytest.mark.parametrize("hessian", ["gauss-newton", "exact"])

@@ -248,9 +248,9 @@ class NLMPC(SQPController):
     both choices take one QP per step at the median (mean 1.12 Gauss-Newton, 1.05 exact;
     the plans agree to 6e-8 m), and a step with the exact Hessian costs about 1.5 times
     as much (its second derivatives and the per-stage eigenvalue clipping).  For a model
-    with strong curvature (exponential kinetics, far set-point moves) pass
-    ``sqp=SQPSettings(hessian="exact")`` (with the filter line search it then uses): on the
-    CSTR of the tests Gauss-Newton stops at the iteration cap on the two steps after the
-    set-point changes, the exact Hessian takes at most 12 QPs on every step and its closed
-    loop equals Ipopt's to 3e-10 K.  See ``docs/how-to/sqp.md``.
+    with strong curvature (exponential kinetics, far set-point moves) consider
+    ``sqp=SQPSettings(hessian="exact")``: on the CSTR of the tests, with the default filter
+    line search, Gauss-Newton takes up to 19 QPs on the step after a set-point change and
+    the exact Hessian at most 12; both closed loops equal Ipopt's to 1e-9 K.  See
+    ``docs/how-to/sqp.md``.
     """

@@ -63,8 +63,8 @@ class NNMPC(SQPController):
     The default QP Hessian is ``"exact"`` (the network's analytic second derivatives,
     convexified per stage, with the filter line search): on the fine plant over the paper's
     schedule it takes 1.40 QPs per step on average (p99 3, max 22, none at the cap) where
-    Gauss-Newton with the merit line search takes 3.04 (p99 31, max 198, 2 steps at the
-    cap); the curvature of the network's SiLU layers is what
+    Gauss-Newton takes 3.04 with the merit line search (p99 31, max 198, 2 steps at the
+    cap) and worse with the filter (18 steps at the cap); the curvature of the network's SiLU layers is what
     Gauss-Newton leaves out.  See ``docs/how-to/sqp.md``.
     """
 

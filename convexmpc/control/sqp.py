@@ -105,7 +105,7 @@ class SQPSettings:
         confirm a small step.  On the paper's benchmark the first input is then within
         ~2e-6 m³/h of a solve to 1e-10 (measured over 800 closed-loop states).
     line_search : bool
-        Backtracking on the l1 merit function; off means full steps.
+        Backtracking line search (the acceptance test of ``globalization``); off means full steps.
     armijo : float
         Sufficient-decrease constant of the line search.
     min_alpha : float
@@ -125,13 +125,12 @@ class SQPSettings:
         Seconds per control step: no QP is started that the slowest iteration so far would
         take past it; the step then returns the best iterate with status ``MAX_TIME``.
         The first QP is always solved.  None: no budget.
-    globalization : {"merit", "filter"} or None
-        The line search's acceptance test: sufficient decrease of the l1 merit function
-        (``"merit"``), or the filter of Wachter and Biegler (``"filter"``: a step is taken when
-        it reduces the cost or the dynamics defect enough and no earlier pair of the two
-        dominates it), which accepts more full steps where the dynamics are strongly curved.
-        None (the default): ``"filter"`` with the exact Hessian, ``"merit"`` with
-        Gauss-Newton -- the pairs measured best (``docs/how-to/sqp.md``).
+    globalization : {"filter", "merit"}
+        The line search's acceptance test: the filter of Wachter and Biegler (``"filter"``,
+        the default: a step is taken when it reduces the cost or the dynamics defect enough
+        and no earlier pair of the two dominates it), which accepts more full steps where the
+        dynamics are strongly curved, or sufficient decrease of the l1 merit function
+        (``"merit"``).  Measured in ``docs/how-to/sqp.md``.
     """
 
     max_iter: int = 100
@@ -145,7 +144,7 @@ class SQPSettings:
     hessian: HessianChoice | None = None
     second_order_correction: bool = True
     max_time: float | None = None
-    globalization: Globalization | None = None
+    globalization: Globalization = "filter"
 
     def __post_init__(self) -> None:
         """Check the fields; an error names the field and what it expects."""
@@ -164,8 +163,8 @@ class SQPSettings:
             raise ConfigurationError(f"hessian: expected 'gauss-newton', 'exact' or None, got {self.hessian!r}")
         if self.max_time is not None and (not _is_real(self.max_time) or not (self.max_time > 0 and np.isfinite(self.max_time))):
             raise ConfigurationError(f"max_time: expected a finite positive number of seconds or None, got {self.max_time!r}")
-        if self.globalization not in (None, "merit", "filter"):
-            raise ConfigurationError(f"globalization: expected 'merit', 'filter' or None, got {self.globalization!r}")
+        if self.globalization not in ("filter", "merit"):
+            raise ConfigurationError(f"globalization: expected 'filter' or 'merit', got {self.globalization!r}")
         for name in ("line_search", "second_order_correction"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigurationError(f"{name}: expected True or False, got {getattr(self, name)!r}")
@@ -525,7 +524,7 @@ class _Iterations:
         self.merit = _Merit(cost, settings)
         self.filter: list[tuple[float, float]] = []  # (defect, cost) pairs of the filter line search
         self.theta_max: float | None = None
-        self.use_filter = settings.globalization == "filter" or (settings.globalization is None and hessian is not None)
+        self.use_filter = settings.globalization == "filter"
         self.n_qp = 0
         self.total_iter = 0
         self.total_time = 0.0
