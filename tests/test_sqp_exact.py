@@ -325,3 +325,26 @@ def test_tank_far_cold_start_both_hessians_agree() -> None:
         assert sol.status is SolveStatus.SOLVED
         plans.append(sol.U)
     np.testing.assert_allclose(plans[1], plans[0], atol=1e-6)
+
+
+def test_exact_hessian_after_set_weights_equals_a_rebuild() -> None:
+    """The convexification uses the new stage weights after ``set_weights`` (not those of the first step).
+
+    On the CSTR across the unstable band the clipping is active, so the clipped blocks
+    depend on the weights.
+    """
+    m = cstr()
+    x0 = np.array([0.877, 324.5])
+    xr, ur = cstr_steady_state(390.0)
+    settings = SQPSettings(hessian="exact", max_iter=4)
+    Q1, Q2 = np.eye(2), np.diag([20.0, 0.2])
+    updated = NLMPC(m, horizon=20, Q=Q1, R=[[0.01]], P=10 * Q1, sqp=settings)
+    rebuilt = NLMPC(m, horizon=20, Q=Q2, R=[[0.5]], P=10 * Q1, sqp=settings)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        updated.step(x0, xr, ur)
+        updated.set_weights(Q=Q2, R=[[0.5]])
+        updated.reset()
+        a, b = updated.step(x0, xr, ur), rebuilt.step(x0, xr, ur)
+    np.testing.assert_allclose(updated.qp.data().P.toarray(), rebuilt.qp.data().P.toarray(), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(a.U, b.U, rtol=1e-9, atol=1e-9)

@@ -284,6 +284,7 @@ class SparseMPCQP:
         lay = self.layout
         object.__setattr__(lay, "problem", problem)
         self._stage_weights()
+        self._curv_base = None  # the stage weights of set_curvature changed with the problem
         self._Px = lay.cost_data(self._P_terminal, with_prev=self._with_prev)
         self._Px_dirty = True
         x0 = self._l[: problem.nx].copy()
