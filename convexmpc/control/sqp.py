@@ -372,7 +372,9 @@ class _FilterRule:
 
     g_theta, g_phi, delta, s_theta, s_phi = 1e-5, 1e-5, 1.0, 1.1, 2.3
 
-    def __init__(self, pairs: list[tuple[float, float]], J0: float, D0: float, dJ: float, theta_max: float, armijo: float) -> None:
+    def __init__(
+        self, pairs: list[tuple[float, float]], J0: float, D0: float, dJ: float, theta_max: float, armijo: float
+    ) -> None:
         self.pairs, self.J0, self.D0, self.dJ = pairs, J0, D0, dJ
         self.theta_max, self.armijo = theta_max, armijo
 
