@@ -176,5 +176,10 @@ def test_backend_option_persistence_and_the_auto_rule(tmp_path: Any) -> None:
     assert choose_backend(LMPC(TANK).problem) == "daqp"  # the tank: 10 inputs and 20 slacks
     assert choose_backend(LMPC(TANK, 40).problem) == "osqp"
     assert isinstance(LMPC(TANK, backend="auto").qp, CondensedMPCQP)
+    # new dynamics every step or SQP iteration: the sparse form, whatever the size
+    assert choose_backend(LMPC(TANK).problem, time_varying=True) == "osqp"
+    for ctrl in (LTVMPC(TANK, backend="auto"), NLMPC(TANK, backend="auto")):
+        assert ctrl.config.backend == "osqp"
+        assert not isinstance(ctrl.qp, CondensedMPCQP)
     with pytest.raises(ConfigurationError, match="backend"):
         LMPC(TANK, backend="qpoases")  # type: ignore[typeddict-item]

@@ -79,7 +79,7 @@ class LTVMPC(MPCController):
         discretization: str | None = None,
         **options: Unpack[MPCOptions],
     ) -> None:
-        config = ControllerConfig.build(model, horizon, options)
+        config = ControllerConfig.build(model, horizon, options, time_varying=True)
         if relinearize not in ("state", "trajectory"):
             raise ConfigurationError(f"relinearize: expected 'state' or 'trajectory', got {relinearize!r}")
         self.relinearize: Relinearize = relinearize

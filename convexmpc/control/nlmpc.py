@@ -67,7 +67,7 @@ class SQPController(MPCController):
     default_hessian: HessianChoice = "gauss-newton"
 
     def __init__(self, model: Model, horizon: int = 5, *, sqp: SQPSettings | None = None, **options: Unpack[MPCOptions]) -> None:
-        config = ControllerConfig.build(model, horizon, options)
+        config = ControllerConfig.build(model, horizon, options, time_varying=True)
         if sqp is not None and not isinstance(sqp, SQPSettings):
             raise ConfigurationError(f"sqp: expected an SQPSettings instance or None, got {type(sqp).__name__}")
         given = sqp or SQPSettings()

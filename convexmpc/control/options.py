@@ -30,7 +30,7 @@ FloatArray = NDArray[np.float64]
 #: ``"shift"``: the previous solution shifted one stage; ``"previous"``: as it was; ``"none"``: cold.
 WarmStart = Literal["shift", "previous", "none"]
 
-#: ``"osqp"``: the sparse QP and OSQP; ``"daqp"``: the condensed QP and DAQP; ``"auto"``: by size (:func:`choose_backend`).
+#: ``"osqp"``: the sparse QP and OSQP; ``"daqp"``: the condensed QP and DAQP; ``"auto"``: :func:`choose_backend`.
 Backend = Literal["osqp", "daqp", "auto"]
 
 #: Soft state bounds unless ``soft=None`` is passed (a state outside its bounds still gets a plan).
@@ -70,7 +70,7 @@ class MPCOptions(TypedDict, total=False):
         The QP form and solver: ``"osqp"`` (default) the sparse QP (states and inputs) and
         OSQP; ``"daqp"`` the condensed QP (inputs and slacks only) and DAQP's dual active-set
         method, exact and fastest for short horizons and few states; ``"auto"`` picks one by
-        the rule of :func:`choose_backend`.
+        the rule of :func:`choose_backend` (the condensed form only for LMPC's fixed dynamics).
     x_setup : array_like or None
         The state ``(nx,)`` at which the QP is set up (its linearisation fixes OSQP's data
         scaling; LMPC's model is this linearisation).  Default: the model's
@@ -121,15 +121,20 @@ AUTO_MAX_VARIABLES = 60
 AUTO_MAX_STATES = 200
 
 
-def choose_backend(problem: MPCProblem) -> Literal["osqp", "daqp"]:
-    """The backend of ``backend="auto"``: ``"daqp"`` for small condensed QPs, else ``"osqp"``.
+def choose_backend(problem: MPCProblem, *, time_varying: bool = False) -> Literal["osqp", "daqp"]:
+    """The backend of ``backend="auto"``: ``"daqp"`` for small condensed QPs of fixed dynamics, else ``"osqp"``.
 
     The condensed QP has ``n_v = N nu + n_slack`` variables and a dense Hessian: DAQP's
-    factorisation costs ``O(n_v^3)`` whenever the dynamics or the terminal weight change
-    (every step of LTV-MPC and every SQP iteration), condensing ``O(N^2 nx^2 nu)``; the
-    sparse QP grows only linearly with ``N``.  The rule (from the scaling study in
-    ``benchmarks/README.md``): condense when ``n_v <= 60`` and ``N nx <= 200``.
+    factorisation costs ``O(n_v^3)`` whenever the dynamics or the terminal weight change,
+    condensing ``O(N^2 nx^2 nu)``; the sparse QP grows only linearly with ``N``.  The rule
+    (from the measurements in ``benchmarks/README.md``): condense when ``n_v <= 60`` and
+    ``N nx <= 200``, and only for fixed dynamics.  With dynamics that change every step or
+    SQP iteration (``time_varying``: LTV-MPC, NLMPC, NN-MPC) the condensing and the dense
+    factorisation cost more than OSQP's sparse refactorisation: 5-21 % slower on the
+    quadruple tank, 3-60 times on the chain of masses.
     """
+    if time_varying:
+        return "osqp"
     nv = problem.horizon * problem.nu + problem.n_slack
     if nv <= AUTO_MAX_VARIABLES and problem.horizon * problem.nx <= AUTO_MAX_STATES:
         return "daqp"
@@ -167,8 +172,11 @@ class ControllerConfig:
     scaling: VariableScaling | Literal["auto"] | None = None
 
     @classmethod
-    def build(cls, model: Model, horizon: int, options: MPCOptions) -> ControllerConfig:
+    def build(cls, model: Model, horizon: int, options: MPCOptions, *, time_varying: bool = False) -> ControllerConfig:
         """Check ``model`` and every option and return the configuration.
+
+        ``time_varying``: the controller writes new dynamics every step (for ``backend="auto"``,
+        :func:`choose_backend`).
 
         Raises
         ------
@@ -234,7 +242,9 @@ class ControllerConfig:
             P=None if P is None else problem.check_terminal(P),
             settings=settings or OSQPSettings(),
             warm_start=warm_start,
-            backend=("osqp" if scaling is not None else choose_backend(problem)) if backend == "auto" else backend,
+            backend=("osqp" if scaling is not None else choose_backend(problem, time_varying=time_varying))
+            if backend == "auto"
+            else backend,
             x_setup=x_setup,
             scaling=scaling,
         )
