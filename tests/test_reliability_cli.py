@@ -184,3 +184,28 @@ def test_unconverged_steps_are_counted_and_shown_beside_the_fallbacks() -> None:
     assert cells[cells.index("fallbacks") + 1] == "unconverged" and values[cells.index("unconverged")] == "3"
     (row_json,) = scenarios.results_to_json([fault])
     assert (row_json["fallbacks"], row_json["unconverged"]) == (1, 3)
+
+
+def test_a_convergence_warning_is_one_line_on_stderr(monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]) -> None:
+    """The once-per-run ConvergenceWarning of an SQP controller reads as one CLI line, not a source listing."""
+    import warnings
+
+    import convexmpc.study.cli as cli
+    from convexmpc import ConvergenceWarning
+
+    def warn_and_finish(args: object) -> int:
+        text = "NNMPC: the SQP stopped unconverged (max_iter, 100 QPs);\n  the best iterate is applied"
+        warnings.warn(text, ConvergenceWarning, stacklevel=2)
+        warnings.warn("something else", RuntimeWarning, stacklevel=2)
+        return 0
+
+    monkeypatch.setattr(cli, "_compare", warn_and_finish)
+    before = warnings.showwarning
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")  # as outside pytest (whose settings make warnings errors)
+        assert main(["compare"]) == 0
+    assert warnings.showwarning is before  # restored after the command
+    _, err = capfd.readouterr()
+    lines = err.strip().splitlines()
+    assert lines[0] == "convexmpc: warning: NNMPC: the SQP stopped unconverged (max_iter, 100 QPs); the best iterate is applied"
+    assert any("RuntimeWarning: something else" in line for line in lines[1:])  # other warnings as Python shows them

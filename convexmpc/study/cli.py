@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import platform
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from convexmpc.errors import ConfigurationError, ConvexMPCError
+from convexmpc.errors import ConfigurationError, ConvergenceWarning, ConvexMPCError
 from convexmpc.study import cli_mismatch
 from convexmpc.study.cli_checks import OneLineParser, check_count, check_days, check_seed, check_writable, install_notes
 
@@ -466,11 +468,27 @@ def _hidden(text: str) -> tuple[int, ...]:
     return sizes
 
 
+def _one_line_warning(
+    message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None, line: str | None = None
+) -> None:
+    """Show a :class:`~convexmpc.ConvergenceWarning` as one line on stderr, any other warning as Python does."""
+    if issubclass(category, ConvergenceWarning):
+        print(f"convexmpc: warning: {' '.join(str(message).split())}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``convexmpc`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
     install_notes()
+    with warnings.catch_warnings():  # restores warnings.showwarning on return
+        warnings.showwarning = _one_line_warning
+        return _run(parser, args)
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     try:
         if args.command == "compare":
             return _compare(args)
