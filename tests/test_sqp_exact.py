@@ -348,3 +348,29 @@ def test_exact_hessian_after_set_weights_equals_a_rebuild() -> None:
         a, b = updated.step(x0, xr, ur), rebuilt.step(x0, xr, ur)
     np.testing.assert_allclose(updated.qp.data().P.toarray(), rebuilt.qp.data().P.toarray(), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(a.U, b.U, rtol=1e-9, atol=1e-9)
+
+
+def test_the_psd_proof_of_the_convexification_is_sound() -> None:
+    """``_above_floor`` says True only for blocks whose eigenvalues are all above the clipping floor."""
+    from convexmpc.control.sparse_qp import _above_floor
+
+    rng = np.random.default_rng(7)
+    nx, n = 4, 6
+    seen = {True: 0, False: 0}
+    for scale in (0.01, 0.3, 1.0, 3.0):
+        for _ in range(200):
+            G = rng.standard_normal((5, n, n))
+            M = np.eye(n) + scale * (G + np.swapaxes(G, -1, -2))
+            M[0, :nx, :] = 0.0
+            M[0, :, :nx] = 0.0
+            ok = _above_floor(M, nx)
+            lam = np.concatenate([np.linalg.eigvalsh(M[1:]).ravel(), np.linalg.eigvalsh(M[0, nx:, nx:])])
+            floor = 1e-8 * max(1.0, float(np.abs(lam).max()))
+            if ok:
+                assert lam.min() > floor
+            else:
+                assert lam.min() < 1e-7 * max(1.0, float(np.abs(M).sum(axis=-1).max()))
+            seen[ok] += 1
+    assert seen[True] > 50 and seen[False] > 50  # both answers exercised
+    # diagonally dominant blocks are proved by the discs alone (no factorisation needed)
+    assert _above_floor(np.broadcast_to(np.diag([2.0, 2, 2, 2, 0.01, 0.01]), (5, n, n)).copy(), nx)

@@ -557,11 +557,19 @@ def _above_floor(M: FloatArray, nx: int) -> bool:
     """Whether every stage block is positive definite beyond the clipping floor (no eigh needed).
 
     The floor of :meth:`SparseMPCQP.set_curvature` is ``1e-8 max(1, |lambda|_max)``; the
-    largest absolute row sum bounds ``|lambda|_max``, so a Cholesky factorisation of each
-    block shifted by that bound's floor proves that clipping would leave the block as it is.
-    Stage 0 is tested on its input block only.
+    largest absolute row sum bounds ``|lambda|_max``, so a block whose smallest eigenvalue
+    provably exceeds that bound's floor is left as it is by the clipping.  The proof is
+    Gershgorin's discs (every eigenvalue is at least ``min_i M_ii - sum_{j != i} |M_ij|``),
+    else a Cholesky factorisation of the block shifted by the floor.  Stage 0 is tested on
+    its input block only.
     """
-    shift = 1e-8 * np.maximum(1.0, np.abs(M).sum(axis=-1).max(axis=-1))
+    absM = np.abs(M)
+    rows = absM.sum(axis=-1)
+    shift = 1e-8 * np.maximum(1.0, rows.max(axis=-1))
+    diag = np.diagonal(M, axis1=-2, axis2=-1)
+    disc = diag + np.abs(diag) - rows  # M_ii - sum_{j != i} |M_ij|
+    if (disc[1:] > shift[1:, None]).all() and (disc[0, nx:] > shift[0]).all():
+        return True
     eye = np.eye(M.shape[-1])
     try:
         np.linalg.cholesky(M[1:] - shift[1:, None, None] * eye)
