@@ -123,8 +123,8 @@ class SparseMPCQP:
         self.layout = layout = SparseLayout.build(problem, curvature=curvature)
         self._Pc: FloatArray | None = None  # convexified curvature, added to the cost matrix's values
         self._qc: FloatArray | None = None  # and its linear term
-        self._curv_base: FloatArray | None = None  # diag(C^T Q C, R), built on first use
-        self._curv_dst = self._curv_src = np.zeros(0, dtype=np.intp)
+        #: where set_curvature's stage blocks go in the cost matrix's values (empty without curvature)
+        self._curv_dst, self._curv_src = _curvature_scatter(layout) if curvature else (np.zeros(0, np.intp), np.zeros(0, np.intp))
         nx, nu, N = problem.nx, problem.nu, problem.horizon
         self._Ax = layout.A_pattern.data.copy()
         layout.write_dynamics(self._Ax, A, B)
@@ -184,6 +184,11 @@ class SparseMPCQP:
         pr = self.problem
         #: -C^T Q as it multiplies an output reference in q (Q itself when every state is tracked)
         self._Wq = pr.Q if pr.identity_outputs else pr.Q @ pr.C
+        #: the stage cost block diag(C^T Q C, R) that set_curvature convexifies the curvature against
+        n = pr.nx + pr.nu
+        self._stage_block = np.zeros((n, n))
+        self._stage_block[: pr.nx, : pr.nx] = pr.state_weight
+        self._stage_block[pr.nx :, pr.nx :] = pr.R
 
     # ---- what a step writes --------------------------------------------------------------
     @property
@@ -284,7 +289,6 @@ class SparseMPCQP:
         lay = self.layout
         object.__setattr__(lay, "problem", problem)
         self._stage_weights()
-        self._curv_base = None  # the stage weights of set_curvature changed with the problem
         self._Px = lay.cost_data(self._P_terminal, with_prev=self._with_prev)
         self._Px_dirty = True
         x0 = self._l[: problem.nx].copy()
@@ -362,24 +366,6 @@ class SparseMPCQP:
     def _q_sent(self) -> FloatArray:
         return self._q if self._qc is None else self._q + self._qc
 
-    def _curvature_maps(self) -> tuple[FloatArray, IntArray, IntArray]:
-        """The stage cost block ``diag(C^T Q C, R)`` and where each stage block's entries go in P."""
-        pr, lay = self.problem, self.layout
-        nx, nu, N = pr.nx, pr.nu, pr.horizon
-        n = nx + nu
-        base = np.zeros((n, n))
-        base[:nx, :nx] = pr.state_weight
-        base[nx:, nx:] = pr.R
-        flat = np.arange(N * n * n).reshape(N, n, n)
-        tx, tu = lay.triu_x, lay.triu_u
-        src = [flat[:, :nx, :nx][:, tx[0], tx[1]], flat[:, nx:, nx:][:, tu[0], tu[1]], flat[:, :nx, nx:]]
-        dst = [lay.Q_idx, lay.R_idx, lay.XU_idx]
-        return (
-            base,
-            np.concatenate([np.asarray(a).reshape(-1) for a in dst]).astype(np.intp),
-            np.concatenate([a.reshape(-1) for a in src]).astype(np.intp),
-        )
-
     def set_curvature(self, H: FloatArray, z_bar: FloatArray) -> FloatArray:
         r"""Add the stage Hessians ``H`` of the dynamics' Lagrangian around ``z_bar``, convexified.
 
@@ -395,9 +381,7 @@ class SparseMPCQP:
         pr = self.problem
         lay = self.layout
         nx = pr.nx
-        if self._curv_base is None:
-            self._curv_base, self._curv_dst, self._curv_src = self._curvature_maps()
-        base = self._curv_base
+        base = self._stage_block
         M = base + H
         M[0, :nx, :] = 0.0
         M[0, :, :nx] = 0.0
@@ -551,6 +535,20 @@ class SparseMPCQP:
             states=states,
             inputs=y[off + (N + 1) * nx : off + (N + 1) * nx + N * nu].reshape(N, nu).copy(),
         )
+
+
+def _curvature_scatter(lay: SparseLayout) -> tuple[IntArray, IntArray]:
+    """Positions in P's values (``dst``) of the entries of the ``(N, nx+nu, nx+nu)`` stage blocks taken (``src``, flat)."""
+    nx, nu, N = lay.nx, lay.nu, lay.horizon
+    n = nx + nu
+    flat = np.arange(N * n * n).reshape(N, n, n)
+    tx, tu = lay.triu_x, lay.triu_u
+    src = [flat[:, :nx, :nx][:, tx[0], tx[1]], flat[:, nx:, nx:][:, tu[0], tu[1]], flat[:, :nx, nx:]]
+    dst = [lay.Q_idx, lay.R_idx, lay.XU_idx]
+    return (
+        np.concatenate([np.asarray(a).reshape(-1) for a in dst]).astype(np.intp),
+        np.concatenate([a.reshape(-1) for a in src]).astype(np.intp),
+    )
 
 
 def _above_floor(M: FloatArray, nx: int) -> bool:
