@@ -18,6 +18,7 @@ so a variable of order 10^4 next to one of order 1 no longer decides them alone.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Protocol
 
 import numpy as np
@@ -161,13 +162,4 @@ class ScaledBackend:
     def solve(self) -> QPResult:
         """Solve the scaled QP and return the unscaled solution and multipliers."""
         r = self._inner.solve()
-        return QPResult(
-            x=r.x * self.d,
-            y=r.y * self.e,
-            status=r.status,
-            iterations=r.iterations,
-            solve_time=r.solve_time,
-            objective=r.objective,
-            polished=r.polished,
-            refined=r.refined,
-        )
+        return replace(r, x=r.x * self.d, y=r.y * self.e)
