@@ -185,16 +185,24 @@ class NetworkModel:
             raise NotFiniteError("x, u: expected finite states and inputs, got NaN or inf")
         return v, batch
 
-    def _forward(self, v: FloatArray, need_slopes: bool) -> tuple[FloatArray, list[FloatArray]]:
+    def _hidden(self, v: FloatArray) -> tuple[list[FloatArray], list[FloatArray], FloatArray]:
+        """Pre-activations ``z_l`` and sigmoids ``sigmoid(z_l)`` of the hidden (SiLU) layers, and the last one's output."""
+        zs: list[FloatArray] = []
+        sig: list[FloatArray] = []
         h = v
-        slopes: list[FloatArray] = []
-        last = len(self._wt) - 1
-        for i in range(last):
-            z = h @ self._wt[i] + self._b[i]
+        for i in range(len(self._wt) - 1):
+            z = h @ self._wt[i]
+            z += self._b[i]
             s = expit(z)
             h = z * s
-            if need_slopes:
-                slopes.append(s * (1.0 + z * (1.0 - s)))
+            zs.append(z)
+            sig.append(s)
+        return zs, sig, h
+
+    def _forward(self, v: FloatArray, need_slopes: bool) -> tuple[FloatArray, list[FloatArray]]:
+        zs, sig, h = self._hidden(v)
+        slopes = [s * (1.0 + z * (1.0 - s)) for z, s in zip(zs, sig, strict=True)] if need_slopes else []
+        last = len(self._wt) - 1
         y = h @ self._wt[last] + self._b[last]
         if self.residual:
             y += v[:, self._nu :]
@@ -239,19 +247,15 @@ class NetworkModel:
         v, batch = self._inputs(x, u)
         nx, nu = self._nx, self._nu
         wa = np.broadcast_to(np.asarray(w, dtype=np.float64), (*batch, nx)).reshape(-1, nx)
-        wt, b, ws = self._wt, self._b, self._w
-        last = len(wt) - 1
+        ws = self._w
+        last = len(ws) - 1
         d1: list[FloatArray] = []  # silu'(z_l)
         d2: list[FloatArray] = []  # silu''(z_l) = s (1 - s) (2 + z - 2 silu(z))
-        h = v
-        for i in range(last):
-            z = h @ wt[i]
-            z += b[i]
-            s = expit(z)
+        zs, sig, _ = self._hidden(v)
+        for z, s in zip(zs, sig, strict=True):
             ds = s - s * s
-            h = z * s
             d1.append(s + z * ds)
-            t = z - 2.0 * h
+            t = z - 2.0 * (z * s)
             t += 2.0
             t *= ds
             d2.append(t)
