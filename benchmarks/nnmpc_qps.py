@@ -32,8 +32,9 @@ from plants import QuadrupleTank
 class _Counting:
     """A controller that records the SQP iterations (QPs) of every step of the one it wraps."""
 
-    def __init__(self, inner: Any, sqp: NNMPC) -> None:
-        self.inner, self.sqp, self.qps = inner, sqp, []
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.qps: list[int] = []
 
     def step(self, *args: Any, **kwargs: Any) -> Solution:
         sol = self.inner.step(*args, **kwargs)
@@ -49,18 +50,17 @@ def run(plant_key: str, hessian: str, offset_free: bool) -> str:
     network = prediction_model("nnmpc", plant_key)
     ctrl = NNMPC(network, sqp=SQPSettings(hessian=hessian))  # type: ignore[arg-type]
     wrapped: Any = OffsetFreeMPC(ctrl, controlled=SETPOINT_LEVELS) if offset_free else ctrl
-    counting = _Counting(wrapped, ctrl)
+    counting = _Counting(wrapped)
     schedule = paper_schedule(QuadrupleTank())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         traj = simulate(plant, counting, schedule, PAPER_X0)  # type: ignore[arg-type]
     q = np.asarray(counting.qps)
-    cap = ctrl.sqp_settings.max_iter
     statuses = collections.Counter(s.value for s in traj.status)
     sse = steady_state_error(traj, schedule)
     return (
         f"{plant_key:6s} {'+OF' if offset_free else '   '} {hessian:12s} QPs median {np.median(q):.0f} mean {q.mean():.2f} "
-        f"p99 {np.percentile(q, 99):.1f} max {q.max()}; at the cap {int((q >= cap).sum())}; statuses {dict(statuses)}; "
+        f"p99 {np.percentile(q, 99):.1f} max {q.max()}; at the cap {statuses.get('max_iter', 0)}; statuses {dict(statuses)}; "
         f"step median {1e3 * np.median(traj.step_time):.2f} ms, mean {1e3 * traj.step_time.mean():.2f} ms; "
         f"sse {sse.sse_mm:.3f} mm"
     )
