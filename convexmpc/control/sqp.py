@@ -413,13 +413,20 @@ class _Merit:
         self.cost, self.settings = cost, settings
         self.mu = 0.0
         self.here: CostEvaluation | None = None  # cost and gradients at the iterate
+        self.here_defect: float | None = None  # and its l1 defect
         self.history: list[tuple[float, float, Iterate, FloatArray | None]] = []  # (J, l1 defect, point, multipliers)
 
     def at(self, point: Iterate, prediction: FloatArray) -> tuple[float, float]:
         """The cost ``J`` and the l1 defect at ``point`` (``prediction`` = ``f + d`` there)."""
         if self.here is None:
             self.here = self.cost(point.X, point.U, point.S)
-        return self.here.value, float(np.abs(point.X[1:] - prediction).sum())
+        if self.here_defect is None:
+            self.here_defect = float(np.abs(point.X[1:] - prediction).sum())
+        return self.here.value, self.here_defect
+
+    def move(self, cost: CostEvaluation, defect: float) -> None:
+        """The line search took a trial point: its cost evaluation and l1 defect are the iterate's."""
+        self.here, self.here_defect = cost, defect
 
     def slope(self, step: Iterate, defect0: float) -> float:
         """The directional derivative of ``phi`` along the QP step (valid for the QP's direction)."""
@@ -678,7 +685,8 @@ class _Iterations:
         merit = self.merit
         full = Iterate(at.X + step.X, at.U + step.U, at.S + step.S)
         lin_full = self.linearize(full.X[:-1], full.U)
-        if not s.line_search:
+        if not s.line_search:  # the full step, unevaluated: at() evaluates the new iterate when asked
+            merit.here = merit.here_defect = None
             return full, 1.0, lin_full, lin_full[0], None
         merit.mu = max(merit.mu, 1.5 * float(np.abs(y).max(initial=0.0)) + 1e-6)
         if not merit.history:
@@ -713,7 +721,7 @@ class _Iterations:
         ok, f_type = rule.accepts(cost_t.value, D_t, 1.0, True)
         if ok:
             rule.taken(f_type)
-            merit.here = cost_t
+            merit.move(cost_t, D_t)
             return full, 1.0, lin_full, lin_full[0], None
         if s.second_order_correction and rule.corrects(cost_t.value, D_t):
             corrected = self._second_order_correction(at, full, lin, lin_full, c)
@@ -724,7 +732,7 @@ class _Iterations:
                 ok, f_type = rule.accepts(cost_c.value, D_c, 1.0, False)
                 if ok:
                     rule.taken(f_type)
-                    merit.here = cost_c
+                    merit.move(cost_c, D_c)
                     return point, 1.0, None, pred, soc_res
         alpha = 1.0
         while True:
@@ -736,7 +744,7 @@ class _Iterations:
             ok, f_type = rule.accepts(cost_t.value, D_t, alpha, False)
             if ok or (finite and alpha <= s.min_alpha):
                 rule.taken(f_type and ok)
-                merit.here = cost_t
+                merit.move(cost_t, D_t)
                 return trial, alpha, None, pred, None
             if not finite and alpha <= s.min_alpha:  # no finite point along the step: stay
                 return at, 0.0, lin, lin[0], None
