@@ -265,3 +265,8 @@ def test_compare_out_refuses_a_folder_with_results_but_no_report(tmp_path) -> No
     (tmp_path / "results.json").write_text("{}\n")
     assert main(["compare", "--controllers", "lmpc", "--plant", "torricelli", "--out", str(tmp_path)]) == 2
     assert (tmp_path / "results.json").read_text() == "{}\n"
+
+
+def test_bad_worker_count_exit_code(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["compare", *FAST, "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err

@@ -17,9 +17,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
 
+from convexmpc.errors import ConfigurationError
 from convexmpc.processes import process_pool
 from convexmpc.study.cli import main
 from nn.dataset import generate_dataset, load_dataset
@@ -214,3 +216,27 @@ def test_fault_suite_on_worker_processes_gives_the_serial_results() -> None:
     assert [(r.scenario, r.sse_mm, r.fallbacks, r.unconverged) for r in parallel] == [
         (r.scenario, r.sse_mm, r.fallbacks, r.unconverged) for r in serial
     ]
+
+
+def test_comparison_on_worker_processes_gives_the_serial_trajectories() -> None:
+    from convexmpc.study.benchmark import schedule_from_levels
+    from convexmpc.study.compare import run_comparison
+    from convexmpc.study.registry import prediction_model
+
+    schedule = schedule_from_levels(prediction_model(), [(600.0, 0.65, 0.65), (1200.0, 0.5, 0.75)])
+    args = (["lmpc", "nlmpc", "ltv"], "paper")
+    _, _, serial = run_comparison(*args, schedule=schedule)
+    _, _, parallel = run_comparison(*args, schedule=schedule, workers=2)
+    assert [r.name for r in parallel] == [r.name for r in serial] == ["LMPC", "NLMPC", "LTV-MPC"]
+    for s, p in zip(serial, parallel, strict=True):
+        assert np.array_equal(p.trajectory.x, s.trajectory.x)  # the fine plant copied per worker: bit for bit
+        assert np.array_equal(p.trajectory.u, s.trajectory.u)
+        assert p.error.sse_mm == s.error.sse_mm
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_comparison_refuses_a_bad_worker_count(workers: object) -> None:
+    from convexmpc.study.compare import run_comparison
+
+    with pytest.raises(ConfigurationError, match="workers"):
+        run_comparison(["lmpc"], "torricelli", workers=workers)  # type: ignore[arg-type]

@@ -70,6 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="NN-MPC's network (default: the one shipped for the plant, else the rig's); refused if identified on another plant",
     )
     cmp_.add_argument("--noise", action="store_true", help="switch the fine plant's level-sensor noise and quantisation on")
+    cmp_.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local processes running the controllers' closed loops side by side (default 1: one after another); the "
+        "errors are the same, but parallel loops share the cores, so their step times are not comparable",
+    )
     cmp_.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     cmp_.add_argument(
         "--out", metavar="DIR", help="also write results.json, per-controller trajectory CSVs, Figures 2-5 and report.md to DIR"
@@ -233,6 +240,7 @@ def _compare(args: argparse.Namespace) -> int:
     keys = _names("controllers", args.controllers)
     check_count("--horizon", args.horizon)
     check_seed("--seed", args.seed)
+    check_count("--workers", args.workers)
     _refuse_existing("--json", args.json, args.force)
     check_writable("--json", args.json)
     check_writable("--out", args.out, folder=True)
@@ -256,6 +264,7 @@ def _compare(args: argparse.Namespace) -> int:
         progress=args.progress,
         schedule=schedule_in,
         network=args.network,
+        workers=args.workers,
     )
     plant_desc = f"{plant_label(args.plant)}{' (sensor noise on)' if args.noise else ''}"
     sched_desc = SCHEDULES[args.schedule][0]
@@ -273,6 +282,7 @@ def _compare(args: argparse.Namespace) -> int:
         "noise": args.noise,
         "seed": args.seed,
         "horizon": args.horizon,
+        "workers": args.workers,
         "duration_s": schedule.duration,
         "python": platform.python_version(),
         "controllers": {r.name: result_to_json(r) for r in results},

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 from convexmpc.errors import ConfigurationError
 from convexmpc.model.protocol import Model, Plant
+from convexmpc.processes import process_pool
 from convexmpc.sim.closed_loop import Trajectory, simulate
 from convexmpc.sim.metrics import TimingStats, TrackingError, steady_state_error, step_time_stats
 from convexmpc.sim.schedule import Schedule
@@ -44,6 +46,7 @@ def run_comparison(
     progress: bool = False,
     schedule: Schedule | None = None,
     network: str | None = None,
+    workers: int = 1,
 ) -> tuple[object, Schedule, list[ControllerResult]]:
     """Run each controller on the paper's schedule (or ``schedule``) and collect its metrics.
 
@@ -52,22 +55,89 @@ def run_comparison(
     NLMPC) and a network (NN-MPC: the one identified on ``plant_key`` when one ships, else
     the rig's, or the stem ``network``; see :func:`~convexmpc.study.registry.prediction_model`);
     the simulated plant is ``plant_key``.
+
+    With ``workers`` > 1 the closed loops run side by side in that many local processes
+    that die with this one (:func:`convexmpc.processes.process_pool`), each on its own
+    copy of the plant: the trajectories and errors are those of the serial run, bit for
+    bit, but the step times are measured while the other loops share the machine, so they
+    are not comparable with a serial run's.  The processes are started with ``spawn``:
+    a script that calls this with ``workers`` > 1 needs the ``if __name__ == "__main__":``
+    guard.  ``progress`` then prints a line per finished controller instead of a bar.
+
+    Raises
+    ------
+    ConfigurationError
+        For an unknown or no controller, or ``workers`` not an integer >= 1.
     """
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ConfigurationError(f"controllers: unknown {unknown}; expected some of {sorted(CONTROLLERS)}")
     if not controllers:
         raise ConfigurationError("controllers: expected at least one controller")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigurationError(f"workers: expected an integer >= 1, got {workers!r}")
     plant = make_plant(plant_key, noise=noise)
     if schedule is None:
         schedule = paper_schedule(prediction_model())
     note = network_note(controllers, plant_key, network=network)
-    results = []
-    for key in controllers:
-        model = prediction_model(key, plant_key, network=network)
-        own_note = note if key in NETWORK_CONTROLLERS else None
-        results.append(run_controller(key, plant, model, schedule, horizon=horizon, seed=seed, progress=progress, note=own_note))
+    tasks = [
+        _Task(key, plant_key, noise, schedule, horizon, seed, network, note if key in NETWORK_CONTROLLERS else None)
+        for key in controllers
+    ]
+    if workers == 1 or len(tasks) == 1:
+        results = [_run_task(t, plant, progress) for t in tasks]
+    else:
+        results = _run_parallel(tasks, min(workers, len(tasks)), progress)
     return plant, schedule, results
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One closed loop of :func:`run_comparison`, as a worker process receives it."""
+
+    key: str
+    plant_key: str
+    noise: bool
+    schedule: Schedule
+    horizon: int
+    seed: int | None
+    network: str | None
+    note: str | None
+
+
+def _run_task(task: _Task, plant: Plant | None = None, progress: bool = False) -> ControllerResult:
+    """Run ``task`` on ``plant`` (None: a new one from the task's plant key)."""
+    if plant is None:
+        plant = make_plant(task.plant_key, noise=task.noise)
+    model = prediction_model(task.key, task.plant_key, network=task.network)
+    return run_controller(
+        task.key, plant, model, task.schedule, horizon=task.horizon, seed=task.seed, progress=progress, note=task.note
+    )
+
+
+def _run_parallel(tasks: Sequence[_Task], workers: int, progress: bool) -> list[ControllerResult]:
+    """The tasks' results in their order, computed by ``workers`` local processes."""
+    import sys
+    from concurrent.futures import as_completed
+
+    with process_pool(workers) as pool:
+        futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
+        results: list[ControllerResult | None] = [None] * len(tasks)
+        try:
+            for done, future in enumerate(as_completed(futures), start=1):
+                i = futures[future]
+                results[i] = future.result()
+                if progress:
+                    print(f"{tasks[i].key}: done ({done}/{len(tasks)})", file=sys.stderr, flush=True)
+        except BrokenProcessPool as exc:
+            raise ConfigurationError(
+                "workers: a worker process died before its controller finished (out of memory, or killed); "
+                "run again with workers=1 to see where"
+            ) from exc
+        finally:
+            for future in futures:  # an error in one loop: the loops not yet started are not started
+                future.cancel()
+    return [r for r in results if r is not None]
 
 
 def run_controller(
