@@ -12,7 +12,7 @@ from typing_extensions import Unpack
 from convexmpc.control.controller import MPCController, Target, _tie_needed
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.problem import CostEvaluation
-from convexmpc.control.solution import Solution, SolveStatus
+from convexmpc.control.solution import Lazy, Solution, SolveStatus
 from convexmpc.control.sparse_qp import Multipliers
 from convexmpc.control.sqp import HessianChoice, Iterate, SQPSettings, solve_sqp
 from convexmpc.errors import ConfigurationError, ConvergenceWarning
@@ -175,6 +175,8 @@ class SQPController(MPCController):
         X = out.point.X
         self._last_X, self._last_U = X, U
         S = np.maximum(out.point.S, 0.0)
+        P = qp.terminal_weight  # replaced, not written into, by the next step's set_terminal
+        # the plan's cost and largest slack are computed when read (a closed loop needs only u)
         sol = self._solution(
             X,
             U,
@@ -182,9 +184,10 @@ class SQPController(MPCController):
             out.iterations,
             out.solve_time,
             out.last_qp.description,
-            cost(X, U, S).value,
+            Lazy(lambda: pr.cost(X, U, refs, P, S).value),
             out.qps,
-            pr.max_violation(X, U),
+            Lazy(lambda: pr.max_violation(X, U)),
+            lazy=True,
         )
         self._u_prev = sol.u
         return sol
