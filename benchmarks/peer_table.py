@@ -76,7 +76,7 @@ def _osqp_bare(plant: QuadrupleTank) -> Step:
     ctrl = LMPC(plant)
     qp = ctrl.qp
     data = qp.data()
-    s = ctrl.settings
+    s = ctrl.settings.for_size(ctrl.qp.layout.n)
     solver = osqp.OSQP()
     solver.setup(
         data.P, data.q, data.A, data.l, data.u,

@@ -34,7 +34,7 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
     lin = ctrl.linear_model
     P = ctrl.terminal_weight
     ocp = CvxpyMPC(ctrl.problem)
-    s = ctrl.settings
+    s = ctrl.settings.for_size(ctrl.qp.layout.n)
     opts = {"eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "max_iter": s.max_iter, "warm_start": True}
 
     def step(x, x_ref, u_ref):  # type: ignore[no-untyped-def]

@@ -18,7 +18,7 @@ until valid data arrive.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import osqp
@@ -29,9 +29,16 @@ from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, So
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
 
-__all__ = ["INVALID_DATA", "OSQPBackend", "OSQPSettings"]
+__all__ = ["INVALID_DATA", "LARGE_QP_EPS", "LARGE_QP_VARIABLES", "SMALL_QP_EPS", "OSQPBackend", "OSQPSettings"]
 
 FloatArray = NDArray[np.float64]
+
+#: The default ``eps_abs`` and ``eps_rel`` of a QP with at most :data:`LARGE_QP_VARIABLES` variables.
+SMALL_QP_EPS = 1e-6
+#: The default ``eps_abs`` and ``eps_rel`` of a larger QP solved with polishing (which recovers the exact solution).
+LARGE_QP_EPS = 1e-4
+#: Above this many variables a QP gets the tolerances :data:`LARGE_QP_EPS` by default.
+LARGE_QP_VARIABLES = 1000
 
 
 @dataclass(frozen=True)
@@ -44,14 +51,24 @@ class OSQPSettings:
     (l1 = 2e3 next to R = 0.01), 3 refinements left up to 1e-5 in the inputs of a
     "polished" solution (10 leave 1e-13; measured against CVXPY/Clarabel).
 
+    ``eps_abs`` and ``eps_rel`` left at None take their value from the size of the QP
+    (:meth:`for_size`): :data:`SMALL_QP_EPS` (1e-6) up to :data:`LARGE_QP_VARIABLES`
+    (1,000) variables, :data:`LARGE_QP_EPS` (1e-4) above when ``polishing`` is on (without
+    it, 1e-6 at every size).  Polishing makes the plan exact either way (it solves the KKT
+    system of the active set ADMM found; when that fails, ``refine`` does); the looser
+    tolerance saves ADMM iterations where they are expensive: 14-27 % of the step at 1,500
+    variables, and 19 % at 3,800 (nx = 50, N = 50) with the same closed loop bit for bit
+    (``benchmarks/README.md``); on small QPs it saves nothing, so they keep 1e-6.  Given
+    values are used at every size.
+
     ``refine`` (not an OSQP setting) re-solves the QP with Clarabel when OSQP does not
     end with a polished solution (iteration limit, numerical trouble, failed polishing),
     so the plan is exact to ~1e-9 whatever ADMM did; OSQP is then warm-started from that
     solution.  Set it False to measure OSQP alone.
     """
 
-    eps_abs: float = 1e-6
-    eps_rel: float = 1e-6
+    eps_abs: float | None = None
+    eps_rel: float | None = None
     max_iter: int = 4000
     polishing: bool = True
     polish_refine_iter: int = 10
@@ -68,8 +85,8 @@ class OSQPSettings:
         """Check the fields; an error names the field and what it expects."""
         for name in ("eps_abs", "eps_rel"):
             val = getattr(self, name)
-            if not (isinstance(val, (int, float)) and 0 <= val < 1):
-                raise ConfigurationError(f"{name}: expected a tolerance in [0, 1), got {val!r}")
+            if val is not None and not (isinstance(val, (int, float)) and not isinstance(val, bool) and 0 <= val < 1):
+                raise ConfigurationError(f"{name}: expected None (by the QP's size) or a tolerance in [0, 1), got {val!r}")
         if self.eps_abs == 0 and self.eps_rel == 0:
             raise ConfigurationError("eps_abs, eps_rel: at least one tolerance must be positive")
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
@@ -81,9 +98,18 @@ class OSQPSettings:
                 f"rho, sigma, alpha: expected rho > 0, sigma > 0, 0 < alpha < 2, got {self.rho}, {self.sigma}, {self.alpha}"
             )
 
-    def to_osqp(self) -> dict[str, object]:
-        """Keyword arguments for ``osqp.OSQP.setup``."""
-        out: dict[str, object] = asdict(self)
+    def for_size(self, n: int) -> OSQPSettings:
+        """These settings for a QP of ``n`` variables: tolerances left at None resolved (see the class)."""
+        eps = LARGE_QP_EPS if n > LARGE_QP_VARIABLES and self.polishing else SMALL_QP_EPS
+        return replace(
+            self,
+            eps_abs=eps if self.eps_abs is None else self.eps_abs,
+            eps_rel=eps if self.eps_rel is None else self.eps_rel,
+        )
+
+    def to_osqp(self, n: int | None = None) -> dict[str, object]:
+        """Keyword arguments for ``osqp.OSQP.setup`` of a QP of ``n`` variables (None: a small one)."""
+        out: dict[str, object] = asdict(self.for_size(0 if n is None else n))
         del out["refine"]
         if self.time_limit is None:
             del out["time_limit"]
@@ -124,7 +150,7 @@ class OSQPBackend:
         u: FloatArray,
         settings: OSQPSettings | None = None,
     ) -> None:
-        self.settings = settings or OSQPSettings()
+        self.settings = (settings or OSQPSettings()).for_size(int(P.shape[0]))
         self._wrapper = osqp.OSQP()
         infty = float(self._wrapper.constant("OSQP_INFTY"))
         l = np.maximum(np.asarray(l, dtype=np.float64), -infty)

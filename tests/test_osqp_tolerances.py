@@ -1,0 +1,88 @@
+"""OSQP's default tolerances by the size of the QP (``OSQPSettings`` with ``eps_abs``/``eps_rel`` left at None).
+
+Oracles: the CVXPY formulation solved by Clarabel at tight tolerances, and the same
+controller with the tolerances given explicitly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_lmpc import cvxpy_oracle
+
+from convexmpc import LMPC
+from convexmpc.control.cvxpy_formulation import CvxpyMPC
+from convexmpc.errors import ConfigurationError
+from convexmpc.qp.osqp_backend import LARGE_QP_EPS, LARGE_QP_VARIABLES, SMALL_QP_EPS, OSQPSettings
+from plants import QuadrupleTank
+
+
+class _Linear:
+    """``x+ = A x + B u`` behind the Model protocol, |x| <= 10, |u| <= 1."""
+
+    affine = True
+
+    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
+        self.A, self.B = A, B
+        self.nx, self.nu = B.shape
+        self.dt = 1.0
+        self.x_min, self.x_max = np.full(self.nx, -10.0), np.full(self.nx, 10.0)
+        self.u_min, self.u_max = np.full(self.nu, -1.0), np.full(self.nu, 1.0)
+        self.nominal_state = np.zeros(self.nx)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.asarray(np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T)
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lead = np.shape(x)[:-1]
+        return np.broadcast_to(self.A, (*lead, self.nx, self.nx)), np.broadcast_to(self.B, (*lead, self.nx, self.nu))
+
+
+def _random_stable(nx: int, seed: int) -> tuple[_Linear, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    M = rng.standard_normal((nx, nx))
+    A = 0.97 * M / np.abs(np.linalg.eigvals(M)).max()
+    B = rng.standard_normal((nx, nx // 2)) / np.sqrt(nx)
+    return _Linear(A, B), rng.uniform(-4.0, 4.0, nx)
+
+
+def test_the_default_tolerances_follow_the_size() -> None:
+    s = OSQPSettings()
+    assert (s.for_size(LARGE_QP_VARIABLES).eps_abs, s.for_size(LARGE_QP_VARIABLES).eps_rel) == (SMALL_QP_EPS, SMALL_QP_EPS)
+    assert (s.for_size(LARGE_QP_VARIABLES + 1).eps_abs, s.for_size(LARGE_QP_VARIABLES + 1).eps_rel) == (LARGE_QP_EPS, LARGE_QP_EPS)
+    given = OSQPSettings(eps_abs=1e-7).for_size(10**6)  # a given value holds at every size
+    assert (given.eps_abs, given.eps_rel) == (1e-7, LARGE_QP_EPS)
+    assert OSQPSettings(polishing=False).for_size(10**6).eps_abs == SMALL_QP_EPS  # no polishing: ADMM's answer is the plan
+    assert OSQPSettings().to_osqp()["eps_abs"] == SMALL_QP_EPS
+    assert OSQPSettings().to_osqp(5000)["eps_rel"] == LARGE_QP_EPS
+
+
+@pytest.mark.parametrize("value", [True, "1e-4", -1e-4, 1.0])
+def test_a_bad_tolerance_is_refused(value: object) -> None:
+    with pytest.raises(ConfigurationError, match="eps_abs"):
+        OSQPSettings(eps_abs=value)  # type: ignore[arg-type]
+
+
+def test_the_tank_keeps_the_tight_tolerances() -> None:
+    ctrl = LMPC(QuadrupleTank())
+    assert ctrl.qp.layout.n <= LARGE_QP_VARIABLES
+    assert ctrl.qp._backend.settings.eps_abs == SMALL_QP_EPS
+
+
+def test_a_large_qp_is_solved_exactly_with_the_looser_default() -> None:
+    model, x0 = _random_stable(10, seed=3)
+    ctrl = LMPC(model, 50)
+    assert ctrl.qp.layout.n > LARGE_QP_VARIABLES  # 510 states, 250 inputs, 500 slacks
+    assert ctrl.qp._backend.settings.eps_abs == LARGE_QP_EPS
+    tight = LMPC(model, 50, settings=OSQPSettings(eps_abs=SMALL_QP_EPS, eps_rel=SMALL_QP_EPS))
+    ocp = CvxpyMPC(ctrl.problem)
+    xr, ur = np.zeros(model.nx), np.zeros(model.nu)
+    x = x0
+    for _ in range(4):  # the first plans of a closed loop that saturates the inputs
+        sol, ref = ctrl.step(x, xr, ur), tight.step(x, xr, ur)
+        oracle = cvxpy_oracle(ocp, ctrl, x, xr, ur)
+        assert oracle is not None
+        assert sol.qp_status == "solved"  # polished: no Clarabel re-solve
+        assert np.abs(sol.U - oracle.U).max() <= 1e-7
+        assert np.abs(sol.U - ref.U).max() <= 1e-7
+        x = model.step(x, sol.u)
