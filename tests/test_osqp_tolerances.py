@@ -47,9 +47,9 @@ def _random_stable(nx: int, seed: int) -> tuple[_Linear, np.ndarray]:
 
 
 def test_the_default_tolerances_follow_the_size() -> None:
-    s = OSQPSettings()
-    assert (s.for_size(LARGE_QP_VARIABLES).eps_abs, s.for_size(LARGE_QP_VARIABLES).eps_rel) == (SMALL_QP_EPS, SMALL_QP_EPS)
-    assert (s.for_size(LARGE_QP_VARIABLES + 1).eps_abs, s.for_size(LARGE_QP_VARIABLES + 1).eps_rel) == (LARGE_QP_EPS, LARGE_QP_EPS)
+    small, large = OSQPSettings().for_size(LARGE_QP_VARIABLES), OSQPSettings().for_size(LARGE_QP_VARIABLES + 1)
+    assert (small.eps_abs, small.eps_rel) == (SMALL_QP_EPS, SMALL_QP_EPS)
+    assert (large.eps_abs, large.eps_rel) == (LARGE_QP_EPS, LARGE_QP_EPS)
     given = OSQPSettings(eps_abs=1e-7).for_size(10**6)  # a given value holds at every size
     assert (given.eps_abs, given.eps_rel) == (1e-7, LARGE_QP_EPS)
     assert OSQPSettings(polishing=False).for_size(10**6).eps_abs == SMALL_QP_EPS  # no polishing: ADMM's answer is the plan
