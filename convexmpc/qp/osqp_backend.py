@@ -57,8 +57,8 @@ class OSQPSettings:
     it, 1e-6 at every size).  Polishing makes the plan exact either way (it solves the KKT
     system of the active set ADMM found; when that fails, ``refine`` does); the looser
     tolerance saves ADMM iterations where they are expensive: 14-27 % of the step at 1,500
-    variables, and 19 % at 3,800 (nx = 50, N = 50) with the same closed loop bit for bit
-    (``benchmarks/README.md``); on small QPs it saves nothing, so they keep 1e-6.  Given
+    variables, 7-19 % at 3,800 (nx = 50, N = 50, three runs) with the same closed loop bit
+    for bit (``benchmarks/README.md``); on small QPs it saves nothing, so they keep 1e-6.  Given
     values are used at every size.
 
     ``refine`` (not an OSQP setting) re-solves the QP with Clarabel when OSQP does not

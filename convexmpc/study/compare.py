@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
-from convexmpc.errors import ConfigurationError
+from convexmpc.errors import ConfigurationError, ConvexMPCError
 from convexmpc.model.protocol import Model, Plant
 from convexmpc.processes import process_pool
 from convexmpc.sim.closed_loop import Trajectory, simulate
@@ -68,6 +68,8 @@ def run_comparison(
     ------
     ConfigurationError
         For an unknown or no controller, or ``workers`` not an integer >= 1.
+    ConvexMPCError
+        If a worker process dies before its loop finishes (killed, out of memory).
     """
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
@@ -130,7 +132,7 @@ def _run_parallel(tasks: Sequence[_Task], workers: int, progress: bool) -> list[
                 if progress:
                     print(f"{tasks[i].key}: done ({done}/{len(tasks)})", file=sys.stderr, flush=True)
         except BrokenProcessPool as exc:
-            raise ConfigurationError(
+            raise ConvexMPCError(
                 "workers: a worker process died before its controller finished (out of memory, or killed); "
                 "run again with workers=1 to see where"
             ) from exc
