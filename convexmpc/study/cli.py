@@ -485,7 +485,7 @@ def _one_line_warning(
     if issubclass(category, ConvergenceWarning):
         print(f"convexmpc: warning: {' '.join(str(message).split())}", file=sys.stderr)
     else:
-        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+        (sys.stderr if file is None else file).write(warnings.formatwarning(message, category, filename, lineno, line))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
+from concurrent.futures import as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
@@ -119,9 +121,6 @@ def _run_task(task: _Task, plant: Plant | None = None, progress: bool = False) -
 
 def _run_parallel(tasks: Sequence[_Task], workers: int, progress: bool) -> list[ControllerResult]:
     """The tasks' results in their order, computed by ``workers`` local processes."""
-    import sys
-    from concurrent.futures import as_completed
-
     with process_pool(workers) as pool:
         futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
         results: list[ControllerResult | None] = [None] * len(tasks)
