@@ -8,6 +8,7 @@ vectors of an MPC).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -36,12 +37,23 @@ def _as_float(name: str, value: ArrayLike) -> FloatArray:
 
 
 def _all_finite(arr: FloatArray) -> bool:
-    """One pass over ``arr``, no Python-level wrapper (``ndarray.all`` has one): True if every entry is finite."""
+    """True proves every entry of ``arr`` finite; False asks for the entry-by-entry check.
+
+    A sum is finite only if every term is (a NaN or an infinity makes it NaN or infinite),
+    so a finite sum proves the entries finite; a sum that overflows gives False for finite
+    entries, which the exact check then clears.  Small vectors (the states and inputs of a
+    step) are summed as Python floats: a few hundred nanoseconds, where a numpy reduction
+    costs microseconds.
+    """
+    if arr.size <= _PYTHON_SUM_SIZE:
+        return math.isfinite(sum(arr.ravel().tolist()))
     return bool(_AND(_ISFINITE(arr), axis=None))
 
 
 _AND = np.logical_and.reduce
 _ISFINITE = np.isfinite
+#: Up to this many entries :func:`_all_finite` sums Python floats instead of calling numpy.
+_PYTHON_SUM_SIZE = 32
 
 
 def _check_finite(name: str, arr: FloatArray) -> None:

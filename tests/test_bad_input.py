@@ -94,6 +94,22 @@ def test_step_not_finite(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], arg: s
     assert "finite" in str(ei.value)
 
 
+def test_finite_check_of_a_vector_whose_sum_overflows() -> None:
+    """The finite check sums the entries first; a sum that overflows falls back to the entry-by-entry test."""
+    from convexmpc.validation import as_vector
+
+    big = as_vector("x", [1e308, 1e308, -1e308, 0.0], 4)
+    assert big[0] == 1e308
+    for bad, index in (([np.inf, -np.inf, 0.0, 0.0], 0), ([1e308, 1e308, np.nan, 0.0], 2)):
+        with pytest.raises(NotFiniteError, match=rf"x: .*index \({index},\)"):
+            as_vector("x", bad, 4)
+    long = np.full(100, 1e307)
+    assert as_vector("x", long, 100) is not None
+    long[57] = np.nan
+    with pytest.raises(NotFiniteError, match=r"index \(57,\)"):
+        as_vector("x", long, 100)
+
+
 @pytest.mark.parametrize("h", [1.5, 0.1])
 def test_step_x_ref_outside_bounds_is_tracked_and_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
     """DESIGN's reference policy: a finite reference outside the bounds is accepted, tracked within them, flagged."""

@@ -183,3 +183,25 @@ def test_backend_option_persistence_and_the_auto_rule(tmp_path: Any) -> None:
         assert not isinstance(ctrl.qp, CondensedMPCQP)
     with pytest.raises(ConfigurationError, match="backend"):
         LMPC(TANK, backend="qpoases")  # type: ignore[typeddict-item]
+
+
+@pytest.mark.parametrize("case", ["everything", "polytope_soft"])  # slack variables; a soft row (its violation from X)
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_a_solution_read_later_keeps_its_own_plan_cost_and_slack(backend: str, case: str) -> None:
+    """The lazy fields of a Solution are those of its own step, read after later steps changed the QP.
+
+    The condensed form shares its condensed data between solutions until the references
+    change; the first solution is read only after a step with other references and another
+    state, and must equal a fresh controller's first step read at once.
+    """
+    model, options, x0, yr, ur = CASES[case]
+    other_ref = np.asarray(yr, dtype=float) * 0.9
+    ctrl = _make(LMPC, model, {**options, "backend": backend})
+    first = ctrl.step(np.array(x0), yr, ur)
+    ctrl.step(model.step(np.array(x0), first.u), other_ref, ur)
+    fresh = _make(LMPC, model, {**options, "backend": backend}).step(np.array(x0), yr, ur)
+    np.testing.assert_array_equal(first.U, fresh.U)
+    np.testing.assert_array_equal(first.X, fresh.X)
+    assert first.objective == fresh.objective
+    assert first.max_slack == fresh.max_slack
+    assert first.max_slack == pytest.approx(ctrl.problem.max_violation(first.X, first.U), abs=1e-9)

@@ -54,12 +54,31 @@ class CondensedResult(QPResult):
     """
 
     v: FloatArray
-    _snap: _Snapshot
+    _data: _Frozen
+    _xm: FloatArray
+    _fval: float
+    _flag: int
+    _lam: FloatArray
 
-    def __init__(self, v: FloatArray, snap: _Snapshot, status: str, iterations: int, solve_time: float) -> None:
+    def __init__(
+        self,
+        v: FloatArray,
+        data: _Frozen,
+        xm: FloatArray,
+        fval: float,
+        flag: int,
+        lam: FloatArray,
+        status: str,
+        iterations: int,
+        solve_time: float,
+    ) -> None:
         self.__dict__.update(
             v=v,
-            _snap=snap,
+            _data=data,
+            _xm=xm,
+            _fval=fval,
+            _flag=flag,
+            _lam=lam,
             status=status,
             iterations=iterations,
             solve_time=solve_time,
@@ -70,7 +89,7 @@ class CondensedResult(QPResult):
     def _get(self, name: str) -> Any:
         value = self.__dict__.get(name)
         if value is None:
-            value = self.__dict__[name] = getattr(self._snap, name)(self)
+            value = self.__dict__[name] = getattr(self._data, name)(self)
         return value
 
     @property  # type: ignore[misc]
@@ -143,6 +162,7 @@ class CondensedMPCQP(SparseMPCQP):
         self._matrices()
         self._vectors()
         self._state_terms()
+        self._frozen = _Frozen(self)
         self._backend_d = DAQPBackend(self._H, self._f, self._Ac, self._lo, self._hi, cl.equality, self.daqp_settings)
         self._invalid: str | None = self._check(True)
         self._xm_dirty = False
@@ -260,6 +280,7 @@ class CondensedMPCQP(SparseMPCQP):
             self._matrices()
         if vec:
             self._vectors()
+            self._frozen = _Frozen(self)
         self._state_terms()
         self._xm_dirty = False
         if mat or vec:  # a new measured state keeps finite data finite and the bounds ordered
@@ -312,8 +333,9 @@ class CondensedMPCQP(SparseMPCQP):
             nan = float("nan")
             return QPResult(np.full(lay.n, nan), np.full(lay.m, nan), f"{INVALID_DATA}: {self._invalid}", 0, 0.0, nan)
         v, fval, flag, info = self._backend_d.solve()
-        snap = _Snapshot(self, self._xv[: lay.nx].copy(), fval, flag, info["lam"])
-        return CondensedResult(v, snap, daqp_status(flag), int(info["iterations"]), float(info["solve_time"]))
+        xm = self._xv[: lay.nx].copy()
+        status = daqp_status(flag)
+        return CondensedResult(v, self._frozen, xm, fval, flag, info["lam"], status, info["iterations"], info["solve_time"])
 
     def plan_inputs(self, res: QPResult) -> FloatArray:
         """View ``U`` (N, nu) of a solution's inputs (of ``v`` for a condensed result: no states computed)."""
@@ -322,21 +344,26 @@ class CondensedMPCQP(SparseMPCQP):
         return super().plan_inputs(res)
 
 
-class _Snapshot:
-    """What a condensed solution needs later to give its states, objective and multipliers (the QP moves on)."""
+class _Frozen:
+    """The condensed data a solution needs later for its states, objective and multipliers.
 
-    def __init__(self, qp: CondensedMPCQP, xm: FloatArray, fval: float, flag: int, lam: FloatArray) -> None:
-        self.qp, self.xm, self.fval, self.flag, self.lam = qp, xm, fval, flag, lam
+    Made whenever the condensed matrices or vectors are rebuilt (the references, the
+    dynamics or the weights changed) and shared by every solution until the next rebuild;
+    a solution adds only what changes each solve (the measured state, DAQP's output).
+    """
+
+    def __init__(self, qp: CondensedMPCQP) -> None:
+        self.qp = qp
         self.Z, self.z0, self.pred, self.Hx, self.S = qp._Z, qp._z0, qp._pred, qp._Hx, qp._S
         self.c0, self.Cxx, self.cx = qp._c0, qp._Cxx, qp._cx
-        self.q = qp._q_used if qp._q_used is not qp._q else qp._q.copy()  # the sparse q is rewritten in place next step
+        self.q = qp._q_used if qp._q_used is not qp._q else qp._q.copy()  # the sparse q is rewritten in place later
 
     def x(self, res: CondensedResult) -> FloatArray:
         """``z = (x_m, Φ x_m + Γ U + w, v)``."""
-        qp, xm, v = self.qp, self.xm, res.v
+        qp, xm, v = self.qp, res._xm, res.v
         lay = qp.layout
         nx, nxs = lay.nx, lay.n_states
-        if self.flag < 0:  # no optimum: nothing to apply
+        if res._flag < 0:  # no optimum: nothing to apply
             return np.full(lay.n, np.nan)
         if self.Z is not None:
             z = self.Z @ np.concatenate([xm, v])
@@ -351,8 +378,8 @@ class _Snapshot:
 
     def objective(self, res: CondensedResult) -> float:
         """DAQP's objective plus the constant it leaves out (``1/2 b'H_X b + q_X'b``)."""
-        xm = self.xm
-        return self.fval + self.c0 + float(xm @ (self.Cxx @ xm + self.cx))
+        xm = res._xm
+        return res._fval + self.c0 + float(xm @ (self.Cxx @ xm + self.cx))
 
     def y(self, res: CondensedResult) -> FloatArray:
         """The sparse dual vector (the adjoint recursion of :mod:`convexmpc.qp.condensed`)."""
@@ -363,7 +390,7 @@ class _Snapshot:
         if not np.isfinite(z).all():
             return np.full(lay.m, np.nan)
         y = np.zeros(lay.m)
-        lam = self.lam
+        lam = res._lam
         y[cl.simple_rows] = lam[:nv]
         mu = lam[nv:]
         y[cl.general_rows] = mu

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.control.condensed_qp import CondensedMPCQP
 from convexmpc.control.constraints import VariableScaling
 from convexmpc.control.options import ControllerConfig
-from convexmpc.control.problem import References, as_weight
+from convexmpc.control.problem import MPCProblem, References, as_weight
 from convexmpc.control.solution import Lazy, Solution, SolveStatus
 from convexmpc.control.sparse_qp import SparseMPCQP
 from convexmpc.control.terminal import dlyap_terminal, is_definite, terminal_weight_for
@@ -70,9 +70,30 @@ def _plan_states(qp: SparseMPCQP, res: QPResult, x: FloatArray) -> FloatArray:
     return X
 
 
+def _input_rows(pr: MPCProblem) -> tuple[FloatArray, FloatArray]:
+    """The input bounds as ``(N, nu)`` arrays: the plan is clipped without broadcasting."""
+    shape = (pr.horizon, pr.nu)
+    return np.broadcast_to(pr.u_min, shape).copy(), np.broadcast_to(pr.u_max, shape).copy()
+
+
 def _largest(s: FloatArray) -> float:
     """The largest slack (0 without slacks; a slightly negative one from the solver counts as 0)."""
     return max(float(s.max()), 0.0) if s.size else 0.0
+
+
+def _largest_slack(qp: SparseMPCQP, res: QPResult) -> float:
+    """The largest slack of a QP solution."""
+    return _largest(qp.slacks(res.x))
+
+
+def _objective(res: QPResult, const: float) -> float:
+    """The MPC cost of a QP solution: OSQP minimises half of it, without its constant."""
+    return 2.0 * res.objective + const
+
+
+def _max_violation(pr: MPCProblem, states: Lazy, U: FloatArray) -> float:
+    """The largest violation of a soft constraint by a plan (its states computed once, shared with the Solution)."""
+    return pr.max_violation(states.get(), U)
 
 
 class MPCController:
@@ -132,6 +153,7 @@ class MPCController:
         # does inf as long as the bounds are finite (else the full check runs)
         self._ref_box = (pr.x_min - 1e-9, pr.x_max + 1e-9, pr.u_min - 1e-9, pr.u_max + 1e-9)
         self._ref_box_finite = all(np.isfinite(b).all() for b in self._ref_box)
+        self._u_rows = _input_rows(pr)
         self._uses_prev = pr.du_weight is not None or pr.rate_limited
         self._refs_in: tuple[FloatArray, FloatArray | None, bool, bool] = (np.zeros((pr.horizon + 1, pr.ny)), None, True, False)
         self._refs: References | None = None  # the references in the QP, until an input of them changes
@@ -385,8 +407,10 @@ class MPCController:
             self._ref_key = key
             self._target = None
             self._refs = None
-        dv = None if d is None else as_trajectory("d", d, N, pr.nx)
-        self.qp.set_measured_disturbance(dv)
+        if d is not None:
+            self.qp.set_measured_disturbance(as_trajectory("d", d, N, pr.nx))
+        elif self.qp._d_preview is not None:
+            self.qp.set_measured_disturbance(None)
         return xv
 
     def _outside_bounds(self, yr: FloatArray, ur: FloatArray | None) -> bool:
@@ -467,22 +491,19 @@ class MPCController:
         pr = self.problem
         qp = self.qp
         if res.acceptable:
-            U = _clip(qp.plan_inputs(res), pr.u_min, pr.u_max)
+            U = _clip(qp.plan_inputs(res), *self._u_rows)
             status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
             self._last = res
             self._last_U = U
             # the plan's states, its cost and its largest slack are computed when read (a closed loop needs only u)
-            x0 = x.copy()
-            const = qp.objective_constant  # OSQP minimises half the cost without its constant
-            states = Lazy(lambda: _plan_states(qp, res, x0))
-            obj = Lazy(lambda: 2.0 * res.objective + const)
+            states = Lazy(_plan_states, qp, res, x.copy())
+            obj = Lazy(_objective, res, qp.objective_constant)
             if pr.n_row_slack == 0:
-                slack = Lazy(lambda: _largest(qp.slacks(res.x)))
+                slack = Lazy(_largest_slack, qp, res)
             else:
-                slack = Lazy(lambda: pr.max_violation(sol.X, U))
-            sol = self._solution(states, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack, lazy=True)
-            self._last_X = lambda: sol.X
-            return sol
+                slack = Lazy(_max_violation, pr, states, U)
+            self._last_X = states
+            return self._solution(states, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack, lazy=True)
         X, U = self._fallback_plan(x, refs.u)
         self._last = None
         qp.cold_start()
@@ -493,14 +514,14 @@ class MPCController:
 
     @property
     def _last_X(self) -> FloatArray | None:
-        """The states of the last plan (None before one); a zero-argument callable may stand for them until read."""
-        value: FloatArray | Callable[[], FloatArray] | None = self.__dict__.get("_last_states")
-        if callable(value):
-            value = self.__dict__["_last_states"] = value()
-        return value
+        """The states of the last plan (None before one); a :class:`Lazy` may stand for them until read."""
+        value: FloatArray | Lazy | None = self.__dict__.get("_last_states")
+        if type(value) is Lazy:
+            value = self.__dict__["_last_states"] = value.get()
+        return value  # type: ignore[return-value]
 
     @_last_X.setter
-    def _last_X(self, value: FloatArray | Callable[[], FloatArray] | None) -> None:
+    def _last_X(self, value: FloatArray | Lazy | None) -> None:
         self.__dict__["_last_states"] = value
 
     def _solution(
@@ -518,24 +539,25 @@ class MPCController:
         lazy: bool = False,
     ) -> Solution:
         target = self._target if self._refs_in[1] is None else None
-        return Solution._of(
-            lazy,
-            u=U[0].copy(),
-            X=X,
-            U=U,
-            status=status,
-            iterations=iterations,
-            solve_time=solve_time,
-            qp_status=qp_status,
-            objective=objective,
-            sqp_iterations=sqp_iterations,
-            max_slack=max_slack,
-            x_target=None if target is None else target[0],
-            u_target=None if target is None else target[1],
-            target_exact=True if target is None else target[2],
-            reference_outside=self._refs_in[3] or (target is not None and not target[2]),
-            rate_conflict=self.qp.rate_conflict,
-        )
+        exact = True if target is None else target[2]
+        fields = {
+            "u": U[0].copy(),
+            "X": X,
+            "U": U,
+            "status": status,
+            "iterations": iterations,
+            "solve_time": solve_time,
+            "qp_status": qp_status,
+            "objective": objective,
+            "sqp_iterations": sqp_iterations,
+            "max_slack": max_slack,
+            "x_target": None if target is None else target[0],
+            "u_target": None if target is None else target[1],
+            "target_exact": exact,
+            "reference_outside": self._refs_in[3] or not exact,
+            "rate_conflict": self.qp.rate_conflict,
+        }
+        return Solution._of(lazy, fields)
 
     def _fallback_plan(self, x: FloatArray, ur: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Plan used when the QP fails: the previous plan shifted by one step, else the reference input.
@@ -658,6 +680,7 @@ class MPCController:
         self._q_definite = is_definite(problem.state_weight)
         self._ref_box = (problem.x_min - 1e-9, problem.x_max + 1e-9, problem.u_min - 1e-9, problem.u_max + 1e-9)
         self._ref_box_finite = all(np.isfinite(b).all() for b in self._ref_box)
+        self._u_rows = _input_rows(problem)
         self.qp.set_problem(problem)
         if self.config.P is None:
             self._default_terminal_changed()

@@ -112,10 +112,10 @@ class Solution:
     rate_conflict: bool = False
 
     @staticmethod
-    def _of(lazy: bool, **fields: object) -> Solution:
+    def _of(lazy: bool, fields: dict[str, object]) -> Solution:
         """Build from every field without the frozen dataclass's per-field ``__setattr__`` (the controllers' hot path).
 
-        The caller passes every field, in any order; nothing is checked.  With ``lazy``,
+        ``fields`` maps every field's name to its value, in any order; nothing is checked.  With ``lazy``,
         ``X``, ``objective`` and ``max_slack`` may be given as :class:`Lazy`, computed when
         first read (see :class:`_LazySolution`).
         """
@@ -130,19 +130,32 @@ class Solution:
 
 
 class Lazy:
-    """A field of a :class:`Solution` computed when first read: ``Lazy(f)`` stands for ``f()``."""
+    """A value computed when first asked for: ``Lazy(f, *args)`` stands for ``f(*args)``.
 
-    __slots__ = ("compute",)
+    A :class:`Solution` field given as a ``Lazy`` is computed when the field is first read;
+    :meth:`get` computes the value once, so several fields or holders may share one.
+    """
 
-    def __init__(self, compute: Callable[[], object]) -> None:
+    __slots__ = ("args", "compute", "value")
+
+    def __init__(self, compute: Callable[..., object], *args: object) -> None:
         self.compute = compute
+        self.args: tuple[object, ...] | None = args
+        self.value: object = None
+
+    def get(self) -> Any:
+        """The value (computed on the first call)."""
+        if self.args is not None:
+            self.value = self.compute(*self.args)
+            self.args = None
+        return self.value
 
 
 def _lazy_field(name: str) -> property:
     def get(self: Solution) -> Any:
         value = self.__dict__[name]
         if type(value) is Lazy:
-            value = self.__dict__[name] = value.compute()
+            value = self.__dict__[name] = value.get()
         return value
 
     def put(self: Solution, value: Any) -> None:
