@@ -67,9 +67,13 @@ ODE in the original variables over 12,000 s, 4 substeps: 6e-7 m with closed-loop
 inputs; 1.4e-5 m with data-generation inputs (PRBS 0/max, tanks emptying and overflowing),
 where the non-smooth weir onset and near-empty discharge limit the order.
 
-One implementation serves everything: :class:`BatchSimulator` advances ``B`` runs as
-arrays; :func:`simulate_batch` wraps it; :class:`FinePlant` is a ``B = 1`` simulator
-behind the :class:`convexmpc.model.protocol.Plant` protocol.
+One simulator serves everything: :class:`BatchSimulator` advances ``B`` runs as arrays;
+:func:`simulate_batch` wraps it; :class:`FinePlant` is a ``B = 1`` simulator behind the
+:class:`convexmpc.model.protocol.Plant` protocol.  A single run takes the same step on
+Python floats (:mod:`plants.fine_one`: the array code's expressions and branches, its
+coefficients read from the array core), 2.7x faster than the array step on four levels
+(0.29 against 0.77 ms per ``dt`` with every effect on, 2026-12-22) and equal to it to
+rounding (1e-12 m over long runs, tested for every effect and the faults).
 """
 
 from __future__ import annotations
@@ -85,6 +89,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
 from plants.fine_core import _Core, _stream_keys
+from plants.fine_one import OneRun
 from plants.fine_params import FineEffects, FineParameters, fingerprint_material
 from plants.quadruple_tank import QuadrupleTank
 
@@ -192,6 +197,7 @@ class BatchSimulator:
         self._base = np.zeros((0, 4), dtype=np.uint64)
         self._k = 0
         self.seed: int | list[int] | None = None
+        self._one: tuple[_Core, OneRun] | None = None  # the float step of a single run, for the core it was built from
 
     params = property(lambda self: self._core.params, doc="Physical parameters.")
     effects = property(lambda self: self._core.effects, doc="Effect switches.")
@@ -284,9 +290,21 @@ class BatchSimulator:
         """Hold the commands ``u`` (B, 2) m³/h for ``dt``; the drives saturate them to the Table 1 range."""
         h = self._levels()
         ua = np.minimum(np.maximum(_as_batch("u", u, 2, "pump commands in m³/h", h.shape[0]), self._core.u_lo), self._core.u_hi)
-        self._h, self._q, self._e = self._core.advance(h, self._q, self._e, ua)
+        self._h, self._q, self._e = self._step(h, self._q, self._e, ua)
         self._u = ua
         self._k += 1
+
+    def _step(
+        self, h: FloatArray, q: FloatArray | None, dev: FloatArray | None, u: FloatArray
+    ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+        """One ``dt`` of every run: the array step, or for a single run the same step on floats (:mod:`plants.fine_one`)."""
+        core = self._core
+        if h.shape[0] != 1:
+            return core.advance(h, q, dev, u)
+        one = self._one
+        if one is None or one[0] is not core:  # built, or faults changed the core
+            one = self._one = (core, OneRun(core))
+        return one[1].advance(h, q, dev, u)
 
     def run(self, inputs: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Advance through ``inputs`` (T, B, 2); return true and measured levels after each step, (T, B, 4) each.
@@ -305,7 +323,7 @@ class BatchSimulator:
         out = np.empty((arr.shape[0], b, 4))
         core, q, dev = self._core, self._q, self._e
         for t in range(arr.shape[0]):
-            h, q, dev = core.advance(h, q, dev, arr[t])
+            h, q, dev = self._step(h, q, dev, arr[t])
             out[t] = h
         self._h, self._q, self._e, self._u = h, q, dev, arr[-1]
         samples = np.arange(self._k + 1, self._k + 1 + arr.shape[0], dtype=np.uint64)

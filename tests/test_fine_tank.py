@@ -433,3 +433,71 @@ def test_mismatch_study_and_plot(tmp_path: object) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ConfigurationError):
         plot_mismatch(out)
+
+
+# -- one run on floats (plants.fine_one) against the array step ----------------------------------
+def _one_and_array(
+    effects: FineEffects, u: np.ndarray, x0: np.ndarray, params: FineParameters | None = None, faults: dict | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Levels of a single run (the float step) and of the same run inside a batch of two (the array step)."""
+    one, two = BatchSimulator(params, effects), BatchSimulator(params, effects)
+    one.reset(x0[None], seed=3)
+    two.reset(np.stack([x0, x0[::-1]]), seed=3)
+    if faults:
+        one.set_faults(**faults)
+        two.set_faults(**faults)
+    a, b = np.empty((len(u), 4)), np.empty((len(u), 4))
+    flows = 0.0
+    for k, uk in enumerate(u):
+        one.advance(uk[None])
+        two.advance(np.stack([uk, uk[::-1]]))
+        a[k], b[k] = one.true_state()[0], two.true_state()[0]
+        s1, s2 = one.full_state(), two.full_state()
+        flows = max(flows, float(np.abs(s1.outlet_flows[0] - s2.outlet_flows[0]).max() / 1e-4))
+        flows = max(flows, float(np.abs(s1.pump_flows[0] - s2.pump_flows[0]).max()))
+    return a, b, flows
+
+
+EFFECT_SETS = {
+    "all_on": FineEffects.all_on(),
+    "all_off": FineEffects.all_off(),
+    **{f"only_{n}": FineEffects.only(n) for n in FineEffects.names()},
+    **{f"without_{n}": FineEffects.all_on().without(n) for n in FineEffects.names()},
+}
+
+
+@pytest.mark.parametrize("name", sorted(EFFECT_SETS))
+def test_a_single_run_on_floats_equals_the_array_step(name: str) -> None:
+    """Every effect switch: near-empty tanks (low inputs from low levels) and overflowing ones (full inputs)."""
+    u = random_inputs(420, 11, hold=15)
+    u[200:300] = Q_MAX  # fill to the crests: the weir
+    u[300:420] = 0.0  # drain to near empty: the regularised root, the fading pipe deviation
+    a, b, flows = _one_and_array(EFFECT_SETS[name], u, np.array([0.05, 0.9, 0.01, 1.2]))
+    assert np.abs(a - b).max() <= 1e-12
+    assert flows <= 1e-12  # outlet flows (in 1e-4 m³/s) and pump flows (m³/h) too
+    assert a.max() > 1.2 and a.min() < 0.05  # both regimes were visited
+
+
+def test_a_single_run_on_floats_follows_faults_and_the_mismatch_dial() -> None:
+    from plants.mismatch import mismatch_effects, mismatch_parameters
+
+    u = random_inputs(400, 5, hold=10)
+    faults = {"valve_splits": [0.15, None], "leak_areas": [2e-6, 0.0, 0.0, 1e-6]}
+    a, b, flows = _one_and_array(FineEffects.all_on(), u, X0, faults=faults)
+    assert np.abs(a - b).max() <= 1e-12 and flows <= 1e-12
+    a, b, flows = _one_and_array(mismatch_effects(0.4), u, X0, params=mismatch_parameters(0.4))
+    assert np.abs(a - b).max() <= 1e-12 and flows <= 1e-12
+    plant = BatchSimulator(effects=FineEffects.all_on())  # a fault set mid-run reaches the float step
+    plant.reset(X0[None])
+    plant.advance(u[0][None])
+    before = plant.true_state()
+    plant.set_faults(leak_areas=[1e-4, 0.0, 0.0, 0.0])
+    ref = BatchSimulator(effects=FineEffects.all_on())
+    ref.reset(np.stack([X0, X0]))
+    ref.advance(np.stack([u[0], u[0]]))
+    ref.set_faults(leak_areas=[1e-4, 0.0, 0.0, 0.0])
+    for uk in u[1:50]:
+        plant.advance(uk[None])
+        ref.advance(np.stack([uk, uk]))
+    assert np.abs(plant.true_state()[0] - ref.true_state()[0]).max() <= 1e-12
+    assert plant.true_state()[0, 0] < before[0, 0] - 1e-3  # the leak drains tank 1
