@@ -229,6 +229,18 @@ class Normalization:
             raise ConfigurationError("normalization: expected keys in_mean, in_std, out_mean, out_std") from exc
 
 
+def _uninitialised_linear(n_in: int, n_out: int) -> torch.nn.Linear:
+    """A ``Linear`` layer whose parameters are allocated, not initialised (no generator is drawn from).
+
+    Built on the meta device, then given real storage: ``torch.nn.utils.skip_init`` does the
+    same through ``to_empty``, which imports sympy on its first call (half a second).
+    """
+    layer = torch.nn.Linear(n_in, n_out, device="meta")
+    layer.weight = torch.nn.Parameter(torch.empty(n_out, n_in))
+    layer.bias = torch.nn.Parameter(torch.empty(n_out))
+    return layer
+
+
 class FNN(torch.nn.Module):
     """Feedforward one-step predictor ``x_{k+1} = FNN(cat(u_k, x_k))`` in physical units.
 
@@ -259,9 +271,7 @@ class FNN(torch.nn.Module):
             raise ConfigurationError(f"architecture: expected an Architecture, got {type(architecture).__name__}")
         self.architecture = architecture
         widths = (architecture.n_in, *architecture.hidden, architecture.nx)
-        self.layers = torch.nn.ModuleList(
-            torch.nn.utils.skip_init(torch.nn.Linear, widths[i], widths[i + 1]) for i in range(len(widths) - 1)
-        )
+        self.layers = torch.nn.ModuleList(_uninitialised_linear(widths[i], widths[i + 1]) for i in range(len(widths) - 1))
         self.reset_parameters(generator)
         norm = normalization or Normalization.identity(architecture)
         for name in ("in_mean", "in_std", "out_mean", "out_std"):

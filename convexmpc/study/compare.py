@@ -122,7 +122,9 @@ def _run_task(task: _Task, plant: Plant | None = None, progress: bool = False) -
 def _run_parallel(tasks: Sequence[_Task], workers: int, progress: bool) -> list[ControllerResult]:
     """The tasks' results in their order, computed by ``workers`` local processes."""
     with process_pool(workers) as pool:
-        futures = {pool.submit(_run_task, t): i for i, t in enumerate(tasks)}
+        # the costliest loops first, so that the last one to start is a short one (the order of the results is kept)
+        order = sorted(range(len(tasks)), key=lambda i: _expected_cost(tasks[i].key), reverse=True)
+        futures = {pool.submit(_run_task, tasks[i]): i for i in order}
         results: list[ControllerResult | None] = [None] * len(tasks)
         try:
             for done, future in enumerate(as_completed(futures), start=1):
@@ -139,6 +141,13 @@ def _run_parallel(tasks: Sequence[_Task], workers: int, progress: bool) -> list[
             for future in futures:  # an error in one loop: the loops not yet started are not started
                 future.cancel()
     return [r for r in results if r is not None]
+
+
+def _expected_cost(key: str) -> int:
+    """Rank of a controller's closed-loop time: a network's SQP, the model's SQP, LTV-MPC, LMPC (measured on the tank)."""
+    if key in NETWORK_CONTROLLERS:
+        return 3
+    return 2 if key.startswith("nlmpc") else (1 if key.startswith("ltv") else 0)
 
 
 def run_controller(
