@@ -34,20 +34,21 @@ import platform
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError, NotFiniteError, missing_extra
 from convexmpc.io import atomic_write_files, json_text, recover_files
+from nn.architecture import Architecture, NetworkWeights, Normalization
 from nn.arrays import hash_arrays
-from nn.network import FNN, Architecture, Normalization
-from nn.training import TrainResult
 
-try:
+if TYPE_CHECKING:
     import torch
-except ImportError as exc:  # the optional extra is not installed
-    raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
+
+    from nn.network import FNN
+    from nn.training import TrainResult
 
 __all__ = [
     "CARD_FORMAT",
@@ -57,6 +58,7 @@ __all__ = [
     "artifact_paths",
     "hash_arrays",
     "load_network",
+    "load_weights",
     "read_card",
     "recover_artifact",
     "save_network",
@@ -66,10 +68,19 @@ __all__ = [
 CARD_FORMAT = 1
 
 _st: Any
-try:  # optional: safetensors is the preferred weights format
-    import safetensors.torch as _st
+try:  # optional: safetensors is the preferred weights format (its numpy reader needs no torch)
+    import safetensors.numpy as _st
 except ImportError:  # pragma: no cover - exercised only without safetensors
     _st = None
+
+
+def _torch() -> Any:
+    """The torch module (saving, and loading into an :class:`~nn.network.FNN`, need it; reading weights does not)."""
+    try:
+        import torch
+    except ImportError as exc:  # the optional extra is not installed
+        raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
+    return torch
 
 
 class ArtifactError(ConfigurationError):
@@ -201,7 +212,7 @@ def _versions() -> dict[str, str]:
     v = {
         "python": platform.python_version(),
         "numpy": np.__version__,
-        "torch": torch.__version__,
+        "torch": _torch().__version__,
         "convexmpc": convexmpc.__version__,
     }
     if _st is not None:
@@ -244,6 +255,9 @@ def save_network(
     ConfigurationError
         If a file exists and ``overwrite`` is false, or an argument is invalid.
     """
+    torch = _torch()
+    from nn.network import FNN
+
     if not isinstance(network, FNN):
         raise ConfigurationError(f"network: expected an nn.network.FNN, got {type(network).__name__}")
     if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
@@ -262,7 +276,8 @@ def save_network(
     if bad is not None:
         raise NotFiniteError(f"network: tensor {bad!r} holds NaN or infinity (training diverged?); it cannot be saved")
     if _st is not None:
-        blob: bytes = _st.save(tensors, metadata={"format": f"convexmpc-fnn-{CARD_FORMAT}"})
+        arrays = {k: v.numpy() for k, v in tensors.items()}
+        blob: bytes = _st.save(arrays, metadata={"format": f"convexmpc-fnn-{CARD_FORMAT}"})
         fmt = "safetensors"
     else:  # pragma: no cover
         buf = io.BytesIO()
@@ -291,8 +306,13 @@ def save_network(
 
 def _nonfinite_tensor(tensors: dict[str, torch.Tensor]) -> str | None:
     """The name of the first tensor holding NaN or infinity (None: all finite)."""
-    for name, t in tensors.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+    return _nonfinite_array({k: t.numpy() for k, t in tensors.items()})
+
+
+def _nonfinite_array(arrays: dict[str, NDArray[Any]]) -> str | None:
+    """The name of the first floating-point array holding NaN or infinity (None: all finite)."""
+    for name, a in arrays.items():
+        if np.issubdtype(a.dtype, np.floating) and not bool(np.isfinite(a).all()):
             return name
     return None
 
@@ -342,7 +362,7 @@ def read_card(path: str | os.PathLike[str]) -> ModelCard:
     return card
 
 
-def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
+def _read_weights(path: Path, card: ModelCard) -> dict[str, NDArray[Any]]:
     try:
         blob = path.read_bytes()
     except FileNotFoundError as exc:
@@ -360,7 +380,7 @@ def _read_weights(path: Path, card: ModelCard) -> dict[str, torch.Tensor]:
             if _st is None:  # pragma: no cover
                 raise ArtifactError("path: the weights are safetensors; install the 'safetensors' package to load them")
             return dict(_st.load(blob))
-        return dict(torch.load(io.BytesIO(blob), weights_only=True))
+        return {k: v.numpy() for k, v in _torch().load(io.BytesIO(blob), weights_only=True).items()}
     except ArtifactError:
         raise
     except Exception as exc:  # the parsers raise assorted types on damaged input
@@ -398,6 +418,35 @@ def load_network(
         On a missing, truncated or corrupt file, a sha256 or tensor-shape mismatch between
         the weights and the card, or a card that differs from the expectations.
     """
+    weights, card = load_weights(path, plant_fingerprint=plant_fingerprint, dt=dt, architecture=architecture, nx=nx, nu=nu)
+    torch = _torch()
+    from nn.network import FNN
+
+    net = FNN(card.architecture, card.normalization, generator=torch.Generator())  # weights replaced below
+    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.state.items()})
+    return net.eval(), card
+
+
+def load_weights(
+    path: str | os.PathLike[str],
+    *,
+    plant_fingerprint: str | None,
+    dt: float | None,
+    architecture: Architecture | None = None,
+    nx: int | None = None,
+    nu: int | None = None,
+) -> tuple[NetworkWeights, ModelCard]:
+    """The weights of a network saved by :func:`save_network` as numpy arrays, checked as :func:`load_network` checks them.
+
+    Reads the weights without torch (from safetensors; a ``torch.save`` file needs torch),
+    so that :class:`nn.model.NetworkModel` evaluates a saved network where torch is not
+    installed.  The arguments, the checks and the errors are those of :func:`load_network`.
+
+    Returns
+    -------
+    weights, card
+        The architecture and the ``state_dict`` arrays (float32, read-only), and the card.
+    """
     card = read_card(path)
     where = _paths(path).card
     if plant_fingerprint is not None and card.plant_fingerprint != plant_fingerprint:
@@ -419,20 +468,19 @@ def load_network(
     if card.tensor_shapes != expected_shapes:
         raise ArtifactError(f"path: the card at {where} lists tensor shapes {card.tensor_shapes} inconsistent with {arch}")
     weights_path = where.with_name(card.weights_file)
-    tensors = _read_weights(weights_path, card)
-    shapes = {k: list(v.shape) for k, v in tensors.items()}
+    arrays = _read_weights(weights_path, card)
+    shapes = {k: list(v.shape) for k, v in arrays.items()}
     if shapes != expected_shapes:
         raise ArtifactError(
             f"path: tensors in {weights_path} have shapes {shapes}, the card's architecture needs {expected_shapes}"
         )
-    bad = _nonfinite_tensor(tensors)
+    bad = _nonfinite_array(arrays)
     if bad is not None:
         raise ArtifactError(
             f"path: weights file {weights_path} holds NaN or infinity in tensor {bad!r}; "
             "the network cannot predict (retrain it, or restore the weights it was saved with)"
         )
-    net = FNN(arch, card.normalization, generator=torch.Generator())  # weights replaced below
-    net.load_state_dict(tensors)
-    if net.normalization != card.normalization:
+    weights = NetworkWeights(arch, arrays)
+    if weights.normalization != card.normalization:
         raise ArtifactError(f"path: the normalisation buffers in {weights_path} differ from the card's; re-save the network")
-    return net.eval(), card
+    return weights, card

@@ -20,20 +20,19 @@ Two Jacobian paths give the same numbers (to rounding, in float64):
 
 from __future__ import annotations
 
-import copy
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
 from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, missing_extra
-from nn.network import FNN
+from nn.architecture import NetworkWeights
 
-try:
+if TYPE_CHECKING:
     import torch
-except ImportError as exc:  # the optional extra is not installed
-    raise missing_extra("torch", "nn", "the neural-network models (nn)") from exc
+
+    from nn.network import FNN
 
 __all__ = ["JacobianPath", "NetworkModel"]
 
@@ -57,7 +56,10 @@ class NetworkModel:
     Parameters
     ----------
     network
-        The trained one-step predictor (input ``cat(u, x)``).
+        The trained one-step predictor (input ``cat(u, x)``): an :class:`~nn.network.FNN`, or
+        its weights as :class:`~nn.architecture.NetworkWeights`
+        (:func:`nn.artifact.load_weights`), which the model evaluates without torch (the
+        ``"autograd"`` path imports it).
     dt
         Sampling period the network was trained for, s.
     x_min, x_max, u_min, u_max
@@ -75,7 +77,7 @@ class NetworkModel:
 
     def __init__(
         self,
-        network: FNN,
+        network: FNN | NetworkWeights,
         *,
         dt: float,
         x_min: ArrayLike,
@@ -85,28 +87,25 @@ class NetworkModel:
         jacobians: JacobianPath = "numpy",
         nominal_state: ArrayLike | None = None,
     ) -> None:
-        if not isinstance(network, FNN):
-            raise ConfigurationError(f"network: expected an nn.network.FNN, got {type(network).__name__}")
+        weights = network if isinstance(network, NetworkWeights) else _weights_of(network)
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ConfigurationError(f"dt: expected a finite positive number of seconds, got {dt!r}")
         if jacobians not in ("numpy", "autograd"):
             raise ConfigurationError(f"jacobians: expected 'numpy' or 'autograd', got {jacobians!r}")
-        arch = network.architecture
+        arch = weights.architecture
         self._nx, self._nu, self._dt = arch.nx, arch.nu, float(dt)
         self._x_min, self._x_max = _bound(x_min, arch.nx, "x_min"), _bound(x_max, arch.nx, "x_max")
         self._u_min, self._u_max = _bound(u_min, arch.nu, "u_min"), _bound(u_max, arch.nu, "u_max")
         self.jacobian_path: JacobianPath = jacobians
         self._nominal = None if nominal_state is None else _bound(nominal_state, arch.nx, "nominal_state")
         self.residual = arch.residual
-        # float64 torch copy for the autograd path
-        self._torch = copy.deepcopy(network).to(device="cpu", dtype=torch.float64).eval()
-        for p in self._torch.parameters():
-            p.requires_grad_(False)
+        self._weights = weights
+        self._torch_net: Any = None  # the float64 torch copy of the autograd path, built when first used
         # numpy export with the standardisation folded into the outer layers
-        layers = [(lyr.weight.numpy().copy(), lyr.bias.numpy().copy()) for lyr in self._torch.linears()]
-        net = self._torch
-        in_mean, in_std = net.in_mean.numpy(), net.in_std.numpy()
-        out_mean, out_std = net.out_mean.numpy(), net.out_std.numpy()
+        layers = weights.layers()
+        state = weights.state
+        in_mean, in_std = state["in_mean"].astype(np.float64), state["in_std"].astype(np.float64)
+        out_mean, out_std = state["out_mean"].astype(np.float64), state["out_std"].astype(np.float64)
         w0, b0 = layers[0]
         layers[0] = (w0 / in_std, b0 - (w0 / in_std) @ in_mean)
         wl, bl = layers[-1]
@@ -116,8 +115,27 @@ class NetworkModel:
         self._b = [b for _, b in layers]
         self._w = [np.ascontiguousarray(w) for w, _ in layers]
 
+    @property
+    def _torch(self) -> Any:
+        """The network as a float64 torch module (the autograd path's reference), built on first use."""
+        if self._torch_net is None:
+            try:
+                import torch
+            except ImportError as exc:  # the optional extra is not installed
+                raise missing_extra("torch", "nn", "the autograd Jacobians of a network") from exc
+            from nn.network import FNN
+
+            w = self._weights
+            net = FNN(w.architecture, w.normalization, generator=torch.Generator()).to(device="cpu", dtype=torch.float64)
+            net.load_state_dict({k: torch.from_numpy(v.astype(np.float64)) for k, v in w.state.items()})
+            net.eval()
+            for p in net.parameters():
+                p.requires_grad_(False)
+            self._torch_net = net
+        return self._torch_net
+
     @classmethod
-    def like(cls, plant: Any, network: FNN, **kwargs: Any) -> NetworkModel:
+    def like(cls, plant: Any, network: FNN | NetworkWeights, **kwargs: Any) -> NetworkModel:
         """A model with the ``dt`` and bounds (and ``nominal_state``, if any) of ``plant``."""
         kwargs.setdefault("nominal_state", getattr(plant, "nominal_state", None))
         return cls(network, dt=plant.dt, x_min=plant.x_min, x_max=plant.x_max, u_min=plant.u_min, u_max=plant.u_max, **kwargs)
@@ -280,6 +298,8 @@ class NetworkModel:
         v, batch = self._inputs(x, u)
         net = self._torch
 
+        import torch
+
         def f(point: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             out = net(point)
             return out, out
@@ -293,3 +313,13 @@ class NetworkModel:
             np.ascontiguousarray(j[:, :, nu:]).reshape(*batch, nx, nx),
             np.ascontiguousarray(j[:, :, :nu]).reshape(*batch, nx, nu),
         )
+
+
+def _weights_of(network: Any) -> NetworkWeights:
+    """The weights of an :class:`~nn.network.FNN` as numpy arrays, in the network's precision."""
+    from nn.network import FNN
+
+    if not isinstance(network, FNN):
+        raise ConfigurationError(f"network: expected an nn.network.FNN or NetworkWeights, got {type(network).__name__}")
+    state = {k: v.detach().cpu().numpy().copy() for k, v in network.state_dict().items()}
+    return NetworkWeights(network.architecture, state)

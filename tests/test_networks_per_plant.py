@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from convexmpc.errors import DimensionError
 from convexmpc.study.networks import (
     MODELS_DIR,
     SHIPPED_NETWORKS,
@@ -68,3 +69,47 @@ def test_a_network_of_another_plant_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ArtifactError, match=re.escape("an unknown plant (0123456789abcdef)")):
         load_plant_network(tmp_path / "net", "rig")
     assert load_plant_network(RIG, "rig").nx == 4  # as its own plant's model: accepted
+
+
+def test_a_shipped_network_predicts_without_torch() -> None:
+    """The study loads NN-MPC's network as numpy weights: no torch import, the same model as through the FNN."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from convexmpc import NNMPC\n"
+        "from convexmpc.study.registry import prediction_model, make_plant\n"
+        "ctrl = NNMPC(prediction_model('nnmpc', 'paper'))\n"
+        "xr, ur = make_plant('paper').steady_state(0.5, 0.75)\n"
+        "sol = ctrl.step(np.full(4, 0.6), xr, ur)\n"
+        "assert sol.success, sol.status\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_weights_and_the_torch_module_give_the_same_model() -> None:
+    import numpy as np
+
+    from nn.architecture import NetworkWeights
+    from nn.artifact import load_network, load_weights
+    from nn.model import NetworkModel
+
+    fp, plant = data_simulator("paper").fingerprint(), QuadrupleTank()
+    net, _ = load_network(PAPER, plant_fingerprint=fp, dt=5.0)
+    weights, _ = load_weights(PAPER, plant_fingerprint=fp, dt=5.0)
+    a, b = NetworkModel.like(plant, net), NetworkModel.like(plant, weights)
+    rng = np.random.default_rng(1)
+    x, u, w = rng.uniform(0.2, 1.2, (20, 4)), rng.uniform(0.0, 3.0, (20, 2)), rng.normal(size=(20, 4))
+    from_net = a.step_and_jacobians(x, u) + a.weighted_hessians(x, u, w)
+    from_weights = b.step_and_jacobians(x, u) + b.weighted_hessians(x, u, w)
+    for pa, pb in zip(from_net, from_weights, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+    ref = NetworkModel.like(plant, weights, jacobians="autograd").step_and_jacobians(x, u)  # torch built from the arrays
+    for pa, pr in zip(a.step_and_jacobians(x, u), ref, strict=True):
+        np.testing.assert_allclose(pa, pr, rtol=0, atol=1e-12)
+    with pytest.raises(DimensionError, match=r"state: expected the entries and shapes"):
+        NetworkWeights(weights.architecture, {k: v for k, v in weights.state.items() if k != "in_std"})
+    assert not weights.state["layers.0.weight"].flags.writeable

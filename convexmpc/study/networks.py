@@ -141,13 +141,13 @@ def load_plant_network(path: str | os.PathLike[str], plant: str, *, noise: bool 
         If the card's plant fingerprint is not ``plant``'s (the message names the plant
         the card belongs to, when it is a known one), or the files are damaged.
     """
-    from nn.artifact import ArtifactError, load_network, read_card
+    from nn.artifact import ArtifactError, load_weights, read_card
     from nn.model import NetworkModel
 
     sim = data_simulator(plant, noise=noise)
     expected = sim.fingerprint()
     try:
-        network, _ = load_network(path, plant_fingerprint=expected, dt=float(sim.dt))
+        network, _ = load_weights(path, plant_fingerprint=expected, dt=float(sim.dt))
     except ArtifactError as exc:
         card = read_card(path)
         if card.plant_fingerprint == expected:
