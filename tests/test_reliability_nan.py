@@ -51,8 +51,8 @@ def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     pristine = export_fmu(root / "tank.fmu")
     # true levels NaN from t = 50 s on; measured levels NaN for 50 s <= t < 100 s (a dropout)
     track = (
-        b"        self._publish()\n        return True",
-        b"        self._t_end = current_time + step_size\n        self._publish()\n        return True",
+        b"            self._publish()\n            return True",
+        b"            self._t_end = current_time + step_size\n            self._publish()\n            return True",
     )
     now = b"getattr(self, '_t_end', 0.0)"
     true_nan = b"        h = self._sim.true_state() * (float('nan') if " + now + b" >= 50.0 else 1.0)"
@@ -147,6 +147,30 @@ def test_fmu_whose_slave_raises_is_a_convexmpc_error_with_the_slaves_message(fmu
         plant.reset(np.full(4, 0.6))  # the same plant works once the slave is given a valid setting
         plant.advance(np.array([1.0, 1.0]))
         assert np.isfinite(plant.true_state()).all()
+
+
+def test_a_failing_slave_leaves_the_host_interpreter_intact(fmus: dict[str, Path]) -> None:
+    """pythonfmu releases a slave's objects twice when a callback raises; the exported slave logs its failures instead.
+
+    The double release shows as a reference count of the slave's class that drops with every
+    failed initialisation (and, a few failures later, as a crash at a garbage collection).
+    """
+    import gc
+
+    with FMUPlant(fmus["pristine"]) as plant:
+        plant.reset(np.full(4, 0.6))
+        cls = sys.modules["quadtank_slave"].QuadrupleTankFMU
+        plant.reset(np.full(4, 0.6))
+        gc.collect()
+        before = sys.getrefcount(cls)
+        for _ in range(4):
+            plant._parameters = {"plant": "no-such-plant"}
+            with pytest.raises(SolverError, match=r"initialisation failed.*no-such-plant"):
+                plant.reset(np.full(4, 0.6))
+            plant._parameters = {}
+            plant.reset(np.full(4, 0.6))
+            gc.collect()
+        assert sys.getrefcount(cls) == before
 
 
 # ---- Python plants -------------------------------------------------------------------------------

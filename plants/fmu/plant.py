@@ -8,7 +8,9 @@ instantiation, initialisation or a step, a value that cannot be read) raises a
 :mod:`convexmpc.errors` exception naming the ``.fmu`` file (never the temporary folder it
 was extracted to), with the FMU's own last error message when it logged one.  The true
 levels are returned as read; :func:`convexmpc.simulate` stops a run whose true levels are
-not finite, naming the FMU and the time.
+not finite, naming the FMU and the time.  A message logged with status ``fmi2Error`` during
+initialisation fails the initialisation (a slave may report a failure that way rather than
+raise: a pythonfmu slave must, see :mod:`plants.fmu.quadtank_slave`).
 """
 
 from __future__ import annotations
@@ -244,7 +246,9 @@ class FMUPlant:
                 self._set(name, value)
             fmu.enterInitializationMode()
             fmu.exitInitializationMode()
-        except ConfigurationError:
+            if self._messages:  # a slave may log its failure (status fmi2Error) instead of raising into the wrapper
+                raise SolverError(f"FMU {self.path}: initialisation failed ({_without(self._messages[-1], self._unzipdir)})")
+        except (ConfigurationError, SolverError):
             self._free()
             raise
         except Exception as exc:  # FMICallException: the slave raised or returned an error

@@ -14,11 +14,19 @@ FMU variables:
 
 ``do_step`` advances the plant by whole multiples of ``dt``; a communication step that is
 not a multiple of ``dt`` is refused (the step returns False).
+
+No callback lets an exception out to pythonfmu: its C++ wrapper (0.7) releases the slave's
+class, instance and log queue when a callback raises and again when the instance is freed,
+a double release that corrupts the host interpreter's memory when the FMU runs in a Python
+process (a crash at a later garbage collection).  A failure is logged with status
+``fmi2Error`` instead (the master reads it: :class:`plants.fmu.plant.FMUPlant` raises with
+that message), and a failed step returns False.
 """
 
 from __future__ import annotations
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.enums import Fmi2Status
 from pythonfmu.variables import Boolean, String
 
 
@@ -51,14 +59,18 @@ class QuadrupleTankFMU(Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.output))
 
     def exit_initialization_mode(self):  # type: ignore[no-untyped-def]
-        """Build the plant from the parameters and start it from the initial levels."""
-        import numpy as np
+        """Build the plant from the parameters and start it from the initial levels (a failure is logged)."""
+        try:
+            import numpy as np
 
-        from plants.registry import make_plant
+            from plants.registry import make_plant
 
-        self._sim = make_plant(str(self.plant), noise=bool(self.noise), dt=float(self.dt))
-        self._sim.reset(np.array([self.h1_0, self.h2_0, self.h3_0, self.h4_0]), seed=int(self.seed))
-        self._publish()
+            self._sim = make_plant(str(self.plant), noise=bool(self.noise), dt=float(self.dt))
+            self._sim.reset(np.array([self.h1_0, self.h2_0, self.h3_0, self.h4_0]), seed=int(self.seed))
+            self._publish()
+        except Exception as exc:  # never into pythonfmu (see the module docstring)
+            self._sim = None
+            self.log(f"{type(exc).__name__}: {exc}", status=Fmi2Status.error)
 
     def _publish(self) -> None:
         h = self._sim.true_state()
@@ -67,14 +79,22 @@ class QuadrupleTankFMU(Fmi2Slave):
         self.y1, self.y2, self.y3, self.y4 = (float(v) for v in y)
 
     def do_step(self, current_time, step_size):  # type: ignore[no-untyped-def]
-        """Advance by ``step_size`` (a whole multiple of ``dt``, else refused: returns False)."""
-        import numpy as np
+        """Advance by ``step_size`` (a whole multiple of ``dt``, else refused: returns False; a failure is logged)."""
+        try:
+            import numpy as np
 
-        n = round(step_size / self.dt)
-        if n < 1 or abs(n * self.dt - step_size) > 1e-9 * max(1.0, step_size):
+            n = round(step_size / self.dt)
+            if n < 1 or abs(n * self.dt - step_size) > 1e-9 * max(1.0, step_size):
+                self.log(f"step_size: expected a whole multiple of dt = {self.dt} s, got {step_size} s", status=Fmi2Status.error)
+                return False
+            if self._sim is None:
+                self.log("the plant was not initialised (see the initialisation error)", status=Fmi2Status.error)
+                return False
+            u = np.array([self.qa, self.qb], dtype=np.float64)
+            for _ in range(n):
+                self._sim.advance(u)
+            self._publish()
+            return True
+        except Exception as exc:  # never into pythonfmu (see the module docstring)
+            self.log(f"{type(exc).__name__}: {exc}", status=Fmi2Status.error)
             return False
-        u = np.array([self.qa, self.qb], dtype=np.float64)
-        for _ in range(n):
-            self._sim.advance(u)
-        self._publish()
-        return True
