@@ -46,7 +46,7 @@ def _all_finite(arr: FloatArray) -> bool:
     costs microseconds.
     """
     if arr.size <= _PYTHON_SUM_SIZE:
-        return math.isfinite(sum(arr.ravel().tolist()))
+        return math.isfinite(sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist()))
     return bool(_AND(_ISFINITE(arr), axis=None))
 
 

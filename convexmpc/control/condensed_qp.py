@@ -145,6 +145,7 @@ class CondensedMPCQP(SparseMPCQP):
     # ---- setup ------------------------------------------------------------------------------
     def _setup_solver(self) -> None:
         cl = self.cond = CondensedLayout.build(self.layout, self._Ax)
+        self._n_inputs = self._nz - self._nxs  # N nu: the inputs lead v
         nv, mg, nx = cl.nv, cl.mg, self.layout.nx
         self._H = np.zeros((nv, nv))
         self._Ac = np.zeros((mg, nv))
@@ -267,7 +268,8 @@ class CondensedMPCQP(SparseMPCQP):
     # ---- sending, starting, solving ---------------------------------------------------------------
     def flush(self) -> None:
         """Condense what changed (see the module docstring) and send it to DAQP."""
-        self._write_vectors()
+        if self._q_dirty or self._qN_dirty:  # the parent's write acts only on these flags
+            self._write_vectors()
         mat = self._Ax_dirty or self._Px_dirty
         vec = mat or self._q_dirty or self._lu_dirty
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
@@ -340,7 +342,7 @@ class CondensedMPCQP(SparseMPCQP):
     def plan_inputs(self, res: QPResult) -> FloatArray:
         """View ``U`` (N, nu) of a solution's inputs (of ``v`` for a condensed result: no states computed)."""
         if isinstance(res, CondensedResult):
-            return res.v[: self._nz - self._nxs].reshape(self._shape_u)
+            return res.v[: self._n_inputs].reshape(self._shape_u)
         return super().plan_inputs(res)
 
 

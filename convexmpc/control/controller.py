@@ -251,11 +251,15 @@ class MPCController:
         return lin.A, lin.B, lin.c, P
 
     # ---- hooks ---------------------------------------------------------------------------
+    #: True for a controller whose :meth:`_prepare` writes something (a step of LMPC skips the call).
+    _prepares: bool = False
+
     def _prepare(self, x: FloatArray, u_seed: FloatArray) -> None:
         """Write step-dependent numbers (dynamics, terminal weight) before the solve.
 
         ``u_seed`` is the last applied input, or before the first step the first input
-        reference (else the input that best holds ``x`` at rest).
+        reference (else the input that best holds ``x`` at rest).  A subclass that
+        overrides it sets :attr:`_prepares`.
         """
 
     def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
@@ -349,7 +353,8 @@ class MPCController:
         """
         xv = self._read_step(x, y_ref, u_ref, d, x_ref)
         qp = self.qp
-        self._prepare(xv, self._u_seed(xv))
+        if self._prepares:
+            self._prepare(xv, self._u_seed(xv))
         refs = self._references(xv)
         qp.set_state(xv)
         qp.flush()
@@ -502,7 +507,7 @@ class MPCController:
                 slack = Lazy(_largest_slack, qp, res)
             else:
                 slack = Lazy(_max_violation, pr, states, U)
-            self._last_X = states
+            self.__dict__["_last_states"] = states  # the _last_X property's storage (its setter, inline: the hot path)
             return self._solution(states, U, status, res.iterations, res.solve_time, res.description, obj, 1, slack, lazy=True)
         X, U = self._fallback_plan(x, refs.u)
         self._last = None

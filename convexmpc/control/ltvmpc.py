@@ -136,6 +136,8 @@ class LTVMPC(MPCController):
         self._pending = (xv.tobytes() + np.asarray(u_last, dtype=np.float64).tobytes(), lin)
         return lin
 
+    _prepares = True
+
     def _prepare(self, x: FloatArray, u_seed: FloatArray) -> None:
         u_last = u_seed
         pending, self._pending = self._pending, None

@@ -47,7 +47,8 @@ SENSE_EQUALITY = 5
 
 def daqp_status(flag: int) -> str:
     """OSQP-style status string of a DAQP exit flag (``"solved"`` for an optimum)."""
-    return _STATUS.get(int(flag), f"daqp exit flag {int(flag)}")
+    status = _STATUS.get(flag)
+    return status if status is not None else f"daqp exit flag {int(flag)}"
 
 
 @dataclass(frozen=True)
