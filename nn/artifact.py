@@ -419,12 +419,10 @@ def load_network(
         the weights and the card, or a card that differs from the expectations.
     """
     weights, card = load_weights(path, plant_fingerprint=plant_fingerprint, dt=dt, architecture=architecture, nx=nx, nu=nu)
-    torch = _torch()
+    _torch()  # a clear error without the nn extra
     from nn.network import FNN
 
-    net = FNN(card.architecture, card.normalization, generator=torch.Generator())  # weights replaced below
-    net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in weights.state.items()})
-    return net.eval(), card
+    return FNN.from_state(weights.architecture, weights.state).eval(), card
 
 
 def load_weights(

@@ -125,10 +125,7 @@ class NetworkModel:
                 raise missing_extra("torch", "nn", "the autograd Jacobians of a network") from exc
             from nn.network import FNN
 
-            w = self._weights
-            net = FNN(w.architecture, w.normalization, generator=torch.Generator()).to(device="cpu", dtype=torch.float64)
-            net.load_state_dict({k: torch.from_numpy(v.astype(np.float64)) for k, v in w.state.items()})
-            net.eval()
+            net = FNN.from_state(self._weights.architecture, self._weights.state, dtype=torch.float64).eval()
             for p in net.parameters():
                 p.requires_grad_(False)
             self._torch_net = net

@@ -24,7 +24,10 @@ where ``mu_Delta``, ``sigma_Delta`` are the statistics of ``x_{k+1} - x_k``.  Wi
 from __future__ import annotations
 
 import math
-from typing import cast
+from collections.abc import Mapping
+from typing import Any, cast
+
+import numpy as np
 
 from convexmpc.errors import ConfigurationError, DimensionError, missing_extra
 from nn.architecture import ACTIVATIONS, Architecture, Normalization
@@ -85,6 +88,16 @@ class FNN(torch.nn.Module):
         for name in ("in_mean", "in_std", "out_mean", "out_std"):
             self.register_buffer(name, torch.zeros(0))
         self.set_normalization(norm)
+
+    @classmethod
+    def from_state(cls, architecture: Architecture, state: Mapping[str, Any], *, dtype: torch.dtype = torch.float32) -> FNN:
+        """A network of ``architecture`` in ``dtype`` holding ``state`` (``state_dict`` entries as arrays, buffers included).
+
+        No generator is drawn from: the parameters are allocated, then overwritten by ``state``.
+        """
+        net = cls(architecture, generator=torch.Generator()).to(dtype=dtype)
+        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()})
+        return net
 
     def linears(self) -> list[torch.nn.Linear]:
         """The affine layers, input to output (the last one is the output layer)."""

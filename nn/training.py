@@ -202,9 +202,7 @@ class TrainResult:
 
     def network(self) -> FNN:
         """A fresh :class:`~nn.network.FNN` holding the selected weights (CPU, float32)."""
-        net = FNN(self.architecture, self.normalization, generator=torch.Generator())  # weights replaced below
-        net.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in self.state.items()})
-        return net.eval()
+        return FNN.from_state(self.architecture, self.state).eval()
 
     def metrics(self) -> dict[str, float | int]:
         """The figures a model card records."""

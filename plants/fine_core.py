@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -90,9 +91,13 @@ def _etd_weights(z: float, d: float) -> tuple[float, ...]:
     return math.exp(0.5 * z), 0.5 * d * phis(0.5 * z)[0], math.exp(z), f1, f2x2, f3
 
 
-def _etd_closed(z: FloatArray, d: float) -> tuple[FloatArray, ...]:
-    """The weights of :func:`_etd_weights` elementwise in closed form, for arrays ``z <= -0.1``."""
-    e2 = np.exp(0.5 * z)
+def _etd_closed(z: Any, d: float, exp: Callable[[Any], Any] = np.exp) -> tuple[Any, ...]:
+    """The weights of :func:`_etd_weights` elementwise in closed form, for ``z <= -0.1``.
+
+    ``z`` is an array (``exp`` numpy's) or, for the float step of :mod:`plants.fine_one`, a
+    float with ``exp=math.exp``: the same operations either way.
+    """
+    e2 = exp(0.5 * z)
     ee = e2 * e2
     dz3 = d / (z * z * z)
     return (

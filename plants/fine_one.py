@@ -18,13 +18,11 @@ and the integration.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
-if TYPE_CHECKING:
-    from plants.fine_core import _Core
+from plants.fine_core import _SIGMA_ONE, _Core, _etd_closed
 
 __all__ = ["OneRun"]
 
@@ -70,7 +68,6 @@ class OneRun:
         self.lam_floor = _row(core.lam_floor, 4)
         self.half_d, self.full_d, self.sixth_d = _row(core.half_d, 4), _row(core.full_d, 4), _row(core.sixth_d, 4)
         self.leak = None if core.leak is None else _row(core.leak, 4)
-        self.sigma_one = _sigma_one()
         deficit = self.deficit or [1.0] * 4
         #: per tank, what its outlet needs (one tuple read instead of eight attribute lookups)
         self.outlets = [
@@ -181,7 +178,7 @@ class OneRun:
             qo = [f(0, h[0], False)[0], f(1, h[1], False)[0], f(2, h[2], False)[0], f(3, h[3], False)[0]]
             return self._level_rate(h, qo, flow), nq, None
         qs, ds, r3 = self._outflows(h) if pre is None else pre
-        if min(h) >= self.sigma_one:
+        if min(h) >= _SIGMA_ONE:
             qo = [qs[i] + dev[i] for i in range(4)]
             dh = self._level_rate(h, qo, flow)
             return dh, nq, [self._pipe_rate(i, h[i], qo[i], r3[i]) - ds[i] * dh[i] for i in range(4)]
@@ -253,7 +250,7 @@ class OneRun:
             k1, nq1, f1 = self._rhs(h, q, dev, pump, pre)
             assert f1 is not None
             lam = self._pipe_rate_bound(h, k1, pre, dev)
-            we = [_etd_closed(-d * lam[i], d) for i in rng4]
+            we = [_etd_closed(-d * lam[i], d, _EXP) for i in rng4]
             ne1 = [f1[i] + lam[i] * dev[i] for i in rng4]
             qa2 = None if q is None or nq1 is None else [wq[0][p] * q[p] + wq[1][p] * nq1[p] for p in (0, 1)]
             ea = [we[i][0] * dev[i] + we[i][1] * ne1[i] for i in rng4]
@@ -280,24 +277,3 @@ class OneRun:
                 q = [wq[2][p] * q[p] + wq[3][p] * nq1[p] + wq[4][p] * (nq2[p] + nq3[p]) + wq[5][p] * nq4[p] for p in (0, 1)]
             dev = [we[i][2] * dev[i] + we[i][3] * ne1[i] + we[i][4] * (ne2[i] + ne3[i]) + we[i][5] * ne4[i] for i in rng4]
         return np.array([h]), (None if q is None else np.array([q])), (None if dev is None else np.array([dev]))
-
-
-def _etd_closed(z: float, d: float) -> tuple[float, float, float, float, float, float]:
-    """``plants.fine_core._etd_closed`` for one ``z <= -0.1``."""
-    e2 = _EXP(0.5 * z)
-    ee = e2 * e2
-    dz3 = d / (z * z * z)
-    return (
-        e2,
-        d * (e2 - 1.0) / z,
-        ee,
-        dz3 * (-4.0 - z + ee * (4.0 + z * (z - 3.0))),
-        (dz3 + dz3) * (2.0 + z + ee * (z - 2.0)),
-        dz3 * (-4.0 - z * (3.0 + z) + ee * (4.0 - z)),
-    )
-
-
-def _sigma_one() -> float:
-    from plants.fine_core import _SIGMA_ONE
-
-    return float(_SIGMA_ONE)
