@@ -156,6 +156,7 @@ class QuadrupleTank:
         k = np.array(p.a) * math.sqrt(2.0 * p.g)
         e46 = np.hstack([np.eye(4), np.zeros((4, 2))])
         b46 = np.hstack([np.zeros((4, 4)), bc])
+        h = self.dt / self.substeps  # the Runge-Kutta step
         for name, arr in (
             ("_m", m),
             ("_mt", m.T.copy()),
@@ -164,7 +165,9 @@ class QuadrupleTank:
             ("_k", k),
             ("_half_k", 0.5 * k),
             ("_e46", e46),
-            ("_b46", b46),
+            ("_e46_half", 0.5 * h * e46),
+            ("_eb_half", e46 + 0.5 * h * b46),
+            ("_eb_full", e46 + h * b46),
         ):
             arr.flags.writeable = False
             object.__setattr__(self, name, arr)
@@ -236,7 +239,10 @@ class QuadrupleTank:
             raise DimensionError(f"x: expected shape (..., 4) of tank levels in m, got {xa.shape}")
         if ua.shape[-1:] != (2,):
             raise DimensionError(f"u: expected shape (..., 2) of pump flows in m³/h, got {ua.shape}")
-        if not (np.isfinite(xa).all() and np.isfinite(ua).all()):
+        # a finite sum proves every entry finite (one reduction each); only a sum that is not finite
+        # (a NaN or infinity, or finite entries that overflow) asks for the entry-by-entry test
+        total = float(np.add.reduce(xa, axis=None)) + float(np.add.reduce(ua, axis=None))
+        if not math.isfinite(total) and not (np.isfinite(xa).all() and np.isfinite(ua).all()):
             raise NotFiniteError("x, u: expected finite levels and flows, got NaN or inf")
         return xa, ua
 
@@ -284,35 +290,51 @@ class QuadrupleTank:
     def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Return ``(step(x, u), d step/dx, d step/du)``, the Jacobians exact for the RK4 map.
 
-        The stage sensitivities ``d k_i / d(x, u)`` are carried as one ``(4, 6)`` matrix
-        per point (state and input columns together).
+        The stage sensitivities ``D_i = d k_i / d(x, u)`` are carried as one ``(4, 6)``
+        matrix per point (state and input columns together).  With ``A_i`` the state
+        Jacobian of the right-hand side at stage ``i``, ``E = [I | 0]`` and
+        ``B_0 = [0 | B_c]``: ``D_1 = A_1 E + B_0`` and ``D_i = A_i (E + c_i D_{i-1}) + B_0``
+        (``c = h/2, h/2, h``), so the substep's map has the derivative
+        ``E + h/6 (D_1 + 2 D_2 + 2 D_3 + D_4) = E + h B_0 + h/6 (T_1 + 2 T_2 + 2 T_3 + T_4)``
+        with ``T_i = D_i - B_0``; the constant parts ``E + c B_0`` are precomputed.
         """
         xa, ua = self._check(x, u)
-        batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
-        xa = np.broadcast_to(xa, (*batch, 4))
+        if xa.shape[:-1] != ua.shape[:-1]:
+            xa = np.broadcast_to(xa, (*np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1]), 4))
         bu = ua @ self._bct  # type: ignore[attr-defined]
         h = self.dt / self.substeps
-        e = self._e46  # type: ignore[attr-defined]  # [I | 0]
-        b0 = self._b46  # type: ignore[attr-defined]  # [0 | Bc]
-        bcb = np.broadcast_to(self._bc, (*batch, 4, 2))  # type: ignore[attr-defined]
-        fj = self._f_jac
         half = 0.5 * h
+        e = self._e46  # type: ignore[attr-defined]  # [I | 0]
+        e_h = self._e46_half  # type: ignore[attr-defined]  # h/2 [I | 0]
+        c_half = self._eb_half  # type: ignore[attr-defined]  # E + h/2 B_0
+        c_full = self._eb_full  # type: ignore[attr-defined]  # E + h B_0
+        fj = self._f_jac
         total: FloatArray | None = None
         for _ in range(self.substeps):
             k1, a1 = fj(xa, bu)
-            d1 = np.concatenate([a1, bcb], axis=-1)  # a1 @ [I | 0] + [0 | Bc]
+            acc = a1 @ e  # T_1
+            y = a1 @ e_h
+            y += c_half  # E + h/2 D_1
             k2, a2 = fj(xa + half * k1, bu)
-            d2 = a2 @ (e + half * d1) + b0
+            t2 = a2 @ y  # T_2
+            y = half * t2
+            y += c_half  # E + h/2 D_2
             k3, a3 = fj(xa + half * k2, bu)
-            d3 = a3 @ (e + half * d2) + b0
+            t3 = a3 @ y  # T_3
+            y = h * t3
+            y += c_full  # E + h D_3
             k4, a4 = fj(xa + h * k3, bu)
-            d4 = a4 @ (e + h * d3) + b0
             xa = xa + (h / 6.0) * (k1 + k4 + 2.0 * (k2 + k3))
-            sub = e + (h / 6.0) * (d1 + d4 + 2.0 * (d2 + d3))  # d x_next / d (x, u)
+            t2 += t3
+            t2 *= 2.0
+            t2 += a4 @ y  # T_4
+            t2 += acc
+            t2 *= h / 6.0
+            t2 += c_full  # d x_next / d (x, u)
             if total is None:
-                total = sub
+                total = t2
             else:  # chain rule: d/dx = Sx Tx, d/du = Sx Tu + Su
-                total = np.concatenate([sub[..., :4] @ total[..., :4], sub[..., :4] @ total[..., 4:] + sub[..., 4:]], axis=-1)
+                total = np.concatenate([t2[..., :4] @ total[..., :4], t2[..., :4] @ total[..., 4:] + t2[..., 4:]], axis=-1)
         jac = cast(FloatArray, total)  # substeps >= 1, so the loop ran
         return xa, jac[..., :4], jac[..., 4:]
 

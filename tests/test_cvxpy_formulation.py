@@ -436,6 +436,20 @@ def test_objective_agrees_with_the_problem_description(full) -> None:
     assert pr.cost(sol.X, sol.U, refs, st.P, slacks).value == pytest.approx(sol.objective, rel=1e-9)
 
 
+def test_objective_with_state_outputs_and_a_terminal_target_off_the_last_reference() -> None:
+    """With the states as outputs, the terminal cost is on ``x_N - x_terminal``, not on ``y_ref[N]``."""
+    pr = full_problem(outputs=None, Q=np.diag([1.0, 2.0, 0.5]))
+    ocp = CvxpyMPC(pr)
+    st = random_step(SEED, True)
+    y_ref = np.random.default_rng(3).normal(size=(N + 1, NX))
+    sol = st.solve(ocp, y_ref=y_ref)
+    refs = References(y=y_ref, u=st.u_ref, x_terminal=st.x_terminal, u_prev=st.u_prev)
+    np.testing.assert_array_equal(refs.states, np.vstack([y_ref[:N], st.x_terminal]))
+    assert not np.allclose(y_ref[N], st.x_terminal)
+    slacks = np.concatenate([sol.S.ravel(), *(s.ravel() for s in sol.S_rows if s is not None)])
+    assert pr.cost(sol.X, sol.U, refs, st.P, slacks).value == pytest.approx(sol.objective, rel=1e-9)
+
+
 # ---------------------------------------------------------------------------------------
 # 3. Terminal equality, outputs, arguments
 # ---------------------------------------------------------------------------------------

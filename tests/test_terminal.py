@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from convexmpc.control.terminal import KRONECKER_MAX_NX, _doubling, _kronecker, dlyap_terminal
+from convexmpc.control.terminal import KRONECKER_MAX_NX, _doubling, _kronecker, dlyap_terminal, is_definite
 from convexmpc.errors import BoundsError
 
 
@@ -51,6 +51,24 @@ def test_unstable_a_is_refused(nx: int) -> None:
     assert _doubling(A, np.eye(nx)) is None
     with pytest.raises(BoundsError, match="Schur-stable"):
         dlyap_terminal(A, np.eye(nx))
+
+
+def test_an_eigenvalue_on_the_unit_circle_makes_the_kronecker_system_singular() -> None:
+    A = np.diag([1.0, 0.5, 0.2, -0.3])  # 1 * 1 = 1: I - A' (x) A' has a zero on its diagonal
+    assert _kronecker(A, np.eye(4)) is None
+    with pytest.raises(BoundsError, match="spectral radius 1"):
+        dlyap_terminal(A, np.eye(4))
+
+
+def test_is_definite_against_the_eigenvalues() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        M = rng.standard_normal((4, 4))
+        M = M + M.T + rng.uniform(-3.0, 3.0) * np.eye(4)
+        assert is_definite(M) == bool(np.linalg.eigvalsh(M).min() > 0.0)
+    assert not is_definite(np.array([[np.nan, 0.0], [0.0, 1.0]]))
+    assert not is_definite(np.array([[np.inf, 0.0], [0.0, 1.0]]))
+    assert not is_definite(np.zeros((3, 3)))
 
 
 @pytest.mark.parametrize("scale", [0.0, 1e-3, 0.1, 1.0, 8.0])

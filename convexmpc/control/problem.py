@@ -121,6 +121,11 @@ class References:
     u_prev: FloatArray | None = None
     constant: bool = False
 
+    @cached_property
+    def states(self) -> FloatArray:
+        """Rows ``0..N-1`` of ``y``, then ``x_terminal``: the state references of a cost whose outputs are the states."""
+        return np.concatenate([self.y[:-1], self.x_terminal[None, :]])
+
 
 @dataclass(frozen=True, eq=False)
 class CostEvaluation:
@@ -382,8 +387,7 @@ class MPCProblem:
         N = self.horizon
         Q, R = self.Q, self.R
         if self.identity_outputs:
-            xr = refs.y if refs.y[N] is refs.x_terminal else np.concatenate([refs.y[:N], refs.x_terminal[None, :]])
-            dx = X - xr
+            dx = X - refs.states
             gx = dx @ Q
             gx[N] = P @ dx[N]
             J_x = (gx * dx).sum()

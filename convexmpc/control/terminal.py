@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dgesv, dpotrf
 
 from convexmpc.errors import BoundsError
 
@@ -20,12 +21,15 @@ def spectral_radius(A: FloatArray) -> float:
 
 
 def is_definite(M: FloatArray) -> bool:
-    """True if the symmetric matrix ``M`` is positive definite (Cholesky succeeds)."""
-    try:
-        np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
+    """True if the symmetric matrix ``M`` is positive definite (its Cholesky factorisation exists).
+
+    LAPACK's ``dpotrf`` is called directly: it reports failure in its ``info`` flag, without
+    the exception handling and array checks of :func:`numpy.linalg.cholesky` (a few
+    microseconds against ten or more for the small weights of an MPC).
+    """
+    if not np.isfinite(M).all():
         return False
-    return True
+    return bool(dpotrf(M)[1] == 0)
 
 
 #: Up to this state dimension the Kronecker system (``nx² x nx²``, O(nx⁶)) is solved; above it, the doubling iteration.
@@ -38,13 +42,13 @@ def _kronecker(A: FloatArray, Q: FloatArray) -> FloatArray | None:
     """``(I - A^T (x) A^T) vec(P) = vec(Q)`` (row-major vec); None if singular."""
     nx = A.shape[0]
     at = A.T
-    kron = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
-    lhs = -kron
-    lhs.flat[:: nx * nx + 1] += 1.0
-    try:
-        return np.asarray(np.linalg.solve(lhs, Q.reshape(-1)).reshape(nx, nx))
-    except np.linalg.LinAlgError:
+    lhs = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
+    np.negative(lhs, out=lhs)
+    lhs.ravel()[:: nx * nx + 1] += 1.0  # a view: lhs is contiguous
+    _, _, p, info = dgesv(lhs, Q.reshape(-1))  # LAPACK directly: the solve of numpy.linalg.solve, less overhead
+    if info != 0:  # exactly singular: an eigenvalue product of A equal to 1
         return None
+    return np.asarray(p, dtype=np.float64).reshape(nx, nx)
 
 
 def _doubling(A: FloatArray, Q: FloatArray) -> FloatArray | None:
