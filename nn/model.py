@@ -11,7 +11,7 @@ Two Jacobian paths give the same numbers (to rounding, in float64):
     into the first and last layers, so the network is a plain MLP
     ``y = W_L s(... s(W_0 v + b_0) ...) + b_L (+ x)``.  The Jacobian is the chain rule
     ``W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0`` with
-    ``silu'(z) = sigma(z) (1 + z (1 - sigma(z)))``: a few small matrix products per layer
+    ``silu'(z) = sigma(z) + z sigma(z) (1 - sigma(z))``: a few small matrix products per layer
     for the whole batch, fast enough inside an MPC step.
 ``"autograd"``
     A float64 copy of the torch module differentiated by
@@ -20,6 +20,7 @@ Two Jacobian paths give the same numbers (to rounding, in float64):
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -114,6 +115,14 @@ class NetworkModel:
         self._wt = [np.ascontiguousarray(w.T) for w, _ in layers]
         self._b = [b for _, b in layers]
         self._w = [np.ascontiguousarray(w) for w, _ in layers]
+        # the first layer with its input columns in (x, u) order: Hessians in the order of the QP's stages
+        nu = arch.nu
+        self._w0_xu = np.ascontiguousarray(np.concatenate([self._w[0][:, nu:], self._w[0][:, :nu]], axis=1))
+        self._eye = np.eye(arch.nx)
+        self._eye.flags.writeable = False
+        # the hidden layers at the last point evaluated with slopes: (v, z_l, sigmoid(z_l), silu'(z_l)).
+        # The exact-Hessian SQP asks for the Hessians where it has just asked for the Jacobians.
+        self._memo: tuple[FloatArray, list[FloatArray], list[FloatArray], list[FloatArray]] | None = None
 
     @property
     def _torch(self) -> Any:
@@ -184,19 +193,25 @@ class NetworkModel:
     def _inputs(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, tuple[int, ...]]:
         xa = np.asarray(x, dtype=np.float64)
         ua = np.asarray(u, dtype=np.float64)
-        if xa.shape[-1:] != (self._nx,):
-            raise DimensionError(f"x: expected shape (..., {self._nx}), got {xa.shape}")
-        if ua.shape[-1:] != (self._nu,):
-            raise DimensionError(f"u: expected shape (..., {self._nu}), got {ua.shape}")
-        try:
-            batch = np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
-        except ValueError as exc:
-            raise DimensionError(f"x, u: leading shapes {xa.shape[:-1]} and {ua.shape[:-1]} do not broadcast") from exc
-        v = np.empty((*batch, self._nu + self._nx))
-        v[..., : self._nu] = ua
-        v[..., self._nu :] = xa
-        v = v.reshape(-1, self._nu + self._nx)
-        if not np.isfinite(v).all():
+        nx, nu = self._nx, self._nu
+        if xa.shape[-1:] != (nx,):
+            raise DimensionError(f"x: expected shape (..., {nx}), got {xa.shape}")
+        if ua.shape[-1:] != (nu,):
+            raise DimensionError(f"u: expected shape (..., {nu}), got {ua.shape}")
+        batch = xa.shape[:-1]
+        if ua.shape[:-1] == batch:  # the usual case: one input per state
+            v = np.concatenate([ua, xa], axis=-1).reshape(-1, nu + nx)
+        else:
+            try:
+                batch = np.broadcast_shapes(batch, ua.shape[:-1])
+            except ValueError as exc:
+                raise DimensionError(f"x, u: leading shapes {xa.shape[:-1]} and {ua.shape[:-1]} do not broadcast") from exc
+            v = np.empty((*batch, nu + nx))
+            v[..., :nu] = ua
+            v[..., nu:] = xa
+            v = v.reshape(-1, nu + nx)
+        # a finite sum proves the entries finite; a sum that is not (NaN, infinity, overflow) asks entry by entry
+        if not math.isfinite(float(np.add.reduce(v, axis=None))) and not np.isfinite(v).all():
             raise NotFiniteError("x, u: expected finite states and inputs, got NaN or inf")
         return v, batch
 
@@ -214,36 +229,36 @@ class NetworkModel:
             sig.append(s)
         return zs, sig, h
 
-    def _forward(self, v: FloatArray, need_slopes: bool) -> tuple[FloatArray, list[FloatArray]]:
-        zs, sig, h = self._hidden(v)
-        slopes = [s * (1.0 + z * (1.0 - s)) for z, s in zip(zs, sig, strict=True)] if need_slopes else []
+    def _output(self, v: FloatArray, h: FloatArray) -> FloatArray:
         last = len(self._wt) - 1
-        y = h @ self._wt[last] + self._b[last]
+        y = h @ self._wt[last]
+        y += self._b[last]
         if self.residual:
             y += v[:, self._nu :]
-        return y, slopes
+        return y
 
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Predicted state after ``dt``, shape ``broadcast(x, u)[:-1] + (nx,)``."""
         v, batch = self._inputs(x, u)
-        y, _ = self._forward(v, need_slopes=False)
-        return y.reshape(*batch, self._nx)
+        _, _, h = self._hidden(v)
+        return self._output(v, h).reshape(*batch, self._nx)
 
     def step_and_jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``(step(x, u), d step/dx, d step/du)``, batched; the path set by ``jacobians``."""
         if self.jacobian_path == "autograd":
             return self.step_and_jacobians_autograd(x, u)
         v, batch = self._inputs(x, u)
-        y, slopes = self._forward(v, need_slopes=True)
+        zs, sig, h = self._hidden(v)
+        slopes = [s + z * (s - s * s) for z, s in zip(zs, sig, strict=True)]  # silu'(z) = s + z s (1 - s)
+        self._memo = (v, zs, sig, slopes)
+        y = self._output(v, h)
         w = self._w
         j = w[-1] * slopes[-1][:, None, :]  # (n, nx, h_last)
         for i in range(len(w) - 2, 0, -1):
             j = (j @ w[i]) * slopes[i - 1][:, None, :]
         j = j @ w[0]  # (n, nx, nu + nx)
-        a = j[:, :, self._nu :]
-        if self.residual:
-            a += np.eye(self._nx)
         nx, nu = self._nx, self._nu
+        a = j[:, :, nu:] + self._eye if self.residual else j[:, :, nu:]
         return y.reshape(*batch, nx), a.reshape(*batch, nx, nx), j[:, :, :nu].reshape(*batch, nx, nu)
 
     def jacobians(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -254,28 +269,35 @@ class NetworkModel:
     def weighted_hessians(self, x: ArrayLike, u: ArrayLike, w: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Exact Hessian blocks ``(H_xx, H_xu, H_uu)`` of ``w^T step(x, u)``, batched (analytic).
 
-        With ``z_l`` the pre-activations, ``J_l = dz_l/d(u, x)`` (forward) and ``a_l`` the
+        With ``z_l`` the pre-activations, ``J_l = dz_l/d(x, u)`` (forward) and ``a_l`` the
         adjoint of the ``l``-th hidden layer's output (backward),
         ``H = sum_l J_l^T diag(a_l silu''(z_l)) J_l`` where
-        ``silu''(z) = s (1 - s) (2 + z (1 - 2 s))``, ``s = sigmoid(z)``.
+        ``silu''(z) = s (1 - s) (2 + z (1 - 2 s))``, ``s = sigmoid(z)``.  At the point of the
+        last :meth:`step_and_jacobians` call (where an SQP asks for them) the hidden layers of
+        that call are reused.  The three blocks are views of one new array.
         """
         v, batch = self._inputs(x, u)
         nx, nu = self._nx, self._nu
-        wa = np.broadcast_to(np.asarray(w, dtype=np.float64), (*batch, nx)).reshape(-1, nx)
+        wa = np.asarray(w, dtype=np.float64)
+        if wa.shape != (*batch, nx):
+            wa = np.broadcast_to(wa, (*batch, nx))
+        wa = wa.reshape(-1, nx)
         ws = self._w
         last = len(ws) - 1
-        d1: list[FloatArray] = []  # silu'(z_l)
+        memo = self._memo
+        if memo is not None and memo[0].shape == v.shape and np.array_equal(memo[0], v):
+            _, zs, sig, d1 = memo  # the Jacobians' pass at this point: z_l, sigmoid(z_l), silu'(z_l)
+        else:
+            zs, sig, _ = self._hidden(v)
+            d1 = [s + z * (s - s * s) for z, s in zip(zs, sig, strict=True)]
         d2: list[FloatArray] = []  # silu''(z_l) = s (1 - s) (2 + z - 2 silu(z))
-        zs, sig, _ = self._hidden(v)
         for z, s in zip(zs, sig, strict=True):
-            ds = s - s * s
-            d1.append(s + z * ds)
             t = z - 2.0 * (z * s)
             t += 2.0
-            t *= ds
+            t *= s - s * s
             d2.append(t)
         adj = wa @ ws[last]  # adjoint of the last hidden output
-        jac: list[FloatArray] = [ws[0]]  # dz_l/dv: shared by the batch at l = 0, (n, width, n_in) after
+        jac: list[FloatArray] = [self._w0_xu]  # dz_l/d(x, u): shared by the batch at l = 0, (n, width, n_in) after
         for i in range(1, last):
             jac.append(ws[i] @ (d1[i - 1][:, :, None] * jac[i - 1]))
         H = np.zeros((v.shape[0], nu + nx, nu + nx))
@@ -285,10 +307,10 @@ class NetworkModel:
             H += np.swapaxes(J * curv[:, :, None], -1, -2) @ J  # J^T diag(curv) J, batched
             if i > 0:
                 adj = (adj * d1[i]) @ ws[i]
-        H = 0.5 * (H + np.swapaxes(H, -1, -2))
-        n_in = nu + nx
-        H = H.reshape(*batch, n_in, n_in)
-        return H[..., nu:, nu:].copy(), np.swapaxes(H[..., :nu, nu:], -1, -2).copy(), H[..., :nu, :nu].copy()
+        H += np.swapaxes(H, -1, -2)
+        H *= 0.5
+        H = H.reshape(*batch, nx + nu, nx + nu)
+        return H[..., :nx, :nx], H[..., :nx, nx:], H[..., nx:, nx:]
 
     def step_and_jacobians_autograd(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The autograd reference: ``vmap(jacrev)`` of the float64 torch network, one batched call."""

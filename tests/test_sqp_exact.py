@@ -111,6 +111,30 @@ def test_network_hessians_match_torch_func() -> None:
         np.testing.assert_allclose(got[k], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
 
 
+def test_network_hessians_after_the_jacobians_equal_fresh_ones() -> None:
+    """The Hessians reuse the hidden layers of the last Jacobians only at that same point."""
+    torch = pytest.importorskip("torch")
+    from nn import Architecture, NetworkModel
+    from nn.network import FNN
+
+    tank = QuadrupleTank()
+    net = FNN(Architecture(nx=4, nu=2, hidden=(8, 8, 8), residual=True), generator=torch.Generator().manual_seed(5))
+    x = RNG.uniform(0.2, 1.2, (5, 4))
+    u = RNG.uniform(0.5, 3.0, (5, 2))
+    w = RNG.normal(size=(5, 4))
+    fresh = NetworkModel.like(tank, net).weighted_hessians(x, u, w)
+    model = NetworkModel.like(tank, net)
+    model.step_and_jacobians(x, u)  # same point: its hidden layers are reused
+    for got, ref in zip(model.weighted_hessians(x, u, w), fresh, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    model.step_and_jacobians(x + 0.01, u)  # another point: nothing reused
+    for got, ref in zip(model.weighted_hessians(x, u, w), fresh, strict=True):
+        np.testing.assert_array_equal(got, ref)
+    model.step_and_jacobians(x[:3], u[:3])  # a shorter batch
+    for got, ref in zip(model.weighted_hessians(x, u, w), fresh, strict=True):
+        np.testing.assert_array_equal(got, ref)
+
+
 def _cstr_controller(**sqp):
     m = cstr()
     Q = np.eye(2)

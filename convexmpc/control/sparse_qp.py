@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf
 
 from convexmpc.control.problem import MPCProblem, References
 from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
@@ -386,25 +387,28 @@ class SparseMPCQP:
         M[0, :nx, :] = 0.0
         M[0, :, :nx] = 0.0
         M[0, nx:, nx:] = base[nx:, nx:] + H[0, nx:, nx:]
+        clipped = False
         if not _above_floor(M, nx):
             lam, V = np.linalg.eigh(M)
             floor = 1e-8 * np.maximum(1.0, np.abs(lam).max(axis=-1, keepdims=True))
             if (lam < floor).any():
                 M = (V * np.maximum(lam, floor)[:, None, :]) @ np.swapaxes(V, -1, -2)
+                clipped = True
         M[0, :nx, :] = base[:nx, :]  # stage 0: only the input block is curved (x_0 is fixed)
         M[0, nx:, :nx] = 0.0
         C = M - base  # the curvature as the QP adds it
-        C = 0.5 * (C + np.swapaxes(C, -1, -2))
+        if clipped:  # the eigendecomposition's product is symmetric only to rounding (else C is exactly)
+            C = 0.5 * (C + np.swapaxes(C, -1, -2))
         Pc = self._Pc if self._Pc is not None else np.zeros_like(self._Px)
         Pc[self._curv_dst] = C.reshape(-1)[self._curv_src]
         self._Pc = Pc
         X, U = lay.split(z_bar)
         qc = self._qc if self._qc is not None else np.zeros(lay.n)
         w = np.concatenate([X[:-1], U], axis=-1)
-        g = -(C @ w[:, :, None])[:, :, 0]
+        g = (C @ w[:, :, None])[:, :, 0]
         qx, qu = lay.split(qc)
-        qx[:-1] = g[:, :nx]
-        qu[:] = g[:, nx:]
+        np.negative(g[:, :nx], out=qx[:-1])
+        np.negative(g[:, nx:], out=qu)
         self._qc = qc
         self._Px_dirty = True
         self._q_dirty = True
@@ -554,25 +558,25 @@ def _curvature_scatter(lay: SparseLayout) -> tuple[IntArray, IntArray]:
 def _above_floor(M: FloatArray, nx: int) -> bool:
     """Whether every stage block is positive definite beyond the clipping floor (no eigh needed).
 
-    The floor of :meth:`SparseMPCQP.set_curvature` is ``1e-8 max(1, |lambda|_max)``; the
-    largest absolute row sum bounds ``|lambda|_max``, so a block whose smallest eigenvalue
-    provably exceeds that bound's floor is left as it is by the clipping.  The proof is
-    Gershgorin's discs (every eigenvalue is at least ``min_i M_ii - sum_{j != i} |M_ij|``),
-    else a Cholesky factorisation of the block shifted by the floor.  Stage 0 is tested on
-    its input block only.
+    The floor of :meth:`SparseMPCQP.set_curvature` is ``1e-8 max(1, |lambda|_max)`` per
+    block; the largest absolute row sum of all blocks bounds every ``|lambda|_max``, so a
+    block whose smallest eigenvalue provably exceeds that bound's floor is left as it is by
+    the clipping.  The proof is Gershgorin's discs (every eigenvalue is at least
+    ``min_i M_ii - sum_{j != i} |M_ij|``), else a Cholesky factorisation (LAPACK's
+    ``dpotrf``, per block) of the block shifted by the floor.  Stage 0 is tested on its input
+    block only.  ``M`` is C-contiguous, ``(N, n, n)``.
     """
-    absM = np.abs(M)
-    rows = absM.sum(axis=-1)
-    shift = 1e-8 * np.maximum(1.0, rows.max(axis=-1))
-    diag = np.diagonal(M, axis1=-2, axis2=-1)
-    disc = diag + np.abs(diag) - rows  # M_ii - sum_{j != i} |M_ij|
-    if (disc[1:] > shift[1:, None]).all() and (disc[0, nx:] > shift[0]).all():
+    N, n = M.shape[0], M.shape[-1]
+    rows = np.abs(M).sum(axis=-1)  # (N, n)
+    shift = 1e-8 * max(1.0, float(rows.max()))
+    diag = M.reshape(N, n * n)[:, :: n + 1]
+    disc = diag + np.abs(diag)
+    disc -= rows  # M_ii - sum_{j != i} |M_ij|
+    disc[0, :nx] = np.inf  # stage 0: the input block only
+    if bool((disc > shift).all()):
         return True
-    eye = np.eye(M.shape[-1])
-    try:
-        np.linalg.cholesky(M[1:] - shift[1:, None, None] * eye)
-        uu = M[0, nx:, nx:]
-        np.linalg.cholesky(uu - shift[0] * eye[nx:, nx:])
-    except np.linalg.LinAlgError:
+    shifted = M.copy()
+    shifted.reshape(N, n * n)[:, :: n + 1] -= shift
+    if dpotrf(shifted[0, nx:, nx:])[1] != 0:
         return False
-    return True
+    return all(dpotrf(shifted[k])[1] == 0 for k in range(1, N))
