@@ -60,6 +60,16 @@ def test_an_eigenvalue_on_the_unit_circle_makes_the_kronecker_system_singular() 
         dlyap_terminal(A, np.eye(4))
 
 
+def test_a_non_finite_matrix_is_refused_by_name() -> None:
+    from convexmpc.errors import NotFiniteError
+
+    A = np.diag([0.5, np.nan, 0.2, 0.1])
+    with pytest.raises(NotFiniteError, match="A, Q"):
+        dlyap_terminal(A, np.eye(4))
+    with pytest.raises(NotFiniteError, match="A, Q"):
+        dlyap_terminal(np.eye(4) * 0.5, np.diag([1.0, np.inf, 1.0, 1.0]))
+
+
 def test_is_definite_against_the_eigenvalues() -> None:
     rng = np.random.default_rng(5)
     for _ in range(200):

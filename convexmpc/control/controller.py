@@ -30,7 +30,7 @@ from convexmpc.control.problem import MPCProblem, References, as_weight
 from convexmpc.control.solution import Lazy, Solution, SolveStatus
 from convexmpc.control.sparse_qp import SparseMPCQP
 from convexmpc.control.terminal import dlyap_terminal, is_definite, terminal_weight_for
-from convexmpc.errors import BoundsError, ConfigurationError, DimensionError
+from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, NotFiniteError
 from convexmpc.model.linearization import AffineModel, steady_input
 from convexmpc.model.protocol import Model
 from convexmpc.qp.result import QPResult
@@ -483,12 +483,13 @@ class MPCController:
         """``P - A^T P A = C^T Q C`` for this step's ``A``; the weight in use if ``A`` is not Schur stable.
 
         A model linearised far from its data (a network outside its training range) can
-        have an unstable Jacobian; the controller then keeps its previous terminal weight
-        rather than fail mid-run.
+        have an unstable Jacobian, or one that is not finite; the controller then keeps its
+        previous terminal weight rather than fail mid-run (a non-finite Jacobian also reaches
+        the QP's dynamics, whose check refuses the QP: the step falls back).
         """
         try:
             return dlyap_terminal(A, self.problem.state_weight, q_definite=self._q_definite)
-        except BoundsError:
+        except (BoundsError, NotFiniteError):
             return self.qp.terminal_weight
 
     # ---- results ---------------------------------------------------------------------------

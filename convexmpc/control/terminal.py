@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dgesv, dpotrf
 
-from convexmpc.errors import BoundsError
+from convexmpc.errors import BoundsError, NotFiniteError
 
 __all__ = ["dlyap_terminal", "is_definite", "spectral_radius", "terminal_weight_for"]
 
@@ -89,7 +89,11 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = No
     BoundsError
         If ``A`` has an eigenvalue on or outside the unit circle: then the equation has no
         PSD solution; pass an explicit terminal weight ``P`` instead.
+    NotFiniteError
+        If ``A`` or ``Q`` has a NaN or infinite entry (a model linearised where it overflows).
     """
+    if not (np.isfinite(A).all() and np.isfinite(Q).all()):
+        raise NotFiniteError("A, Q: the terminal weight from P - A'PA = Q needs finite matrices, got NaN or inf")
     nx = A.shape[0]
     p = _kronecker(A, Q) if nx <= KRONECKER_MAX_NX else _doubling(A, Q)
     if p is not None:
