@@ -13,7 +13,14 @@ from test_lmpc import cvxpy_oracle
 from convexmpc import LMPC
 from convexmpc.control.cvxpy_formulation import CvxpyMPC
 from convexmpc.errors import ConfigurationError
-from convexmpc.qp.osqp_backend import LARGE_QP_EPS, LARGE_QP_VARIABLES, SMALL_QP_EPS, OSQPSettings
+from convexmpc.qp.osqp_backend import (
+    LARGE_QP_EPS,
+    LARGE_QP_REFINE_ITER,
+    LARGE_QP_VARIABLES,
+    SMALL_QP_EPS,
+    SMALL_QP_REFINE_ITER,
+    OSQPSettings,
+)
 from plants import QuadrupleTank
 
 
@@ -55,6 +62,39 @@ def test_the_default_tolerances_follow_the_size() -> None:
     assert OSQPSettings(polishing=False).for_size(10**6).eps_abs == SMALL_QP_EPS  # no polishing: ADMM's answer is the plan
     assert OSQPSettings().to_osqp()["eps_abs"] == SMALL_QP_EPS
     assert OSQPSettings().to_osqp(5000)["eps_rel"] == LARGE_QP_EPS
+
+
+def test_the_default_refinement_steps_follow_the_size() -> None:
+    small, large = OSQPSettings().for_size(LARGE_QP_VARIABLES), OSQPSettings().for_size(LARGE_QP_VARIABLES + 1)
+    assert (small.polish_refine_iter, large.polish_refine_iter) == (SMALL_QP_REFINE_ITER, LARGE_QP_REFINE_ITER) == (10, 3)
+    assert OSQPSettings(polish_refine_iter=10).for_size(10**6).polish_refine_iter == 10  # a given value holds
+    assert OSQPSettings(polish_refine_iter=0).to_osqp(10)["polish_refine_iter"] == 0
+    assert OSQPSettings().to_osqp(5000)["polish_refine_iter"] == LARGE_QP_REFINE_ITER
+
+
+@pytest.mark.parametrize("value", [True, 2.5, -1, "3"])
+def test_a_bad_refinement_count_is_refused(value: object) -> None:
+    with pytest.raises(ConfigurationError, match="polish_refine_iter"):
+        OSQPSettings(polish_refine_iter=value)  # type: ignore[arg-type]
+
+
+def test_a_large_qp_with_three_refinements_gives_the_plan_of_ten() -> None:
+    model, x0 = _random_stable(20, seed=4)
+    ctrl = LMPC(model, 30)  # 620 states, 300 inputs, 600 slacks
+    assert ctrl.qp.layout.n > LARGE_QP_VARIABLES
+    assert ctrl.qp._backend.settings.polish_refine_iter == LARGE_QP_REFINE_ITER
+    ten = LMPC(model, 30, settings=OSQPSettings(polish_refine_iter=SMALL_QP_REFINE_ITER))
+    ocp = CvxpyMPC(ctrl.problem)
+    xr, ur = np.zeros(model.nx), np.zeros(model.nu)
+    x = x0
+    for _ in range(4):
+        sol, ref = ctrl.step(x, xr, ur), ten.step(x, xr, ur)
+        oracle = cvxpy_oracle(ocp, ctrl, x, xr, ur)
+        assert oracle is not None
+        assert sol.qp_status == "solved"
+        assert np.abs(sol.U - oracle.U).max() <= 1e-7
+        assert np.abs(sol.U - ref.U).max() <= 1e-12
+        x = model.step(x, sol.u)
 
 
 @pytest.mark.parametrize("value", [True, "1e-4", -1e-4, 1.0])

@@ -29,7 +29,16 @@ from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, So
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
 
-__all__ = ["INVALID_DATA", "LARGE_QP_EPS", "LARGE_QP_VARIABLES", "SMALL_QP_EPS", "OSQPBackend", "OSQPSettings"]
+__all__ = [
+    "INVALID_DATA",
+    "LARGE_QP_EPS",
+    "LARGE_QP_REFINE_ITER",
+    "LARGE_QP_VARIABLES",
+    "SMALL_QP_EPS",
+    "SMALL_QP_REFINE_ITER",
+    "OSQPBackend",
+    "OSQPSettings",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -37,8 +46,12 @@ FloatArray = NDArray[np.float64]
 SMALL_QP_EPS = 1e-6
 #: The default ``eps_abs`` and ``eps_rel`` of a larger QP solved with polishing (which recovers the exact solution).
 LARGE_QP_EPS = 1e-4
-#: Above this many variables a QP gets the tolerances :data:`LARGE_QP_EPS` by default.
+#: Above this many variables a QP gets the tolerances :data:`LARGE_QP_EPS` and :data:`LARGE_QP_REFINE_ITER` by default.
 LARGE_QP_VARIABLES = 1000
+#: The default refinement steps of a polished solution, up to :data:`LARGE_QP_VARIABLES` variables.
+SMALL_QP_REFINE_ITER = 10
+#: The default refinement steps of a polished solution above :data:`LARGE_QP_VARIABLES` variables (OSQP's own default).
+LARGE_QP_REFINE_ITER = 3
 
 
 @dataclass(frozen=True)
@@ -46,10 +59,17 @@ class OSQPSettings:
     """OSQP settings used by the controllers (OSQP's names; see the OSQP documentation).
 
     The defaults are tighter than OSQP's own (1e-3), and ``polishing`` recovers the exact
-    active-set solution; its iterative refinement runs 10 times (OSQP: 3), because the
-    polished KKT system is regularised and, with the slack weights of soft state bounds
-    (l1 = 2e3 next to R = 0.01), 3 refinements left up to 1e-5 in the inputs of a
-    "polished" solution (10 leave 1e-13; measured against CVXPY/Clarabel).
+    active-set solution.  Its iterative refinement (``polish_refine_iter`` left at None:
+    by the size of the QP, :meth:`for_size`) runs :data:`SMALL_QP_REFINE_ITER` (10) times
+    up to :data:`LARGE_QP_VARIABLES` variables, because the polished KKT system is
+    regularised and on the tank, with the slack weights of soft state bounds (l1 = 2e3 next
+    to R = 0.01), 3 refinements left up to 1e-5 in the inputs of a "polished" solution (10
+    leave 1e-13; measured against CVXPY/Clarabel).  Above, :data:`LARGE_QP_REFINE_ITER` (3,
+    OSQP's own default): each step is a solve with the polished factorisation, and on the
+    random systems of the scaling study (1,510 to 7,550 variables) 3 steps gave the plans of
+    10 (the first input's error against the oracle the same to 1e-15, the closed loop to
+    6e-15) in 13-26 % less time per step (``benchmarks/README.md``).  A given value holds at
+    every size.
 
     ``eps_abs`` and ``eps_rel`` left at None take their value from the size of the QP
     (:meth:`for_size`): :data:`SMALL_QP_EPS` (1e-6) up to :data:`LARGE_QP_VARIABLES`
@@ -71,7 +91,7 @@ class OSQPSettings:
     eps_rel: float | None = None
     max_iter: int = 4000
     polishing: bool = True
-    polish_refine_iter: int = 10
+    polish_refine_iter: int | None = None
     adaptive_rho: bool = True
     check_termination: int = 10
     scaling: int = 10
@@ -89,6 +109,9 @@ class OSQPSettings:
                 raise ConfigurationError(f"{name}: expected None (by the QP's size) or a tolerance in [0, 1), got {val!r}")
         if self.eps_abs == 0 and self.eps_rel == 0:
             raise ConfigurationError("eps_abs, eps_rel: at least one tolerance must be positive")
+        refine = self.polish_refine_iter
+        if refine is not None and (isinstance(refine, bool) or not isinstance(refine, int) or refine < 0):
+            raise ConfigurationError(f"polish_refine_iter: expected None (by the QP's size) or an integer >= 0, got {refine!r}")
         if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
         if self.time_limit is not None and not self.time_limit > 0:
@@ -99,12 +122,15 @@ class OSQPSettings:
             )
 
     def for_size(self, n: int) -> OSQPSettings:
-        """These settings for a QP of ``n`` variables: tolerances left at None resolved (see the class)."""
-        eps = LARGE_QP_EPS if n > LARGE_QP_VARIABLES and self.polishing else SMALL_QP_EPS
+        """These settings for a QP of ``n`` variables: tolerances and refinement steps left at None resolved (see the class)."""
+        large = n > LARGE_QP_VARIABLES
+        eps = LARGE_QP_EPS if large and self.polishing else SMALL_QP_EPS
+        refine = LARGE_QP_REFINE_ITER if large else SMALL_QP_REFINE_ITER
         return replace(
             self,
             eps_abs=eps if self.eps_abs is None else self.eps_abs,
             eps_rel=eps if self.eps_rel is None else self.eps_rel,
+            polish_refine_iter=refine if self.polish_refine_iter is None else self.polish_refine_iter,
         )
 
     def to_osqp(self, n: int | None = None) -> dict[str, object]:
