@@ -1,4 +1,4 @@
-"""Against SciPy: the terminal weight ``P - A^T P A = Q`` (Kronecker and doubling) and the product-only expm."""
+"""Against SciPy: the terminal weight ``P - A^T P A = Q`` (Kronecker and doubling), the product-only expm, and the small LAPACK solve."""
 
 from __future__ import annotations
 
@@ -91,3 +91,18 @@ def test_product_only_expm_equals_scipy(scale: float) -> None:
     for X in (M, stack):  # relative to the largest entry: both methods lose digits with |M|
         ref = scipy.linalg.expm(X)
         assert np.abs(expm(X) - ref).max() <= 1e-11 * np.abs(ref).max()
+
+
+def test_small_solve_equals_numpy_and_refuses_a_singular_matrix() -> None:
+    from convexmpc.linalg import solve
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 4, 9):
+        a = rng.standard_normal((n, n)) + n * np.eye(n)
+        b, B = rng.standard_normal(n), rng.standard_normal((n, 3))
+        np.testing.assert_allclose(solve(a, b), np.linalg.solve(a, b), rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(solve(a, B), np.linalg.solve(a, B), rtol=1e-13, atol=1e-14)
+        assert solve(a, B).shape == (n, 3)
+    with pytest.raises(np.linalg.LinAlgError, match="Singular"):
+        solve(np.array([[1.0, 2.0], [2.0, 4.0]]), np.ones(2))
+    assert not np.isfinite(solve(np.array([[np.nan, 0.0], [0.0, 1.0]]), np.ones(2))).all()

@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.control.constraints import bound_scale
 from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
+from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, is_affine, step_and_jacobians
 from convexmpc.targets.steady import Controlled
 from convexmpc.validation import as_vector
@@ -377,7 +378,7 @@ class DisturbanceEKF:
             PC = H @ P
             S = PC @ H.T + self._R[np.ix_(rows, rows)]
             innovation = yv[rows] - H @ self._z
-        K = np.linalg.solve(S, PC).T
+        K = solve(S, PC).T
         self._z = self._z + K @ innovation
         P = P - K @ PC
         self._P = 0.5 * (P + P.T)

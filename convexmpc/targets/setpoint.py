@@ -16,6 +16,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
+from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.steady import Controlled, box_of, closest_steady_state, steady_state_of, within_bounds
 
@@ -68,7 +69,7 @@ def _solve_setpoint(
             J = setpoint_system(A, B, controlled)
             if J is None:
                 return None
-            sol = np.asarray(np.linalg.solve(J, b), dtype=np.float64)
+            sol = solve(J, b)
     except np.linalg.LinAlgError:
         return None
     if idx is not None and free is not None:
@@ -258,7 +259,7 @@ def _newton(
         if J is None:
             return False
         try:
-            step = np.linalg.solve(J, -res)
+            step = solve(J, -res)
         except np.linalg.LinAlgError:
             return False
         if idx is not None and free is not None:

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from convexmpc.errors import DimensionError
+from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.qp.dense import solve_dense_qp
 
@@ -130,7 +131,7 @@ def steady_state_map(A: FloatArray, B: FloatArray, offset: FloatArray) -> tuple[
     """
     nx = A.shape[0]
     try:
-        Mm = np.linalg.solve(np.eye(nx) - A, np.column_stack([B, offset]))
+        Mm = solve(np.eye(nx) - A, np.column_stack([B, offset]))
     except np.linalg.LinAlgError:
         return None
     return np.asarray(Mm[:, :-1], dtype=np.float64), np.asarray(Mm[:, -1], dtype=np.float64)
@@ -148,7 +149,7 @@ def steady_state_of(
         if np.abs(res).max() < tol:
             return x
         try:
-            x = x - np.linalg.solve(A - eye, res)
+            x = x - solve(A - eye, res)
         except np.linalg.LinAlgError:
             return None
         if not np.isfinite(x).all():

@@ -1,0 +1,37 @@
+"""Small dense linear algebra through LAPACK directly.
+
+The systems an MPC step solves outside its QP (a Newton step of a steady-state target, a
+Kalman gain, a Lyapunov equation) have a handful of unknowns.  For them the argument
+handling of :mod:`numpy.linalg` costs several times the factorisation itself; calling
+LAPACK's ``dgesv`` through :mod:`scipy.linalg.lapack` gives the same solution (LAPACK's
+LU with partial pivoting) without it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dgesv
+
+__all__ = ["solve"]
+
+FloatArray = NDArray[np.float64]
+
+
+def solve(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """``x`` with ``a x = b``: ``a`` square ``(n, n)``, ``b`` ``(n,)`` or ``(n, k)``.
+
+    The solution of :func:`numpy.linalg.solve` for a single system, by LAPACK's ``dgesv``.
+    Non-finite data give a non-finite solution, as there.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If ``a`` is exactly singular (a zero pivot), as :func:`numpy.linalg.solve` does.
+    """
+    _, _, x, info = dgesv(a, b)
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    if info < 0:  # pragma: no cover - an argument LAPACK refuses (shapes are checked by the wrapper)
+        raise ValueError(f"dgesv: argument {-info} is invalid")
+    return np.asarray(x, dtype=np.float64)
