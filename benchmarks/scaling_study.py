@@ -10,8 +10,8 @@ in its own closed loop, stepped in turn (interleaved: a change of machine speed 
 - ``osqp-nopolish``: the same without OSQP's polishing (ADMM to eps 1e-6); the settings
   study of item 6 adds ``osqp-hard`` (hard state bounds: half the variables),
   ``osqp-eps4`` (eps 1e-4, polished), ``osqp-eps6`` (eps 1e-6 at every size: the default
-  below 1,000 QP variables) and ``osqp-lean`` (all three) and ``osqp-refine3`` (3 refinement steps of the polished
-  solution, OSQP's default, instead of 10) with ``--contenders``;
+  below 1,000 QP variables) and ``osqp-lean`` (all three) and ``osqp-refine10`` (10 refinement steps of the polished
+  solution at every size: the default below 1,000 variables, 3 above) with ``--contenders``;
 - ``daqp``: our LMPC, condensed QP and DAQP (``backend="daqp"``);
 - ``cvxpy``: the same problem in CVXPY (A, B constants, ``x_0`` a Parameter, DPP) solved
   by OSQP every step (CVXPY's OSQP settings), the time of ``problem.solve``;
@@ -178,7 +178,7 @@ CONTENDERS: dict[str, Callable[..., Any]] = {
     "osqp-nopolish": _ours(settings=OSQPSettings(polishing=False)),
     "osqp-eps4": _ours(settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4)),
     "osqp-eps6": _ours(settings=OSQPSettings(eps_abs=1e-6, eps_rel=1e-6)),  # the default below 1,000 variables
-    "osqp-refine3": _ours(settings=OSQPSettings(polish_refine_iter=3)),  # OSQP's own number of refinement steps
+    "osqp-refine10": _ours(settings=OSQPSettings(polish_refine_iter=10)),  # the default below 1,000 variables
     "daqp": _ours(backend="daqp"),
     "cvxpy": _cvxpy,
     "acados": _acados,
