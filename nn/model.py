@@ -20,7 +20,6 @@ Two Jacobian paths give the same numbers (to rounding, in float64):
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -210,8 +209,7 @@ class NetworkModel:
             v[..., :nu] = ua
             v[..., nu:] = xa
             v = v.reshape(-1, nu + nx)
-        # a finite sum proves the entries finite; a sum that is not (NaN, infinity, overflow) asks entry by entry
-        if not math.isfinite(float(np.add.reduce(v, axis=None))) and not np.isfinite(v).all():
+        if not np.isfinite(v).all():
             raise NotFiniteError("x, u: expected finite states and inputs, got NaN or inf")
         return v, batch
 

@@ -239,10 +239,12 @@ class QuadrupleTank:
             raise DimensionError(f"x: expected shape (..., 4) of tank levels in m, got {xa.shape}")
         if ua.shape[-1:] != (2,):
             raise DimensionError(f"u: expected shape (..., 2) of pump flows in m³/h, got {ua.shape}")
-        # a finite sum proves every entry finite (one reduction each); only a sum that is not finite
-        # (a NaN or infinity, or finite entries that overflow) asks for the entry-by-entry test
-        total = float(np.add.reduce(xa, axis=None)) + float(np.add.reduce(ua, axis=None))
-        if not math.isfinite(total) and not (np.isfinite(xa).all() and np.isfinite(ua).all()):
+        if xa.shape[:-1] != ua.shape[:-1]:
+            try:
+                np.broadcast_shapes(xa.shape[:-1], ua.shape[:-1])
+            except ValueError as exc:
+                raise DimensionError(f"x, u: leading shapes {xa.shape[:-1]} and {ua.shape[:-1]} do not broadcast") from exc
+        if not (np.isfinite(xa).all() and np.isfinite(ua).all()):
             raise NotFiniteError("x, u: expected finite levels and flows, got NaN or inf")
         return xa, ua
 

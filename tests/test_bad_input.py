@@ -110,6 +110,30 @@ def test_finite_check_of_a_vector_whose_sum_overflows() -> None:
         as_vector("x", long, 100)
 
 
+def test_models_and_qp_checks_refuse_infinities_of_both_signs_without_a_warning() -> None:
+    """+inf next to -inf, and finite entries whose sum overflows: no floating-point warning escapes (they are errors here)."""
+    from convexmpc.qp.checks import values_problem
+
+    tank = QuadrupleTank()
+    with pytest.raises(NotFiniteError, match="x, u"):
+        tank.step([np.inf, -np.inf, 0.5, 0.5], [1.0, 1.0])
+    with pytest.raises(NotFiniteError, match="x, u"):
+        tank.step_and_jacobians([0.5, 0.5, 0.5, 0.5], [np.inf, -np.inf])
+    assert np.isfinite(tank.step([1e308, 1e308, 0.5, 0.5], [1.0, 1.0])).all()
+    assert values_problem("q", np.array([0.0, np.inf, -np.inf])) == "q[1] = inf is not finite"
+    assert values_problem("q", np.array([1e308, 1e308])) is None
+    torch = pytest.importorskip("torch")
+    from nn import Architecture, NetworkModel
+    from nn.network import FNN
+
+    net = FNN(Architecture(nx=4, nu=2, hidden=(5,), residual=True), generator=torch.Generator().manual_seed(0))
+    model = NetworkModel.like(tank, net)
+    with pytest.raises(NotFiniteError, match="x, u"):
+        model.step([np.inf, -np.inf, 0.5, 0.5], [1.0, 1.0])
+    with pytest.raises(DimensionError, match="x, u"):
+        tank.step(np.ones((3, 4)), np.ones((2, 2)))
+
+
 @pytest.mark.parametrize("h", [1.5, 0.1])
 def test_step_x_ref_outside_bounds_is_tracked_and_flagged(ctrl: LMPC, refs: tuple[np.ndarray, np.ndarray], h: float) -> None:
     """DESIGN's reference policy: a finite reference outside the bounds is accepted, tracked within them, flagged."""

@@ -1,4 +1,4 @@
-"""Against SciPy: the terminal weight ``P - A^T P A = Q`` (Kronecker and doubling), the product-only expm, and the small LAPACK solve."""
+"""Against SciPy: the terminal weight ``P - A^T P A = Q`` (Kronecker, doubling), the product-only expm, the small solve."""
 
 from __future__ import annotations
 

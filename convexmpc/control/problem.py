@@ -124,7 +124,7 @@ class References:
     @cached_property
     def states(self) -> FloatArray:
         """Rows ``0..N-1`` of ``y``, then ``x_terminal``: the state references of a cost whose outputs are the states."""
-        return np.concatenate([self.y[:-1], self.x_terminal[None, :]])
+        return np.concatenate([self.y[: len(self.u)], self.x_terminal[None, :]])
 
 
 @dataclass(frozen=True, eq=False)

@@ -190,6 +190,7 @@ class SparseMPCQP:
         self._stage_block = np.zeros((n, n))
         self._stage_block[: pr.nx, : pr.nx] = pr.state_weight
         self._stage_block[pr.nx :, pr.nx :] = pr.R
+        self._stage_block = 0.5 * (self._stage_block + self._stage_block.T)  # C^T Q C is symmetric only to rounding
 
     # ---- what a step writes --------------------------------------------------------------
     @property
@@ -383,6 +384,7 @@ class SparseMPCQP:
         lay = self.layout
         nx = pr.nx
         base = self._stage_block
+        H = 0.5 * (H + np.swapaxes(H, -1, -2))  # a model's Hessians may be symmetric only to rounding (or not at all)
         M = base + H
         M[0, :nx, :] = 0.0
         M[0, :, :nx] = 0.0

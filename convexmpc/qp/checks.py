@@ -18,9 +18,7 @@ INVALID_DATA = "invalid data"
 
 
 def values_problem(name: str, values: FloatArray) -> str | None:
-    """None if every entry of ``values`` is finite, else which entry is not."""
-    if np.isfinite(np.add.reduce(values, axis=None)):  # a NaN or an infinity makes the sum non-finite
-        return None
+    """None if every entry of ``values`` is finite, else which entry is not (no floating-point warning either way)."""
     finite = np.isfinite(values)
     if finite.all():
         return None
