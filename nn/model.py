@@ -247,7 +247,7 @@ class NetworkModel:
             return self.step_and_jacobians_autograd(x, u)
         v, batch = self._inputs(x, u)
         zs, sig, h = self._hidden(v)
-        slopes = [s + z * (s - s * s) for z, s in zip(zs, sig, strict=True)]  # silu'(z) = s + z s (1 - s)
+        slopes = _silu_slopes(zs, sig)
         self._memo = (v, zs, sig, slopes)
         y = self._output(v, h)
         w = self._w
@@ -283,11 +283,11 @@ class NetworkModel:
         ws = self._w
         last = len(ws) - 1
         memo = self._memo
-        if memo is not None and memo[0].shape == v.shape and np.array_equal(memo[0], v):
+        if memo is not None and np.array_equal(memo[0], v):
             _, zs, sig, d1 = memo  # the Jacobians' pass at this point: z_l, sigmoid(z_l), silu'(z_l)
         else:
             zs, sig, _ = self._hidden(v)
-            d1 = [s + z * (s - s * s) for z, s in zip(zs, sig, strict=True)]
+            d1 = _silu_slopes(zs, sig)
         d2: list[FloatArray] = []  # silu''(z_l) = s (1 - s) (2 + z - 2 silu(z))
         for z, s in zip(zs, sig, strict=True):
             t = z - 2.0 * (z * s)
@@ -330,6 +330,11 @@ class NetworkModel:
             np.ascontiguousarray(j[:, :, nu:]).reshape(*batch, nx, nx),
             np.ascontiguousarray(j[:, :, :nu]).reshape(*batch, nx, nu),
         )
+
+
+def _silu_slopes(zs: list[FloatArray], sig: list[FloatArray]) -> list[FloatArray]:
+    """``silu'(z_l) = s + z s (1 - s)`` of each hidden layer, ``s = sigmoid(z_l)``."""
+    return [s + z * (s - s * s) for z, s in zip(zs, sig, strict=True)]
 
 
 def _weights_of(network: Any) -> NetworkWeights:

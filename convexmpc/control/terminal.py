@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg.lapack import dgesv, dpotrf
+from scipy.linalg.lapack import dpotrf
 
 from convexmpc.errors import BoundsError, NotFiniteError
+from convexmpc.linalg import solve
 
 __all__ = ["dlyap_terminal", "is_definite", "spectral_radius", "terminal_weight_for"]
 
@@ -45,10 +46,10 @@ def _kronecker(A: FloatArray, Q: FloatArray) -> FloatArray | None:
     lhs = (at[:, None, :, None] * at[None, :, None, :]).reshape(nx * nx, nx * nx)
     np.negative(lhs, out=lhs)
     lhs.ravel()[:: nx * nx + 1] += 1.0  # a view: lhs is contiguous
-    _, _, p, info = dgesv(lhs, Q.reshape(-1))  # LAPACK directly: the solve of numpy.linalg.solve, less overhead
-    if info != 0:  # exactly singular: an eigenvalue product of A equal to 1
+    try:
+        return solve(lhs, Q.reshape(-1)).reshape(nx, nx)
+    except np.linalg.LinAlgError:  # exactly singular: an eigenvalue product of A equal to 1
         return None
-    return np.asarray(p, dtype=np.float64).reshape(nx, nx)
 
 
 def _doubling(A: FloatArray, Q: FloatArray) -> FloatArray | None:
