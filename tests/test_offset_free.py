@@ -14,7 +14,7 @@ from convexmpc.sim.metrics import steady_state_error
 from convexmpc.study.benchmark import PAPER_X0, paper_schedule, schedule_from_levels
 from convexmpc.targets.affine import AffineTargets
 from convexmpc.targets.references import affine_references_target
-from convexmpc.targets.setpoint import affine_setpoint_target
+from convexmpc.targets.setpoint import LastEvaluation, affine_setpoint_target
 from convexmpc.targets.setpoint import steady_target as _steady_target
 from convexmpc.targets.steady import Controlled, within_bounds
 from plants import FineEffects, FinePlant, QuadrupleTank
@@ -118,6 +118,52 @@ def test_steady_target_meets_the_equation_and_falls_back_inside_bounds() -> None
     assert not exact2
     assert (us2 >= MODEL.u_min - 1e-12).all() and (us2 <= MODEL.u_max + 1e-12).all()
     assert (xs2 <= MODEL.x_max + 1e-12).all()
+
+
+class CountingTank:
+    """The Torricelli model, counting its ``step_and_jacobians`` calls (the other attributes are the tank's)."""
+
+    def __init__(self) -> None:
+        self.model = QuadrupleTank()
+        self.calls = 0
+
+    def step_and_jacobians(self, x, u):  # type: ignore[no-untyped-def]
+        self.calls += 1
+        return self.model.step_and_jacobians(x, u)
+
+    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+        return getattr(self.model, name)
+
+
+def test_newton_memo_reuses_the_last_evaluation_and_changes_nothing() -> None:
+    # an offset-free sequence: the same set-points, a disturbance estimate that moves each step
+    model, memo = CountingTank(), LastEvaluation()
+    xr, ur = MODEL.steady_state(0.5, 0.75)
+    guess_memo = guess_plain = (xr, ur)
+    plain_calls = 0
+    for k in range(6):
+        d = 1e-4 * np.array([np.sin(k), np.cos(k), 0.5, -0.2])
+        before = model.calls
+        got = _steady_target(model, LEVELS, xr[:2], d, guess_memo, memo=memo)
+        memo_calls = model.calls - before
+        before = model.calls
+        ref = _steady_target(model, LEVELS, xr[:2], d, guess_plain)
+        plain_calls = model.calls - before
+        assert got[2] and ref[2]
+        np.testing.assert_array_equal(got[0], ref[0])  # bit for bit: the memo only skips a repeated evaluation
+        np.testing.assert_array_equal(got[1], ref[1])
+        if k > 0:  # from the previous target: its evaluation is in the memo
+            assert memo_calls == plain_calls - 1
+        guess_memo, guess_plain = (got[0], got[1]), (ref[0], ref[1])
+    assert plain_calls >= 2
+    # a repeated point is answered from the memo; clear() forgets it
+    f, _, _ = memo.evaluate(model, xr, ur)
+    f2, _, _ = memo.evaluate(model, xr, ur)
+    assert f2 is f
+    memo.clear()
+    before = model.calls
+    memo.evaluate(model, xr, ur)
+    assert model.calls == before + 1
 
 
 def test_estimator_settings_and_errors() -> None:

@@ -36,7 +36,7 @@ from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.affine import AffineTargets
 from convexmpc.targets.l1_lp import L1Memo
 from convexmpc.targets.references import affine_l1_target, affine_references_target, l1_target, least_squares_target
-from convexmpc.targets.setpoint import affine_setpoint_target, steady_target
+from convexmpc.targets.setpoint import LastEvaluation, affine_setpoint_target, steady_target
 from convexmpc.targets.steady import Controlled
 from convexmpc.validation import as_vector
 
@@ -147,6 +147,7 @@ class OffsetFreeMPC:
         self.estimator = DisturbanceEKF(self.predictor, estimator, dm)
         self._l1_weight = np.diag(controller.problem.Q).copy() if target == "references-l1" else np.zeros(0)
         self._l1_memo = L1Memo()  # warm start of the L1 target's linear programme
+        self._newton_memo = LastEvaluation()  # the set-point target's last model evaluation
         self._target: tuple[FloatArray, FloatArray] | None = None
         self._target_ref: FloatArray | None = None
         self.target_exact = True
@@ -195,6 +196,7 @@ class OffsetFreeMPC:
         self.controller.reset()
         self.controller.set_disturbance(np.zeros(self.estimator.nx))
         self.estimator.reset()
+        self._newton_memo.clear()
         self._target = None
         self._target_ref = None
         self.target_exact = True
@@ -322,4 +324,4 @@ class OffsetFreeMPC:
         C = self.controlled.matrix
         r = C @ xr
         guess = self._target if self._target is not None and np.array_equal(C @ self._target[0], r) else (xr, ur)
-        return steady_target(pred, self.controlled, r, d, guess)
+        return steady_target(pred, self.controlled, r, d, guess, memo=self._newton_memo)

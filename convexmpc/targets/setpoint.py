@@ -20,9 +20,38 @@ from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.steady import Controlled, box_of, closest_steady_state, steady_state_of, within_bounds
 
-__all__ = ["affine_setpoint_target", "meets", "setpoint_system", "steady_target"]
+__all__ = ["LastEvaluation", "affine_setpoint_target", "meets", "setpoint_system", "steady_target"]
 
 FloatArray = NDArray[np.float64]
+
+
+class LastEvaluation:
+    """The last ``step_and_jacobians(model, x, u)`` of a target's Newton iteration (a cache kept by the caller).
+
+    Newton's last evaluation is at the target it returns, and an offset-free controller
+    starts the next step's Newton from that target (only the disturbance estimate has moved),
+    so its first evaluation is this one.  It keeps copies (a model may reuse its output
+    buffers); the caller must not write into the arrays it returns.
+    """
+
+    def __init__(self) -> None:
+        self._model: object | None = None
+        self._key: bytes = b""
+        self._value: tuple[FloatArray, FloatArray, FloatArray] | None = None
+
+    def evaluate(self, model: Model, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``step_and_jacobians(model, x, u)``, reused when ``model``, ``x`` and ``u`` are those of the last call."""
+        key = x.tobytes() + u.tobytes()
+        if self._value is None or model is not self._model or key != self._key:
+            self._value = None  # nothing stale is kept if the evaluation raises
+            f, A, B = step_and_jacobians(model, x, u)
+            self._model, self._key = model, key
+            self._value = (np.array(f, dtype=np.float64), np.array(A, dtype=np.float64), np.array(B, dtype=np.float64))
+        return self._value
+
+    def clear(self) -> None:
+        """Forget the evaluation."""
+        self._model, self._key, self._value = None, b"", None
 
 
 def meets(z: FloatArray, r: FloatArray) -> bool:
@@ -174,6 +203,7 @@ def steady_target(
     step_tol: float = 1e-10,
     weight: FloatArray | None = None,
     tie: tuple[FloatArray, FloatArray] | None = None,
+    memo: LastEvaluation | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
     """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``C x_s = r``, within bounds.
 
@@ -187,7 +217,9 @@ def steady_target(
     by sequential quadratic programming (:func:`_closest_steady_state_slp`).  Only if that
     fails, the bounded least-squares problem ``min 1e4 |f(x, u) + d - x|^2 + |C x - r|^2`` over
     the box gives a target that is nearly a steady state.  ``weight`` (``W`` of
-    ``|C x - r|_W^2``) and ``tie`` are those of :func:`affine_setpoint_target`.
+    ``|C x - r|_W^2``) and ``tie`` are those of :func:`affine_setpoint_target`.  ``memo``
+    (a :class:`LastEvaluation` kept by the caller) holds Newton's last evaluation, so a call
+    from the previous call's target does not evaluate the model there again.
 
     Returns
     -------
@@ -201,7 +233,9 @@ def steady_target(
     u = np.array(guess[1], dtype=np.float64)
     nu = u.size
     lo, hi = box_of(model)
-    if controlled.size == nu and _newton(model, controlled, r, dv, x, u, tol, max_iter, step_tol) and within_bounds(model, x, u):
+    memo = memo if memo is not None else LastEvaluation()
+    newton_ok = controlled.size == nu and _newton(model, controlled, r, dv, x, u, tol, max_iter, step_tol, memo)
+    if newton_ok and within_bounds(model, x, u):
         return x, u, True
     closest = _closest_steady_state_slp(model, controlled, r, dv, guess, lo, hi, weight=weight, tie=tie)
     if closest is not None:
@@ -242,6 +276,7 @@ def _newton(
     tol: float,
     max_iter: int,
     step_tol: float,
+    memo: LastEvaluation,
 ) -> bool:
     """Newton on ``f(x, u) + d - x = 0``, ``C x = r`` in place on ``x, u``; True when it converged."""
     nx = x.size
@@ -249,7 +284,7 @@ def _newton(
     if idx is not None:
         x[idx] = r
     for _ in range(max_iter):
-        f, A, B = step_and_jacobians(model, x, u)
+        f, A, B = memo.evaluate(model, x, u)
         res = f + d - x
         if idx is None:
             res = np.concatenate([res, controlled.matrix @ x - r])
