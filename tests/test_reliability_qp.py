@@ -20,7 +20,7 @@ from convexmpc import LMPC, NLMPC, SolveStatus
 from convexmpc.errors import BoundsError, NotFiniteError
 from convexmpc.qp.checks import INVALID_DATA
 from convexmpc.qp.osqp_backend import OSQPBackend
-from convexmpc.qp.refine import solve_clarabel
+from convexmpc.qp.refine import polish_active_set, solve_clarabel
 from plants import QuadrupleTank
 
 
@@ -135,4 +135,40 @@ def test_a_normal_closed_loop_prints_nothing(key: str, capfd: pytest.CaptureFixt
     schedule = schedule_from_levels(model, [(150.0, 0.65, 0.65), (300.0, 0.5, 0.75)])
     traj = simulate(make_plant("fine"), CONTROLLERS[key][1](model, 5), schedule, PAPER_X0)
     assert traj.fallbacks == 0
+    _quiet(capfd)
+
+
+def test_polishing_a_degenerate_vertex_is_exact_and_quiet(capfd: pytest.CaptureFixture[str]) -> None:
+    # min 1/2 |z|^2 - (2, 2)'z with z1 <= 1, z2 <= 1 and z1 + z2 <= 2: three rows active at (1, 1),
+    # one of them redundant, so the unregularised KKT matrix is singular (SuperLU printed BLAS errors)
+    P = sp.triu(sp.eye(2), format="csc")
+    q = np.array([-2.0, -2.0])
+    A = sp.csc_matrix(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
+    l, u = np.full(3, -np.inf), np.array([1.0, 1.0, 2.0])
+    kkt = np.block([[np.eye(2), A.toarray().T], [A.toarray(), np.zeros((3, 3))]])
+    assert np.linalg.matrix_rank(kkt) == 4  # of 5
+    ref = solve_clarabel(P, q, A, l, u)
+    got = polish_active_set(P, q, A, l, u, ref.x, ref.y)
+    assert got is not None
+    x, y = got
+    np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-12)
+    # a valid multiplier split: stationarity P x + q + A'y = 0 with y >= 0 on the active upper bounds
+    np.testing.assert_allclose(x + q + A.T @ y, 0.0, atol=1e-12)
+    assert (y >= -1e-12).all()
+    _quiet(capfd)
+
+
+def test_lmpc_on_a_degenerate_problem_prints_nothing(capfd: pytest.CaptureFixture[str]) -> None:
+    # every feature of the problem description at once: OSQP stops at its iteration limit, Clarabel
+    # refines and the active-set polish of its solution meets redundant active rows
+    from test_general_problem import CASES, _check_against_oracle, _make
+
+    model, options, x0, yr, ur = CASES["everything"]
+    ctrl = _make(LMPC, model, options)
+    lin = ctrl.linear_model
+    x = np.array(x0)
+    for _ in range(2):
+        sol = ctrl.step(x, yr, ur)
+        _check_against_oracle(ctrl, sol, x, lin.A, lin.B, lin.c)
+        x = model.step(x, sol.u)
     _quiet(capfd)

@@ -27,6 +27,12 @@ FloatArray = NDArray[np.float64]
 
 _INF = 1e19
 
+#: Regularisation of the polished KKT system, relative to its largest entry (OSQP's ``delta`` is 1e-6 absolute).
+POLISH_DELTA = 1e-10
+
+#: Iterative-refinement steps of the polished KKT system against the unregularised one.
+POLISH_REFINE_ITER = 10
+
 
 def solve_clarabel(
     P: sp.csc_matrix,
@@ -131,10 +137,16 @@ def polish_active_set(
     """Exact solution on the active set guessed from an approximate primal-dual pair.
 
     Rows with ``l == u``, or whose multiplier or slack says they are active, are held as
-    equalities and the KKT system ``[[P, A_act'], [A_act, 0]] [x; y] = [-q; b_act]`` is
-    solved by a sparse LU (SuperLU: no BLAS thread pool, which on a busy machine made the
-    dense solve of this small system take up to 0.1 s).  The result is returned only if it is primal feasible and its
-    multipliers have the right signs (to 1e-9), i.e. if it is the QP's solution; else None.
+    equalities and the KKT system ``K [x; y] = [-q; b_act]``, ``K = [[P, A_act'], [A_act, 0]]``,
+    is solved as OSQP polishes: the quasi-definite ``K_δ = K + diag(δ I, -δ I)`` (``δ`` =
+    :data:`POLISH_DELTA` times the largest entry of ``K``) is factorised by a sparse LU
+    (SuperLU: no BLAS thread pool, which on a busy machine made the dense solve of this small
+    system take up to 0.1 s), and :data:`POLISH_REFINE_ITER` steps of iterative refinement
+    against ``K`` remove the regularisation.  ``K_δ`` is nonsingular also when active rows are
+    redundant (a degenerate vertex), where ``K`` is singular and SuperLU would print BLAS
+    errors.  The result is returned only if it is primal feasible, its multipliers have the
+    right signs (to 1e-9) and it solves ``K`` (to 1e-9), i.e. if it is the QP's solution;
+    else None.
     """
     n = P.shape[0]
     full = sp.csc_matrix(P + sp.triu(P, 1).T)
@@ -149,9 +161,18 @@ def polish_active_set(
     Aa = Ad[act]
     kkt = sp.bmat([[full, Aa.T], [Aa, None]], format="csc")
     rhs = np.concatenate([-np.asarray(q, dtype=np.float64), b])
+    delta = POLISH_DELTA * max(1.0, float(np.abs(kkt.data).max(initial=0.0)))
+    reg = sp.diags(np.concatenate([np.full(n, delta), np.full(act.size, -delta)]), format="csc")
     try:
-        sol = spla.splu(kkt).solve(rhs)
-    except RuntimeError:  # exactly singular: redundant active rows
+        lu = spla.splu(sp.csc_matrix(kkt + reg))
+    except RuntimeError:  # pragma: no cover - K_δ is quasi-definite, hence nonsingular
+        return None
+    sol = lu.solve(rhs)
+    for _ in range(POLISH_REFINE_ITER):
+        sol = sol + lu.solve(rhs - kkt @ sol)
+    if not np.isfinite(sol).all():
+        return None
+    if np.abs(kkt @ sol - rhs).max(initial=0.0) > 1e-9 * max(1.0, float(np.abs(rhs).max(initial=0.0))):
         return None
     xp = sol[:n]
     yp = np.zeros_like(y)
@@ -159,6 +180,6 @@ def polish_active_set(
     rp = Ad @ xp
     feas = bool(((rp >= l - 1e-9) & (rp <= u + 1e-9)).all())
     signs = bool((yp[upper] >= -1e-9 * scale).all() and (yp[lower] <= 1e-9 * scale).all())
-    if not (feas and signs and np.isfinite(sol).all()):
+    if not (feas and signs):
         return None
     return xp, yp
