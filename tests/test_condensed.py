@@ -45,7 +45,7 @@ def test_condensed_lmpc_equals_the_cvxpy_formulation(name: str) -> None:
         x = model.step(x, sol.u)
 
 
-@pytest.mark.parametrize("name", ["outputs", "rate_limits", "polytope_soft", "terminal_set", "everything", "cstr_rate"])
+@pytest.mark.parametrize("name", sorted(CASES))
 def test_condensed_ltv_mpc_equals_the_cvxpy_formulation(name: str) -> None:
     model, options, x0, yr, ur = CASES[name]
     ctrl = _make(LTVMPC, model, _daqp(options))
@@ -57,7 +57,7 @@ def test_condensed_ltv_mpc_equals_the_cvxpy_formulation(name: str) -> None:
         x = model.step(x, sol.u)
 
 
-@pytest.mark.parametrize("name", ["outputs_target", "rate_weight", "polytope_hard", "input_rows", "everything", "cstr_polytope"])
+@pytest.mark.parametrize("name", sorted(CASES))
 def test_condensed_sqp_plan_is_a_fixed_point_of_the_cvxpy_formulation(name: str) -> None:
     model, options, x0, yr, ur = CASES[name]
     ctrl = _make(NLMPC, model, _daqp(options))
@@ -205,3 +205,20 @@ def test_a_solution_read_later_keeps_its_own_plan_cost_and_slack(backend: str, c
     assert first.objective == fresh.objective
     assert first.max_slack == fresh.max_slack
     assert first.max_slack == pytest.approx(ctrl.problem.max_violation(first.X, first.U), abs=1e-9)
+
+
+def test_daqp_carries_its_working_set_from_step_to_step() -> None:
+    """Warm (the default) and cold (``warm_start="none"``) DAQP give the same plans; the carried working set saves iterations."""
+    model, options, x0, yr, ur = CASES["polytope_hard"]
+    warm = _make(LMPC, model, _daqp(options))
+    cold = _make(LMPC, model, {**_daqp(options), "warm_start": "none"})
+    x = np.array(x0)
+    it_warm = it_cold = 0
+    for _ in range(30):
+        a, b = warm.step(x, yr, ur), cold.step(x, yr, ur)
+        np.testing.assert_allclose(a.U, b.U, rtol=0, atol=1e-10)
+        it_warm += a.iterations
+        it_cold += b.iterations
+        x = model.step(x, a.u)
+    # cold, DAQP adds the active constraints one by one every step; warm, it starts from them
+    assert it_warm < 0.5 * it_cold, (it_warm, it_cold)

@@ -209,10 +209,11 @@ SCENARIOS = {
 }
 
 
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
 @pytest.mark.parametrize("bounds", ["hard", "soft"])
 @pytest.mark.parametrize("scenario", sorted(SCENARIOS))
-def test_fast_path_matches_cvxpy(scenario: str, bounds: str) -> None:
-    """The OSQP layout equals the CVXPY formulation of the same problem, hard or soft bounds.
+def test_fast_path_matches_cvxpy(scenario: str, bounds: str, backend: str) -> None:
+    """The OSQP layout and the condensed DAQP form equal the CVXPY formulation of the same problem, hard or soft bounds.
 
     With soft bounds the states the hard problem cannot handle (infeasible) get a solution
     with positive slack, equal to CVXPY's; wherever the hard problem is feasible the soft
@@ -222,7 +223,7 @@ def test_fast_path_matches_cvxpy(scenario: str, bounds: str) -> None:
     model = QuadrupleTank(params=params)
     rng = np.random.default_rng(20240611)
     soft = SoftConstraints() if bounds == "soft" else None
-    ctrl = LMPC(model, soft=soft)  # one controller, warm started across the cases, as in use
+    ctrl = LMPC(model, soft=soft, backend=backend)  # one controller, warm started across the cases, as in use
     ocp = CvxpyMPC(ctrl.problem)
     ocp_hard = CvxpyMPC(replace(ctrl.problem, soft=None)) if soft is not None else ocp
     N = ctrl.horizon
