@@ -3,10 +3,15 @@
 Each contender runs the paper's schedule (``--steps`` samples of 5 s from the paper's
 initial levels, the Table 3 references) on the Torricelli tank, one step of each in
 turn (the order rotates), so a change of machine speed during the run moves all alike.
-Before it is timed, each closed loop is compared with its group's reference (our OSQP
-LMPC for the linear MPC group, our converged NLMPC for the nonlinear one): the largest
-|Δh| over the run is printed beside the time.  Timed: the contender's step only (for
-ours ``controller.step``; for the bare loops the numbers written and the solve).
+Each closed loop is compared with its group's reference (our OSQP LMPC for the linear
+MPC group, our converged NLMPC for the nonlinear one): the largest |Δh| over the run is
+printed beside the time, and it gates the comparison (:func:`check`).  A contender that
+solves the same problem exactly must stay within :data:`SAME_LOOP_M` (1e-6 m) of the
+reference; one that differs by design (another terminal cost, one QP per step, a looser
+solver tolerance: :data:`BY_DESIGN` says which and why) within :data:`CLOSE_LOOP_M` (1e-3 m)
+if it solves the same problem, and is marked.  A contender beyond its bound gets no ratio
+("not comparable") and the script exits with status 1.  Timed: the contender's step only
+(for ours ``controller.step``; for the bare loops the numbers written and the solve).
 
 Figures: the median CPU time of the step (``time.thread_time``, which a loaded machine
 disturbs far less than the wall time), the median wall time, and the ratio to our
@@ -63,6 +68,34 @@ GROUPS = {
     "NN-MPC": ["nnmpc", "nnmpc-daqp"],
 }
 REFERENCE = {"linear MPC (model at h0)": "lmpc", "LTV-MPC": "ltv", "nonlinear MPC": "nlmpc", "NN-MPC": "nnmpc"}
+
+#: Largest |Δh| (m) over the run for a contender that solves its group's problem exactly.
+SAME_LOOP_M = 1e-6
+
+#: Largest |Δh| (m) for a contender that solves the same problem less tightly by design.
+CLOSE_LOOP_M = 1e-3
+
+#: Contenders whose closed loop differs from the reference by design: (same problem?, why).
+BY_DESIGN: dict[str, tuple[bool, str]] = {
+    "tinympc": (False, "another problem (its own LQR terminal cost), and it stops at early iterates: for speed only"),
+    "cvxpy": (True, "CVXPY's OSQP polishes with 3 refinement steps (ours: 10 at this size; 3 leave ~1e-5 in the plan)"),
+    "rti": (True, "one QP per step (the real-time iteration)"),
+    "rti-daqp": (True, "one QP per step (the real-time iteration)"),
+    "acados": (True, "acados' SQP stops at its tolerance 1e-6 (HPIPM inside)"),
+    "acados-rti": (True, "one QP per step (acados' real-time iteration)"),
+}
+
+
+def check(name: str, max_dh: float) -> tuple[bool, str]:
+    """Whether ``name``'s closed loop, ``max_dh`` (m) from its group's reference, makes its time comparable, and why."""
+    same, why = BY_DESIGN.get(name, (True, ""))
+    if not why:
+        ok = max_dh <= SAME_LOOP_M
+        return ok, "same loop" if ok else f"NOT COMPARABLE: |Δh| {max_dh:.1e} m > {SAME_LOOP_M:.0e} m"
+    if not same:
+        return True, f"differs by design: {why}"
+    ok = max_dh <= CLOSE_LOOP_M
+    return ok, f"close by design: {why}" if ok else f"NOT COMPARABLE: |Δh| {max_dh:.1e} m > {CLOSE_LOOP_M:.0e} m ({why})"
 
 
 def _ours(ctrl: Any) -> Step:
@@ -310,6 +343,9 @@ def run(steps: int, only: list[str] | None, acados_cython: bool) -> dict[str, An
             if ref_X is not None and len(X):
                 m = min(len(X), len(ref_X))
                 rec["max_dh_vs_ours_m"] = float(np.abs(X[:m] - ref_X[:m]).max())
+                rec["comparable"], rec["check"] = check(name, rec["max_dh_vs_ours_m"])
+                if not rec["comparable"]:
+                    rec.pop("vs_ours", None)
             if "stopped" in r:
                 rec["stopped"] = r["stopped"]
             out["contenders"][name] = rec
@@ -331,11 +367,15 @@ def table(out: dict[str, Any]) -> str:
                 lines.append(f"| {name} | - | - | - | - | not built: {rec['error'][:60]} |")
                 continue
             note = f"C time {rec['c_time_median_us']:.0f} µs" if "c_time_median_us" in rec else ""
+            comparable, why = check(name, rec["max_dh_vs_ours_m"]) if "max_dh_vs_ours_m" in rec else (True, "same loop")
+            if why != "same loop":
+                note = f"{note}; {why}" if note else why
             if "stopped" in rec:
                 note += f" stopped: {rec['stopped'][:60]}"
+            ratio = f"{rec['vs_ours']:.2f}" if comparable and "vs_ours" in rec else "n/c"
             lines.append(
                 f"| {name} | {rec.get('cpu_median_us', float('nan')):.0f} | {rec.get('wall_median_us', float('nan')):.0f} | "
-                f"{rec.get('vs_ours', float('nan')):.2f} | {rec.get('max_dh_vs_ours_m', float('nan')):.1e} | {note} |"
+                f"{ratio} | {rec.get('max_dh_vs_ours_m', float('nan')):.1e} | {note} |"
             )
     return "\n".join(lines)
 
@@ -353,6 +393,10 @@ def main(argv: list[str] | None = None) -> int:
     print(table(out))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
+    failed = [n for n, rec in out["contenders"].items() if rec.get("comparable") is False]
+    if failed:
+        print(f"not comparable (closed loop beyond its bound): {', '.join(failed)}", file=sys.stderr)
+        return 1
     return 0
 
 
