@@ -11,7 +11,9 @@ in its own closed loop, stepped in turn (interleaved: a change of machine speed 
   study of item 6 adds ``osqp-hard`` (hard state bounds: half the variables),
   ``osqp-eps4`` (eps 1e-4, polished), ``osqp-eps6`` (eps 1e-6 at every size: the default
   below 1,000 QP variables) and ``osqp-lean`` (all three) and ``osqp-refine10`` (10 refinement steps of the polished
-  solution at every size: the default below 1,000 variables, 3 above) with ``--contenders``;
+  solution at every size: the default below 1,000 variables, 3 above), ``osqp-norho``
+  (``adaptive_rho=False``), ``bare-pair`` and ``bare-stage`` (the leanest OSQP loop on our QP and
+  on its variant with one slack per stage, :func:`_bare`) with ``--contenders``;
 - ``daqp``: our LMPC, condensed QP and DAQP (``backend="daqp"``);
 - ``cvxpy``: the same problem in CVXPY (A, B constants, ``x_0`` a Parameter, DPP) solved
   by OSQP every step (CVXPY's OSQP settings), the time of ``problem.solve``;
@@ -171,6 +173,62 @@ def _acados(model: LinearSystem, N: int, build_dir: Path) -> Any:
     return ac.step, ac
 
 
+def _bare(kind: str) -> Callable[..., Any]:
+    """Bare OSQP (our settings for the size) on our soft-bounded QP (``"pair"``) or its one-slack-per-stage variant (``"stage"``).
+
+    ``"pair"`` is the QP our LMPC writes, solved in the leanest loop (the measured state into
+    the first rows, solve): the formulation's cost without our Python.  ``"stage"`` replaces
+    the ``N nx`` slacks of the state bounds (one per state and stage, each in its bound's
+    two rows) by ``N``, one per stage shared by the stage's state bounds: the columns are
+    summed, so is the penalty (``l1`` and ``quadratic`` of the stage are the sums over its
+    states, which keeps the penalty exact), and the ``N nx`` rows ``s >= 0`` become ``N``.
+    Where no state bound is violated both have the same solution; the variant has fewer
+    variables and rows.
+    """
+
+    def make(model: LinearSystem, N: int, build_dir: Path) -> Any:
+        import osqp
+        import scipy.sparse as sp
+
+        ctrl = LMPC(model, N)
+        ctrl.step(np.zeros(model.nx), np.zeros(model.nx), np.zeros(model.nu))  # references and terminal weight written
+        qp, nx = ctrl.qp, model.nx
+        d, lay = qp.data(), qp.layout
+        P, q, A, lo, hi = d.P.tocsc(), d.q, d.A.tocsc(), d.l, d.u
+        nz = lay.n - lay.n_slack
+        if kind == "stage":
+            ns = lay.n_slack  # N nx state slacks (the study's problem has no soft rows)
+            M = sp.kron(sp.eye(N), np.ones((nx, 1)), format="csc")  # (N nx, N): slack (k, i) -> s_k
+            T = sp.block_diag([sp.eye(nz), M], format="csc")
+            P = sp.triu(T.T @ (P + sp.triu(P, 1).T) @ T, format="csc")
+            q = T.T @ q
+            keep = np.ones(A.shape[0], dtype=bool)
+            s_rows = nx + N * nx + nz + np.arange(ns)  # the rows s >= 0 of the identity block
+            keep[s_rows] = False
+            A_new = sp.vstack([(A @ T)[np.flatnonzero(keep)], sp.hstack([sp.csc_matrix((N, nz)), sp.eye(N)])], format="csc")
+            lo = np.concatenate([lo[keep], np.zeros(N)])
+            hi = np.concatenate([hi[keep], np.full(N, np.inf)])
+            A = A_new
+        st = ctrl.settings.for_size(P.shape[0])
+        opts = st.to_osqp(P.shape[0])
+        solver = osqp.OSQP()
+        solver.setup(P, q, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30), **opts)
+        lo, hi = np.maximum(lo, -1e30), np.minimum(hi, 1e30)
+        i_u0 = lay.n_states
+        nu = model.nu
+
+        def step(x: FloatArray) -> FloatArray:
+            lo[:nx] = x
+            hi[:nx] = x
+            solver.update(l=lo, u=hi)
+            res = solver.solve()
+            return np.clip(res.x[i_u0 : i_u0 + nu], model.u_min, model.u_max)
+
+        return step, None
+
+    return make
+
+
 CONTENDERS: dict[str, Callable[..., Any]] = {
     "osqp": _ours(),
     "osqp-lean": _ours(soft=None, settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4, polishing=False, refine=False)),
@@ -179,6 +237,9 @@ CONTENDERS: dict[str, Callable[..., Any]] = {
     "osqp-eps4": _ours(settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4)),
     "osqp-eps6": _ours(settings=OSQPSettings(eps_abs=1e-6, eps_rel=1e-6)),  # the default below 1,000 variables
     "osqp-refine10": _ours(settings=OSQPSettings(polish_refine_iter=10)),  # the default below 1,000 variables
+    "osqp-norho": _ours(settings=OSQPSettings(adaptive_rho=False)),
+    "bare-pair": _bare("pair"),
+    "bare-stage": _bare("stage"),
     "daqp": _ours(backend="daqp"),
     "cvxpy": _cvxpy,
     "acados": _acados,
