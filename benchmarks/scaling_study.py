@@ -39,6 +39,7 @@ Run with ``OPENBLAS_NUM_THREADS=1`` (the script also limits BLAS with threadpool
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import tempfile
@@ -354,7 +355,31 @@ def _table(results: list[dict[str, Any]], names: list[str]) -> str:
         r2 = f"{best / ac:.2f}x" if best and ac else "-"
         size = f"| {res['nx']} | {res['nu']} | {res['N']} | {res['n_qp_vars']} | "
         lines.append(size + " | ".join(cells) + f" | {r1} | {r2} |")
+    cross = []
+    for nx in sorted({r["nx"] for r in results}):
+        c = crossover([r for r in results if r["nx"] == nx])
+        cross.append(f"nx = {nx}: " + ("-" if c is None else f"N ≈ {c:.0f} (N nu ≈ {c * max(1, nx // 2):.0f})"))
+    lines.append("")
+    lines.append("Condensed (daqp) = sparse (osqp) at " + "; ".join(cross))
     return "\n".join(lines)
+
+
+def crossover(group: list[dict[str, Any]], dense: str = "daqp", sparse: str = "osqp") -> float | None:
+    """The horizon where the condensed form's step time meets the sparse one's, for one ``nx`` (log-log interpolation).
+
+    None when one form is faster at every horizon measured (or a form is missing).
+    """
+    pts = {}
+    for r in group:
+        d, o = r["contenders"].get(dense, {}).get(METRIC), r["contenders"].get(sparse, {}).get(METRIC)
+        if d is not None and o is not None:
+            pts[r["N"]] = float(np.log(d / o))
+    hs = sorted(pts)
+    for a, b in itertools.pairwise(hs):
+        if pts[a] < 0.0 <= pts[b]:
+            t = -pts[a] / (pts[b] - pts[a])
+            return float(np.exp(np.log(a) + t * (np.log(b) - np.log(a))))
+    return None
 
 
 def plot(results: list[dict[str, Any]], names: list[str], path: Path, title: str, xkey: str = "n_qp_vars") -> None:
@@ -382,6 +407,12 @@ def plot(results: list[dict[str, Any]], names: list[str], path: Path, title: str
             if pts:
                 xs, ys = zip(*pts, strict=True)
                 ax.loglog(xs, ys, marker=markers.get(n, "o"), linestyle="-", label=n)
+        if xkey == "n_qp_vars":
+            cross = crossover(group)
+            if cross is not None:
+                ax.axvline(cross, color="gray", linestyle=":", linewidth=1.0)
+                ax.annotate(f"condensed = sparse\nN ≈ {cross:.0f}", (cross, ax.get_ylim()[1]), fontsize=7,
+                            ha="center", va="top", color="gray")  # fmt: skip
         ax.set_xlabel(label)
         ax.set_ylabel("median step CPU time (µs)")
         ax.set_title(sub)
