@@ -13,6 +13,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dgesv
 
+from convexmpc.errors import DimensionError
+
 __all__ = ["solve"]
 
 FloatArray = NDArray[np.float64]
@@ -28,7 +30,15 @@ def solve(a: ArrayLike, b: ArrayLike) -> FloatArray:
     ------
     numpy.linalg.LinAlgError
         If ``a`` is exactly singular (a zero pivot), as :func:`numpy.linalg.solve` does.
+    DimensionError
+        If ``a`` is not square or ``b`` has another number of rows (the shapes in the message).
     """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or b.ndim not in (1, 2) or b.shape[0] != a.shape[0]:
+        raise DimensionError(f"a, b: expected a square (n, n) matrix and (n,) or (n, k) right sides, got {a.shape} and {b.shape}")
+    if a.shape[0] == 0:  # no unknowns (LAPACK refuses n = 0)
+        return np.zeros(b.shape)
     _, _, x, info = dgesv(a, b)
     if info > 0:
         raise np.linalg.LinAlgError("Singular matrix")

@@ -142,10 +142,11 @@ def check_psd(name: str, matrix: FloatArray, *, strict: bool = False, tol: float
     return sym
 
 
-def check_positive_int(name: str, value: Any) -> int:
-    """Return ``value`` as an ``int >= 1`` or raise :class:`ConfigurationError`."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ConfigurationError(f"{name}: expected an integer >= 1, got {value!r}")
-    if value < 1:
-        raise ConfigurationError(f"{name}: expected an integer >= 1, got {value}")
+def check_positive_int(name: str, value: Any, *, minimum: int = 1, expected: str = "") -> int:
+    """Return ``value`` (a Python or numpy integer, not a bool) as an ``int >= minimum`` or raise :class:`ConfigurationError`.
+
+    ``expected`` prefixes what the message says is expected (e.g. ``"None (by the QP's size) or "``).
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ConfigurationError(f"{name}: expected {expected}an integer >= {minimum}, got {value!r}")
     return int(value)

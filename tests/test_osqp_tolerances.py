@@ -78,6 +78,22 @@ def test_a_bad_refinement_count_is_refused(value: object) -> None:
         OSQPSettings(polish_refine_iter=value)  # type: ignore[arg-type]
 
 
+def test_numpy_integers_are_taken_as_counts() -> None:
+    """A count from numpy (an array's size, a loop over ``np.arange``) is accepted and stored as an ``int``."""
+    from convexmpc import SQPSettings
+    from convexmpc.qp.daqp_backend import DAQPSettings
+
+    s = OSQPSettings(polish_refine_iter=np.int64(5), max_iter=np.int32(200), check_termination=np.int64(5))  # type: ignore[arg-type]
+    assert (s.polish_refine_iter, s.max_iter, s.check_termination) == (5, 200, 5)
+    assert all(type(v) is int for v in (s.polish_refine_iter, s.max_iter, s.check_termination))
+    assert type(s.to_osqp()["max_iter"]) is int
+    assert type(SQPSettings(max_iter=np.int64(3)).max_iter) is int  # type: ignore[arg-type]
+    assert type(DAQPSettings(iter_limit=np.int64(50)).iter_limit) is int  # type: ignore[arg-type]
+    for bad in (np.bool_(True), np.float64(3.0), np.int64(-1)):
+        with pytest.raises(ConfigurationError, match="max_iter"):
+            OSQPSettings(max_iter=bad)  # type: ignore[arg-type]
+
+
 def test_a_large_qp_with_three_refinements_gives_the_plan_of_ten() -> None:
     model, x0 = _random_stable(20, seed=4)
     ctrl = LMPC(model, 30)  # 620 states, 300 inputs, 600 slacks

@@ -106,3 +106,12 @@ def test_small_solve_equals_numpy_and_refuses_a_singular_matrix() -> None:
     with pytest.raises(np.linalg.LinAlgError, match="Singular"):
         solve(np.array([[1.0, 2.0], [2.0, 4.0]]), np.ones(2))
     assert not np.isfinite(solve(np.array([[np.nan, 0.0], [0.0, 1.0]]), np.ones(2))).all()
+    # shapes LAPACK's wrapper would refuse with its own error: refused with the shapes; no unknowns: an empty solution
+    from convexmpc.errors import DimensionError
+
+    bad = ((np.ones((2, 3)), np.ones(2)), (np.eye(2), np.ones(3)), (np.eye(2), np.ones((2, 2, 1))), (np.ones(2), np.ones(2)))
+    for a, b in bad:
+        with pytest.raises(DimensionError, match=r"a, b: expected a square"):
+            solve(a, b)
+    assert solve(np.zeros((0, 0)), np.zeros(0)).shape == (0,)
+    assert solve(np.zeros((0, 0)), np.zeros((0, 2))).shape == (0, 2)

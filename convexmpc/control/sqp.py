@@ -73,6 +73,7 @@ from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import SolveStatus
 from convexmpc.errors import ConfigurationError
 from convexmpc.qp.result import QPResult
+from convexmpc.validation import check_positive_int
 
 __all__ = ["HessianChoice", "Iterate", "SQPOutcome", "SQPSettings", "SQPSubproblem", "solve_sqp"]
 
@@ -148,8 +149,7 @@ class SQPSettings:
 
     def __post_init__(self) -> None:
         """Check the fields; an error names the field and what it expects."""
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
+        object.__setattr__(self, "max_iter", check_positive_int("max_iter", self.max_iter))
         for name in ("tol_step", "tol_defect", "tol_kkt"):
             if not _is_real(getattr(self, name)) or not getattr(self, name) > 0:
                 raise ConfigurationError(f"{name}: expected a positive tolerance, got {getattr(self, name)!r}")

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from convexmpc.errors import ConfigurationError
+from convexmpc.validation import check_positive_int
 
 __all__ = ["DAQPBackend", "DAQPSettings", "daqp_status"]
 
@@ -76,8 +77,7 @@ class DAQPSettings:
             raise ConfigurationError(
                 f"primal_tol, dual_tol: expected tolerances in (0, 1), got {self.primal_tol}, {self.dual_tol}"
             )
-        if isinstance(self.iter_limit, bool) or not isinstance(self.iter_limit, int) or self.iter_limit < 1:
-            raise ConfigurationError(f"iter_limit: expected an integer >= 1, got {self.iter_limit!r}")
+        object.__setattr__(self, "iter_limit", check_positive_int("iter_limit", self.iter_limit))
 
 
 class DAQPBackend:

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
+from convexmpc.validation import check_positive_int
 
 __all__ = [
     "INVALID_DATA",
@@ -109,11 +110,13 @@ class OSQPSettings:
                 raise ConfigurationError(f"{name}: expected None (by the QP's size) or a tolerance in [0, 1), got {val!r}")
         if self.eps_abs == 0 and self.eps_rel == 0:
             raise ConfigurationError("eps_abs, eps_rel: at least one tolerance must be positive")
-        refine = self.polish_refine_iter
-        if refine is not None and (isinstance(refine, bool) or not isinstance(refine, int) or refine < 0):
-            raise ConfigurationError(f"polish_refine_iter: expected None (by the QP's size) or an integer >= 0, got {refine!r}")
-        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise ConfigurationError(f"max_iter: expected an integer >= 1, got {self.max_iter!r}")
+        if self.polish_refine_iter is not None:  # numpy integers are taken as Python ints (OSQP wants those)
+            refine = self.polish_refine_iter
+            refine = check_positive_int("polish_refine_iter", refine, minimum=0, expected="None (by the QP's size) or ")
+            object.__setattr__(self, "polish_refine_iter", refine)
+        object.__setattr__(self, "max_iter", check_positive_int("max_iter", self.max_iter))
+        for name in ("check_termination", "scaling"):
+            object.__setattr__(self, name, check_positive_int(name, getattr(self, name), minimum=0))
         if self.time_limit is not None and not self.time_limit > 0:
             raise ConfigurationError(f"time_limit: expected None or a positive number of seconds, got {self.time_limit!r}")
         if not (self.rho > 0 and self.sigma > 0 and 0 < self.alpha < 2):
