@@ -35,7 +35,10 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
     P = ctrl.terminal_weight
     ocp = CvxpyMPC(ctrl.problem)
     s = ctrl.settings.for_size(ctrl.qp.layout.n)
-    opts = {"eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "max_iter": s.max_iter, "warm_start": True}
+    opts = {
+        "eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "polish_refine_iter": s.polish_refine_iter,
+        "max_iter": s.max_iter, "warm_start": True,
+    }  # fmt: skip
 
     def step(x, x_ref, u_ref):  # type: ignore[no-untyped-def]
         return ocp.solve(x, x_ref, u_ref, lin.A, lin.B, lin.c, P, solver="OSQP", **opts)
