@@ -174,9 +174,7 @@ def test_backend_option_persistence_and_the_auto_rule(tmp_path: Any) -> None:
         assert isinstance(other.qp, CondensedMPCQP)
     assert isinstance(LMPC(TANK).qp, SparseMPCQP) and not isinstance(LMPC(TANK).qp, CondensedMPCQP)
     assert choose_backend(LMPC(TANK).problem) == "daqp"  # the tank: 10 inputs and 20 slacks
-    assert choose_backend(LMPC(TANK, 50).problem) == "daqp"  # 100 inputs and 200 slacks: 300 variables
-    assert choose_backend(LMPC(TANK, 51).problem) == "osqp"
-    assert choose_backend(LMPC(TANK, 60, soft=None).problem) == "osqp"  # 120 variables, but N nx = 240
+    assert choose_backend(LMPC(TANK, 40).problem) == "osqp"
     assert isinstance(LMPC(TANK, backend="auto").qp, CondensedMPCQP)
     # new dynamics every step or SQP iteration: the sparse form, whatever the size
     assert choose_backend(LMPC(TANK).problem, time_varying=True) == "osqp"

@@ -116,7 +116,7 @@ def _optional_vector(value: ArrayLike | None) -> FloatArray | None:
 
 
 #: Largest condensed QP (variables: inputs and slacks) ``"auto"`` gives to DAQP.
-AUTO_MAX_VARIABLES = 300
+AUTO_MAX_VARIABLES = 60
 #: Largest ``N nx`` (states eliminated) ``"auto"`` condenses.
 AUTO_MAX_STATES = 200
 
@@ -127,15 +127,15 @@ def choose_backend(problem: MPCProblem, *, time_varying: bool = False) -> Litera
     The condensed QP has ``n_v = N nu + n_slack`` variables and a dense Hessian: DAQP's
     factorisation costs ``O(n_v^3)`` whenever the dynamics or the terminal weight change,
     condensing ``O(N^2 nx^2 nu)``; the sparse QP grows only linearly with ``N``.  The rule
-    (from the measurements in ``benchmarks/README.md``): condense when ``n_v <= 300`` and
-    ``N nx <= 200``, and only for fixed dynamics.  On the scaling study's random systems the
-    condensed form was 2.2-6x faster at every size the rule admits and slower at none; it
-    was still faster at some sizes beyond (``N <= 20`` up to 1,500 variables), left to the
-    sparse form because the condensing setup grows to seconds there and a cold active-set
-    start needs up to one iteration per active constraint.  On the tank (soft bounds) the
-    rule condenses up to ``N = 50``, where DAQP took 0.23-0.36x OSQP's step.  With dynamics that change every step or
+    (from the measurements in ``benchmarks/README.md``): condense when ``n_v <= 60`` and
+    ``N nx <= 200``, and only for fixed dynamics.  The condensed form is faster well beyond
+    that on well-conditioned systems (on the scaling study's stable random systems up to
+    ``N nu`` of 140-350), but its Hessian ``Γᵀ H_X Γ`` inherits the growth of ``A^N``: for an
+    unstable system over a long horizon (spectral radius 1.1, ``N = 100``, condition number
+    2e16) DAQP returned a plan marked solved that was not the optimum.  The small bound keeps
+    ``"auto"`` where neither happens.  With dynamics that change every step or
     SQP iteration (``time_varying``: LTV-MPC, NLMPC, NN-MPC) the condensing and the dense
-    factorisation cost more than OSQP's sparse refactorisation: 9-28 % slower on the
+    factorisation cost more than OSQP's sparse refactorisation: 7-28 % slower on the
     quadruple tank, 3-35 times on the chain of masses.
     """
     if time_varying:
