@@ -344,6 +344,8 @@ def run(steps: int, only: list[str] | None, acados_cython: bool) -> dict[str, An
                 m = min(len(X), len(ref_X))
                 rec["max_dh_vs_ours_m"] = float(np.abs(X[:m] - ref_X[:m]).max())
                 rec["comparable"], rec["check"] = check(name, rec["max_dh_vs_ours_m"])
+                if "stopped" in r:  # a loop cut short is compared on its first steps only
+                    rec["comparable"], rec["check"] = False, f"NOT COMPARABLE: stopped after {len(X)} steps"
                 if not rec["comparable"]:
                     rec.pop("vs_ours", None)
             if "stopped" in r:
@@ -368,6 +370,8 @@ def table(out: dict[str, Any]) -> str:
                 continue
             note = f"C time {rec['c_time_median_us']:.0f} µs" if "c_time_median_us" in rec else ""
             comparable, why = check(name, rec["max_dh_vs_ours_m"]) if "max_dh_vs_ours_m" in rec else (True, "same loop")
+            if "stopped" in rec:
+                comparable = False
             if why != "same loop":
                 note = f"{note}; {why}" if note else why
             if "stopped" in rec:

@@ -138,11 +138,12 @@ def test_a_normal_closed_loop_prints_nothing(key: str, capfd: pytest.CaptureFixt
     _quiet(capfd)
 
 
-def test_polishing_a_degenerate_vertex_is_exact_and_quiet(capfd: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("scale", [1.0, 1e5])  # the cost in other units: the regularisation must not depend on them
+def test_polishing_a_degenerate_vertex_is_exact_and_quiet(scale: float, capfd: pytest.CaptureFixture[str]) -> None:
     # min 1/2 |z|^2 - (2, 2)'z with z1 <= 1, z2 <= 1 and z1 + z2 <= 2: three rows active at (1, 1),
     # one of them redundant, so the unregularised KKT matrix is singular (SuperLU printed BLAS errors)
-    P = sp.triu(sp.eye(2), format="csc")
-    q = np.array([-2.0, -2.0])
+    P = sp.triu(scale * sp.eye(2), format="csc")
+    q = scale * np.array([-2.0, -2.0])
     A = sp.csc_matrix(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]))
     l, u = np.full(3, -np.inf), np.array([1.0, 1.0, 2.0])
     kkt = np.block([[np.eye(2), A.toarray().T], [A.toarray(), np.zeros((3, 3))]])
@@ -153,9 +154,27 @@ def test_polishing_a_degenerate_vertex_is_exact_and_quiet(capfd: pytest.CaptureF
     x, y = got
     np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-12)
     # a valid multiplier split: stationarity P x + q + A'y = 0 with y >= 0 on the active upper bounds
-    np.testing.assert_allclose(x + q + A.T @ y, 0.0, atol=1e-12)
-    assert (y >= -1e-12).all()
+    np.testing.assert_allclose(scale * x + q + A.T @ y, 0.0, atol=1e-12 * scale)
+    assert (y >= -1e-12 * scale).all()
     _quiet(capfd)
+
+
+@pytest.mark.parametrize("weight", [1.0, 1e4])
+def test_polishing_a_badly_scaled_mpc_qp(weight: float) -> None:
+    """The tank's LMPC QP with state weights 1e4 (cost entries of 3e5 next to constraint entries of 1) is polished exactly."""
+    model = QuadrupleTank()
+    ctrl = LMPC(model, 10, Q=weight * np.eye(4))
+    xr, ur = model.steady_state(0.5, 0.75)
+    ctrl.step(np.array([0.6, 0.6, 0.6, 0.6]), xr, ur)
+    d = ctrl.qp.data()
+    ref = solve_clarabel(d.P, d.q, d.A, d.l, d.u)
+    got = polish_active_set(d.P, d.q, d.A, d.l, d.u, ref.x, ref.y)
+    assert got is not None
+    x, y = got
+    full = d.P + sp.triu(d.P, 1).T
+    stationarity = full @ x + d.q + d.A.T @ y
+    assert np.abs(stationarity).max() <= 1e-8 * max(1.0, np.abs(d.q).max())
+    np.testing.assert_allclose(x, ref.x, atol=1e-7 * (1 + np.abs(ref.x).max()))
 
 
 def test_lmpc_on_a_degenerate_problem_prints_nothing(capfd: pytest.CaptureFixture[str]) -> None:
@@ -170,5 +189,6 @@ def test_lmpc_on_a_degenerate_problem_prints_nothing(capfd: pytest.CaptureFixtur
     for _ in range(2):
         sol = ctrl.step(x, yr, ur)
         _check_against_oracle(ctrl, sol, x, lin.A, lin.B, lin.c)
+        assert ctrl._last.refined and ctrl._last.polished  # OSQP's limit, Clarabel, then the exact polish
         x = model.step(x, sol.u)
     _quiet(capfd)

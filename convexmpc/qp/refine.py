@@ -27,11 +27,17 @@ FloatArray = NDArray[np.float64]
 
 _INF = 1e19
 
-#: Regularisation of the polished KKT system, relative to its largest entry (OSQP's ``delta`` is 1e-6 absolute).
+#: Regularisation of the equilibrated polished KKT system (whose entries are at most about 1).
 POLISH_DELTA = 1e-10
 
-#: Iterative-refinement steps of the polished KKT system against the unregularised one.
+#: Ruiz equilibration steps of the polished KKT system.
+POLISH_SCALING_ITER = 10
+
+#: Iterative-refinement steps of the polished KKT system against the unregularised one ...
 POLISH_REFINE_ITER = 10
+
+#: ... and at most this many while it is not solved to 1e-9.
+POLISH_REFINE_MAX = 50
 
 
 def solve_clarabel(
@@ -138,15 +144,17 @@ def polish_active_set(
 
     Rows with ``l == u``, or whose multiplier or slack says they are active, are held as
     equalities and the KKT system ``K [x; y] = [-q; b_act]``, ``K = [[P, A_act'], [A_act, 0]]``,
-    is solved as OSQP polishes: the quasi-definite ``K_δ = K + diag(δ I, -δ I)`` (``δ`` =
-    :data:`POLISH_DELTA` times the largest entry of ``K``) is factorised by a sparse LU
-    (SuperLU: no BLAS thread pool, which on a busy machine made the dense solve of this small
-    system take up to 0.1 s), and :data:`POLISH_REFINE_ITER` steps of iterative refinement
-    against ``K`` remove the regularisation.  ``K_δ`` is nonsingular also when active rows are
-    redundant (a degenerate vertex), where ``K`` is singular and SuperLU would print BLAS
-    errors.  The result is returned only if it is primal feasible, its multipliers have the
-    right signs (to 1e-9) and it solves ``K`` (to 1e-9), i.e. if it is the QP's solution;
-    else None.
+    is solved as OSQP polishes: ``K`` is equilibrated symmetrically (``D K D`` after
+    :data:`POLISH_SCALING_ITER` Ruiz steps: every row's largest entry near 1, so ``P`` and ``A``
+    in any units weigh alike), the quasi-definite ``D K D + diag(δ I, -δ I)`` (``δ`` =
+    :data:`POLISH_DELTA`) is factorised by a sparse LU (SuperLU: no BLAS thread pool, which on
+    a busy machine made the dense solve of this small system take up to 0.1 s), and
+    :data:`POLISH_REFINE_ITER` steps of iterative refinement against ``K`` (up to
+    :data:`POLISH_REFINE_MAX` while ``K`` is not solved to 1e-9) remove the regularisation.
+    The regularised matrix is nonsingular also when active rows are redundant (a degenerate
+    vertex), where ``K`` is singular and SuperLU would print BLAS errors.  The result is
+    returned only if it is primal feasible, its multipliers have the right signs (to 1e-9)
+    and it solves ``K`` (to 1e-9), i.e. if it is the QP's solution; else None.
     """
     n = P.shape[0]
     full = sp.csc_matrix(P + sp.triu(P, 1).T)
@@ -161,18 +169,23 @@ def polish_active_set(
     Aa = Ad[act]
     kkt = sp.bmat([[full, Aa.T], [Aa, None]], format="csc")
     rhs = np.concatenate([-np.asarray(q, dtype=np.float64), b])
-    delta = POLISH_DELTA * max(1.0, float(np.abs(kkt.data).max(initial=0.0)))
-    reg = sp.diags(np.concatenate([np.full(n, delta), np.full(act.size, -delta)]), format="csc")
+    d = _equilibration(kkt)
+    scaled = sp.diags(d) @ kkt @ sp.diags(d)
+    reg = sp.diags(np.concatenate([np.full(n, POLISH_DELTA), np.full(act.size, -POLISH_DELTA)]))
     try:
-        lu = spla.splu(sp.csc_matrix(kkt + reg))
-    except RuntimeError:  # pragma: no cover - K_δ is quasi-definite, hence nonsingular
+        lu = spla.splu(sp.csc_matrix(scaled + reg))
+    except RuntimeError:  # pragma: no cover - quasi-definite, hence nonsingular
         return None
-    sol = lu.solve(rhs)
-    for _ in range(POLISH_REFINE_ITER):
-        sol = sol + lu.solve(rhs - kkt @ sol)
+    sol = d * lu.solve(d * rhs)
+    tol_kkt = 1e-9 * max(1.0, float(np.abs(rhs).max(initial=0.0)))
+    for i in range(POLISH_REFINE_MAX):  # at least POLISH_REFINE_ITER steps, more until K is solved to tol_kkt
+        res = rhs - kkt @ sol
+        if i >= POLISH_REFINE_ITER and not np.abs(res).max(initial=0.0) > tol_kkt:  # met (or NaN: refused below)
+            break
+        sol = sol + d * lu.solve(d * res)
     if not np.isfinite(sol).all():
         return None
-    if np.abs(kkt @ sol - rhs).max(initial=0.0) > 1e-9 * max(1.0, float(np.abs(rhs).max(initial=0.0))):
+    if np.abs(kkt @ sol - rhs).max(initial=0.0) > tol_kkt:
         return None
     xp = sol[:n]
     yp = np.zeros_like(y)
@@ -183,3 +196,14 @@ def polish_active_set(
     if not (feas and signs):
         return None
     return xp, yp
+
+
+def _equilibration(K: sp.csc_matrix) -> FloatArray:
+    """``d`` with ``diag(d) K diag(d)`` of rows (and columns) whose largest entry is near 1 (symmetric Ruiz)."""
+    d = np.ones(K.shape[0])
+    M = abs(sp.csr_matrix(K))
+    for _ in range(POLISH_SCALING_ITER):
+        rows = np.asarray((sp.diags(d) @ M @ sp.diags(d)).max(axis=1).todense()).ravel()
+        rows[rows <= 0.0] = 1.0  # an empty row (none in the KKT matrix of an active set) keeps its scale
+        d = d / np.sqrt(rows)
+    return d
