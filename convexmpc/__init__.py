@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 from convexmpc._lazy import lazy_exports
 from convexmpc.errors import (
     BoundsError,
+    ConditioningWarning,
     ConfigurationError,
     ConvergenceWarning,
     ConvexMPCError,
@@ -83,6 +84,7 @@ __all__ = [
     "NLMPC",
     "NNMPC",
     "BoundsError",
+    "ConditioningWarning",
     "ConfigurationError",
     "ConvergenceWarning",
     "ConvexMPCError",

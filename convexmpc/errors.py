@@ -11,6 +11,7 @@ from __future__ import annotations
 __all__ = [
     "EXTRAS",
     "BoundsError",
+    "ConditioningWarning",
     "ConfigurationError",
     "ConvergenceWarning",
     "ConvexMPCError",
@@ -49,6 +50,18 @@ class ConfigurationError(ConvexMPCError, ValueError):
 
 class SolverError(ConvexMPCError, RuntimeError):
     """A solver could not be set up or failed in a way the caller must handle."""
+
+
+class ConditioningWarning(UserWarning):
+    """A QP is too ill-conditioned for its solver to be trusted.
+
+    Issued when a controller sets up the condensed form (``backend="daqp"``) and the
+    condensed Hessian's condition number (of its input block) exceeds
+    :data:`convexmpc.control.condensed_qp.MAX_CONDITION`: DAQP's plans may then be far from
+    the optimum although it reports them solved, and the controller marks them
+    ``SOLVED_INACCURATE``.  The sparse form (``backend="osqp"``) does not condense and is
+    not affected.
+    """
 
 
 class ConvergenceWarning(UserWarning):

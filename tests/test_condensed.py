@@ -222,3 +222,35 @@ def test_daqp_carries_its_working_set_from_step_to_step() -> None:
         x = model.step(x, a.u)
     # cold, DAQP adds the active constraints one by one every step; warm, it starts from them
     assert it_warm < 0.5 * it_cold, (it_warm, it_cold)
+
+
+def test_an_ill_conditioned_condensed_qp_warns_and_is_marked_inaccurate() -> None:
+    """An unstable system over a long horizon: DAQP reports solved with a plan far from the optimum; the controller says so."""
+    from convexmpc import ConditioningWarning
+    from convexmpc.control.condensed_qp import MAX_CONDITION
+
+    class Unstable:  # x+ = A x + B u, spectral radius 1.1 (a Jordan block)
+        nx, nu, dt, affine = 2, 1, 1.0, True
+        x_min, x_max, u_min, u_max = np.full(2, -10.0), np.full(2, 10.0), np.full(1, -1.0), np.full(1, 1.0)
+        A, B = np.array([[1.1, 1.0], [0.0, 1.1]]), np.array([[0.0], [1.0]])
+
+        def step(self, x, u):  # type: ignore[no-untyped-def]
+            return np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T
+
+        def jacobians(self, x, u):  # type: ignore[no-untyped-def]
+            batch = np.shape(x)[:-1]
+            return np.broadcast_to(self.A, (*batch, 2, 2)).copy(), np.broadcast_to(self.B, (*batch, 2, 1)).copy()
+
+    model = Unstable()
+    x = np.array([3.0, -0.5])
+    with pytest.warns(ConditioningWarning, match="condition number"):
+        bad = LMPC(model, 100, backend="daqp", x_lin=np.zeros(2))
+    assert bad.qp.condition > MAX_CONDITION
+    sol = bad.step(x, np.zeros(2), np.zeros(1))
+    assert sol.status is SolveStatus.SOLVED_INACCURATE and sol.qp_status == "solved inaccurate"
+    assert model.u_min[0] <= sol.u[0] <= model.u_max[0]
+    # the same system over a short horizon is well-conditioned: no warning (an error under the test settings), trusted plans
+    good = LMPC(model, 10, backend="daqp", x_lin=np.zeros(2))
+    assert good.qp.condition < 1e5
+    assert good.step(x, np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
+    assert LMPC(TANK, 50, backend="daqp").qp.condition < 1e2

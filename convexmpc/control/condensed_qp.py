@@ -27,6 +27,7 @@ the SQP use either form unchanged.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -34,15 +35,25 @@ from numpy.typing import NDArray
 
 from convexmpc.control.problem import MPCProblem
 from convexmpc.control.sparse_qp import SparseMPCQP
+from convexmpc.errors import ConditioningWarning
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.condensed import CondensedLayout, Prediction
 from convexmpc.qp.daqp_backend import DAQPBackend, DAQPSettings, daqp_status
 from convexmpc.qp.osqp_backend import OSQPSettings
 from convexmpc.qp.result import QPResult
 
-__all__ = ["CondensedMPCQP", "CondensedResult"]
+__all__ = ["MAX_CONDITION", "CondensedMPCQP", "CondensedResult"]
 
 FloatArray = NDArray[np.float64]
+
+#: Largest condition number of the condensed Hessian's input block (``Γᵀ H_X Γ + H_U``) at
+#: setup for which DAQP's plans are trusted.  Measured on unstable systems
+#: (``A = [[ρ, 1], [0, ρ]]``, ``B = (0, 1)``, the default weights and soft bounds) against
+#: Clarabel on the sparse form over 8 closed-loop steps: up to 2.6e9 (ρ = 1.1, N = 50) the
+#: first input was within 3e-8 of the optimum; from 2.7e10 (ρ = 1.1, N = 60; ρ = 1.05,
+#: N = 100: 4.3e10) on it was 0.16-1.1 off while DAQP reported the QP solved.  The tank's is
+#: 6-38 (N = 5-50), the scaling study's stable random systems' at most 7e3.
+MAX_CONDITION = 1e10
 
 
 class CondensedResult(QPResult):
@@ -109,8 +120,8 @@ class CondensedResult(QPResult):
 
     @property
     def acceptable(self) -> bool:
-        """Solved (the primal vector of a solve on valid data is finite)."""
-        return self.status == "solved"
+        """Solved, or solved on an ill-conditioned QP (the primal vector of a solve on valid data is finite)."""
+        return self.status == "solved" or self.status == "solved inaccurate"
 
 
 class CondensedMPCQP(SparseMPCQP):
@@ -166,6 +177,18 @@ class CondensedMPCQP(SparseMPCQP):
         self._frozen = _Frozen(self)
         self._backend_d = DAQPBackend(self._H, self._f, self._Ac, self._lo, self._hi, cl.equality, self.daqp_settings)
         self._invalid: str | None = self._check(True)
+        nU = self._n_inputs  # the inputs' block (Γᵀ H_X Γ + H_U, positive definite with R): the slacks' is diagonal
+        self.condition = _condition(self._H[:nU, :nU]) if self._invalid is None else float("inf")
+        if self.condition > MAX_CONDITION:
+            warnings.warn(
+                ConditioningWarning(
+                    f"backend='daqp': the condensed Hessian's condition number is {self.condition:.1e} (above "
+                    f"{MAX_CONDITION:.0e}), so DAQP's plans may be far from the optimum although it reports them "
+                    "solved; they are marked SOLVED_INACCURATE. The condensed Hessian inherits the growth of the "
+                    "dynamics over the horizon (an unstable system over a long horizon); backend='osqp' does not condense."
+                ),
+                stacklevel=2,
+            )
         self._xm_dirty = False
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
@@ -337,6 +360,8 @@ class CondensedMPCQP(SparseMPCQP):
         v, fval, flag, info = self._backend_d.solve()
         xm = self._xv[: lay.nx].copy()
         status = daqp_status(flag)
+        if status == "solved" and self.condition > MAX_CONDITION:  # DAQP's "solved" is not to be trusted here
+            status = "solved inaccurate"
         return CondensedResult(v, self._frozen, xm, fval, flag, info["lam"], status, info["iterations"], info["solve_time"])
 
     def plan_inputs(self, res: QPResult) -> FloatArray:
@@ -406,3 +431,13 @@ class _Frozen:
         y[nx : nx + N * nx] = lam_dyn.reshape(-1)
         y[:nx] = -(h[0] + self.pred.A[0].T @ lam_dyn[0])
         return y
+
+
+def _condition(H: FloatArray) -> float:
+    """The 2-norm condition number of the symmetric ``H`` (inf when singular or not finite)."""
+    if H.size == 0:
+        return 1.0
+    if not np.isfinite(H).all():
+        return float("inf")
+    lam = np.abs(np.linalg.eigvalsh(H))
+    return float(lam.max() / lam.min()) if lam.min() > 0 else float("inf")
