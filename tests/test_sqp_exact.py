@@ -203,6 +203,7 @@ def test_exact_sqp_equals_ipopt_across_the_unstable_band() -> None:
         ({"max_time": float("inf")}, "max_time"),
         ({"damping": -1.0}, "damping"),
         ({"second_order_correction": 1}, "second_order_correction"),
+        ({"reuse_hessian": "yes"}, "reuse_hessian"),
         ({"max_iter": True}, "max_iter"),
     ],
 )
@@ -398,3 +399,99 @@ def test_the_psd_proof_of_the_convexification_is_sound() -> None:
     assert seen[True] > 50 and seen[False] > 50  # both answers exercised
     # diagonally dominant blocks are proved by the discs alone (no factorisation needed)
     assert _above_floor(np.broadcast_to(np.diag([2.0, 2, 2, 2, 0.01, 0.01]), (5, n, n)).copy(), nx)
+
+
+class _CountingHessians:
+    """A model that counts the evaluations of its second derivatives (everything else delegated)."""
+
+    def __init__(self, inner: object) -> None:
+        self._inner = inner
+        self.calls = 0
+
+    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+        return getattr(self._inner, name)
+
+    def weighted_hessians(self, x, u, w):  # type: ignore[no-untyped-def]
+        self.calls += 1
+        return self._inner.weighted_hessians(x, u, w)
+
+
+def _tank_loop(sqp: SQPSettings, steps: int = 40) -> tuple[np.ndarray, list[int], int]:
+    """NLMPC with the exact Hessian on the tank through a set-point change: first inputs, QPs per step, Hessian evaluations."""
+    tank = QuadrupleTank()
+    model = _CountingHessians(tank)
+    ctrl = NLMPC(model, horizon=5, sqp=sqp)  # type: ignore[arg-type]
+    x = np.array([0.6, 0.6, 0.6, 0.6])
+    first, second = tank.steady_state(0.5, 0.7, check_bounds=False), tank.steady_state(0.65, 0.55, check_bounds=False)
+    refs = [first] * (steps // 2) + [second] * (steps - steps // 2)
+    us, qps = [], []
+    for xr, ur in refs:
+        sol = ctrl.step(x, xr, ur)
+        assert sol.status is SolveStatus.SOLVED
+        us.append(sol.u)
+        qps.append(sol.sqp_iterations)
+        x = tank.step(x, sol.u)
+    return np.array(us), qps, model.calls
+
+
+def test_reused_hessian_changes_the_path_not_the_plan() -> None:
+    """The first QP of a step takes the shifted curvature: fewer evaluations, the same converged inputs."""
+    tight = {"hessian": "exact", "tol_step": 1e-10, "tol_kkt": 1e-10}
+    u_new, qps_new, calls_new = _tank_loop(SQPSettings(**tight))
+    u_old, qps_old, calls_old = _tank_loop(SQPSettings(**tight, reuse_hessian=False))
+    np.testing.assert_allclose(u_new, u_old, atol=1e-8)
+    assert calls_old == sum(qps_old) - 1  # every QP but the first step's (Gauss-Newton: no multipliers yet)
+    assert calls_new < calls_old - 15, (calls_new, calls_old)
+    # at most N = 5 shifts in a row: at least one evaluation in every 6 steps after the first
+    assert calls_new >= (len(qps_new) - 1) // 6
+    assert sum(qps_new) <= sum(qps_old) + 4, (qps_new, qps_old)
+
+
+def test_the_real_time_iteration_evaluates_its_hessian_every_step() -> None:
+    """One QP per step: the curvature is never reused, whatever ``reuse_hessian`` says."""
+    assert SQPSettings.rti().reuse_hessian is False
+    _, qps, calls = _tank_loop(SQPSettings(hessian="exact", max_iter=1, line_search=False), steps=12)
+    assert qps == [1] * 12 and calls == 11
+
+
+def test_shifted_curvature_stays_convex_and_expires() -> None:
+    """``shift_curvature`` moves the convexified blocks one stage, keeps them PSD, and is refused when stale."""
+    _, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+    x0 = np.array([0.877, 324.5])
+    xr, ur = cstr_steady_state(390.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ctrl.step(x0, xr, ur)  # across the unstable band: the clipping is active
+        ctrl.step(x0, xr, ur)
+    qp = ctrl.qp
+    nx, N = 2, 20
+    C_old = qp._curv_last[0].copy()
+    z = qp.data().q * 0.0
+    C = qp.shift_curvature(z, N)
+    assert C is not None
+    np.testing.assert_array_equal(C[1:-1], C_old[2:])
+    np.testing.assert_array_equal(C[-1], C_old[-1])
+    np.testing.assert_array_equal(C[0, nx:, nx:], C_old[1, nx:, nx:])
+    assert not C[0, :nx].any() and not C[0, :, :nx].any()
+    base = qp._stage_block
+    for k in range(N):
+        M = (base + C[k])[nx:, nx:] if k == 0 else base + C[k]
+        lam = np.linalg.eigvalsh(M)
+        assert lam.min() >= -1e-12 * max(1.0, np.abs(lam).max()), k
+    P = qp.data().P.toarray()
+    P = np.triu(P) + np.triu(P, 1).T
+    lam = np.linalg.eigvalsh(P)
+    assert lam.min() >= -1e-9 * lam.max()
+    for _ in range(N - 1):
+        assert qp.shift_curvature(z, N) is not None
+    assert qp.shift_curvature(z, N) is None  # N shifts in a row: every stage a copy of the repeated one
+    ctrl.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ctrl.step(x0, xr, ur)
+        ctrl.step(x0, xr, ur)
+    assert ctrl.qp.shift_curvature(z, N) is not None
+    ctrl.set_weights(Q=np.diag([20.0, 0.2]))  # convexified against other stage weights: not reused
+    assert ctrl.qp.shift_curvature(z, N) is None
+    ctrl.qp.clear_curvature()
+    assert ctrl.qp.shift_curvature(z, N) is None

@@ -124,6 +124,9 @@ class SparseMPCQP:
         self.layout = layout = SparseLayout.build(problem, curvature=curvature)
         self._Pc: FloatArray | None = None  # convexified curvature, added to the cost matrix's values
         self._qc: FloatArray | None = None  # and its linear term
+        #: the last curvature in the QP, the stage block it was convexified against, and how
+        #: many times it has been shifted since it was evaluated (see shift_curvature)
+        self._curv_last: tuple[FloatArray, FloatArray, int] | None = None
         #: where set_curvature's stage blocks go in the cost matrix's values (empty without curvature)
         self._curv_dst, self._curv_src = _curvature_scatter(layout) if curvature else (np.zeros(0, np.intp), np.zeros(0, np.intp))
         nx, nu, N = problem.nx, problem.nu, problem.horizon
@@ -380,9 +383,7 @@ class SparseMPCQP:
         floor, and ``M_k`` is replaced by the result.  The rest of the cost matrix
         (terminal weight, rate terms, slacks) is PSD on its own, so the QP stays convex.
         """
-        pr = self.problem
-        lay = self.layout
-        nx = pr.nx
+        nx = self.problem.nx
         base = self._stage_block
         H = 0.5 * (H + np.swapaxes(H, -1, -2))  # a model's Hessians may be symmetric only to rounding (or not at all)
         M = base + H
@@ -401,6 +402,36 @@ class SparseMPCQP:
         C = M - base  # the curvature as the QP adds it
         if clipped:  # the eigendecomposition's product is symmetric only to rounding (else C is exactly)
             C = 0.5 * (C + np.swapaxes(C, -1, -2))
+        self._write_curvature(C, z_bar)
+        self._curv_last = (C, base, 0)
+        return C
+
+    def shift_curvature(self, z_bar: FloatArray, max_shifts: int) -> FloatArray | None:
+        r"""Put the last curvature back into the QP shifted one stage, around ``z_bar``; None if there is none to shift.
+
+        Stage ``k`` takes the convexified block of stage ``k + 1`` of the last curvature
+        (:meth:`set_curvature`, or this method), the last stage keeps its own, and stage 0
+        keeps only its input block, as a shifted plan moves its stages.  Each block stays
+        positive semidefinite against the stage cost: a shifted block was, and stage 0's is a
+        principal submatrix of one that was.  Returns None (and changes nothing) when no
+        curvature is in the QP, when the stage weights changed since it was convexified, or
+        when it has been shifted ``max_shifts`` times since it was evaluated.
+        """
+        last = self._curv_last
+        if last is None or last[1] is not self._stage_block or last[2] >= max_shifts:
+            return None
+        nx = self.problem.nx
+        C = np.concatenate([last[0][1:], last[0][-1:]], axis=0)
+        C[0, :nx, :] = 0.0
+        C[0, :, :nx] = 0.0
+        self._write_curvature(C, z_bar)
+        self._curv_last = (C, last[1], last[2] + 1)
+        return C
+
+    def _write_curvature(self, C: FloatArray, z_bar: FloatArray) -> None:
+        """Write the convexified stage blocks ``C`` around ``z_bar`` into the cost matrix's values and ``q``."""
+        lay = self.layout
+        nx = self.problem.nx
         Pc = self._Pc if self._Pc is not None else np.zeros_like(self._Px)
         Pc[self._curv_dst] = C.reshape(-1)[self._curv_src]
         self._Pc = Pc
@@ -414,10 +445,10 @@ class SparseMPCQP:
         self._qc = qc
         self._Px_dirty = True
         self._q_dirty = True
-        return C
 
     def clear_curvature(self) -> None:
         """Remove the curvature of :meth:`set_curvature` (the Gauss-Newton QP)."""
+        self._curv_last = None
         if self._Pc is not None:
             self._Pc = None
             self._qc = None

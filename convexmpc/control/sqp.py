@@ -132,6 +132,15 @@ class SQPSettings:
         and no earlier pair of the two dominates it), which accepts more full steps where the
         dynamics are strongly curved, or sufficient decrease of the l1 merit function
         (``"merit"``).  Measured in ``docs/how-to/sqp.md``.
+    reuse_hessian : bool
+        With ``hessian="exact"``: the first QP of a control step takes the previous step's
+        last convexified curvature shifted one stage, as the plan is shifted (the last stage
+        repeated), instead of evaluating the model's second derivatives at the shifted plan;
+        after ``N`` such steps in a row (when every stage would be a copy of the repeated one)
+        it is evaluated again.  The QPs after the first evaluate it at their iterate, and the
+        stopping tests use the curvature the QP held, so a converged step meets the same
+        tolerances either way; a curvature gone stale costs at most more QPs.  Set it False
+        for a real-time iteration (:meth:`rti` does), whose single QP is the step.
     """
 
     max_iter: int = 100
@@ -146,6 +155,7 @@ class SQPSettings:
     second_order_correction: bool = True
     max_time: float | None = None
     globalization: Globalization = "filter"
+    reuse_hessian: bool = True
 
     def __post_init__(self) -> None:
         """Check the fields; an error names the field and what it expects."""
@@ -165,14 +175,14 @@ class SQPSettings:
             raise ConfigurationError(f"max_time: expected a finite positive number of seconds or None, got {self.max_time!r}")
         if self.globalization not in ("filter", "merit"):
             raise ConfigurationError(f"globalization: expected 'filter' or 'merit', got {self.globalization!r}")
-        for name in ("line_search", "second_order_correction"):
+        for name in ("line_search", "second_order_correction", "reuse_hessian"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigurationError(f"{name}: expected True or False, got {getattr(self, name)!r}")
 
     @classmethod
     def rti(cls) -> SQPSettings:
         """Real-time iteration: one full QP step per control step, from the shifted plan."""
-        return cls(max_iter=1, line_search=False)
+        return cls(max_iter=1, line_search=False, reuse_hessian=False)
 
 
 def _is_real(value: object) -> bool:
@@ -196,6 +206,10 @@ class SQPSubproblem(Protocol):
 
     def set_curvature(self, H: FloatArray, z_bar: FloatArray) -> FloatArray:
         """Add the stage Hessians ``H`` ``(N, nx+nu, nx+nu)`` around ``z_bar``; return them as convexified."""
+        ...
+
+    def shift_curvature(self, z_bar: FloatArray, max_shifts: int) -> FloatArray | None:
+        """The last convexified curvature shifted one stage, around ``z_bar``; None (nothing changed) if unavailable."""
         ...
 
     def clear_curvature(self) -> None:
@@ -552,9 +566,13 @@ class _Iterations:
         damping: float,
         y: FloatArray | None,
         first: Callable[[FloatArray], None] | None,
+        *,
+        reuse: bool = False,
     ) -> tuple[FloatArray, FloatArray | None]:
         """Write the QP linearised at ``point`` (curvature with multipliers ``y``, proximal term).
 
+        With ``reuse`` (the first QP of a step, ``settings.reuse_hessian``) the curvature is the
+        last one shifted one stage while that is available (at most ``N`` shifts in a row).
         Returns the QP's dynamics offsets and its convexified curvature (None without).
         """
         qp = self.qp
@@ -566,7 +584,11 @@ class _Iterations:
             if y is None:
                 qp.clear_curvature()
             else:
-                C = qp.set_curvature(self.hessian(X[:-1], U, y), _flat(X, U, S))
+                z = _flat(X, U, S)
+                if reuse:
+                    C = qp.shift_curvature(z, U.shape[0])
+                if C is None:
+                    C = qp.set_curvature(self.hessian(X[:-1], U, y), z)
         if first is not None:
             first(lin[1][0])
         qp.flush()
@@ -604,7 +626,8 @@ class _Iterations:
                 break
             if lin is None:
                 lin = self.linearize(point.X[:-1], point.U)
-            c, C = self._write(lin, point, damping, y_point, first if it == 0 else None)
+            reuse = it == 0 and s.reuse_hessian and s.max_iter > 1
+            c, C = self._write(lin, point, damping, y_point, first if it == 0 else None, reuse=reuse)
             res = self._solve()
             if not res.acceptable:  # the first QP failed: the caller's documented fallback
                 status = SolveStatus.FALLBACK if it == 0 else SolveStatus.SOLVED_INACCURATE
