@@ -8,6 +8,10 @@ working.  Messages name the offending argument and say what was expected.
 
 from __future__ import annotations
 
+import sys
+import warnings
+from pathlib import Path
+
 __all__ = [
     "EXTRAS",
     "BoundsError",
@@ -21,6 +25,7 @@ __all__ = [
     "SolverError",
     "WeightError",
     "missing_extra",
+    "warn_caller",
 ]
 
 
@@ -55,12 +60,13 @@ class SolverError(ConvexMPCError, RuntimeError):
 class ConditioningWarning(UserWarning):
     """A QP is too ill-conditioned for its solver to be trusted.
 
-    Issued when a controller sets up the condensed form (``backend="daqp"``) and the
-    condensed Hessian's condition number (of its input block) exceeds
-    :data:`convexmpc.control.condensed_qp.MAX_CONDITION`: DAQP's plans may then be far from
-    the optimum although it reports them solved, and the controller marks them
-    ``SOLVED_INACCURATE``.  The sparse form (``backend="osqp"``) does not condense and is
-    not affected.
+    Issued the first time a controller's condensed QP (``backend="daqp"``) is set up or
+    rebuilt (new dynamics, weights or bounds) with a condensed Hessian whose condition number
+    (of its input block) exceeds :data:`convexmpc.control.condensed_qp.MAX_CONDITION`: DAQP's
+    plans may then be far from the optimum although it reports them solved, and the
+    controller reports them ``SOLVED_INACCURATE`` while the condition lasts.  The sparse form
+    (``backend="osqp"``) does not condense and is not affected; ``backend="auto"`` takes it
+    for such a QP.
     """
 
 
@@ -93,3 +99,16 @@ def missing_extra(package: str, extra: str, purpose: str) -> MissingDependencyEr
         f"{purpose} needs {package}, which is not installed: pip install 'convexmpc[{extra}]' "
         f"(the '{extra}' extra: {EXTRAS[extra]})"
     )
+
+
+_PACKAGE = str(Path(__file__).resolve().parent)
+
+
+def warn_caller(warning: Warning) -> None:
+    """Issue ``warning`` attributed to the first frame outside the convexmpc package (the user's call)."""
+    level = 2  # the caller of this function
+    frame = sys._getframe(1)
+    while frame.f_back is not None and str(Path(frame.f_code.co_filename).resolve()).startswith(_PACKAGE):
+        frame = frame.f_back
+        level += 1
+    warnings.warn(warning, stacklevel=level)

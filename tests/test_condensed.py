@@ -12,6 +12,7 @@ changes, offset-free MPC, infeasibility, saving, and the ``"auto"`` rule.
 from __future__ import annotations
 
 import pickle
+import warnings
 from typing import Any
 
 import numpy as np
@@ -224,33 +225,106 @@ def test_daqp_carries_its_working_set_from_step_to_step() -> None:
     assert it_warm < 0.5 * it_cold, (it_warm, it_cold)
 
 
+class _Unstable:
+    """``x+ = A x + B u`` with a Jordan block of spectral radius ``rho``: the condensed Hessian grows like ``rho^(2N)``."""
+
+    nx, nu, dt, affine = 2, 1, 1.0, True
+    x_min, x_max, u_min, u_max = np.full(2, -10.0), np.full(2, 10.0), np.full(1, -1.0), np.full(1, 1.0)
+
+    def __init__(self, rho: float = 1.1) -> None:
+        self.A, self.B = np.array([[rho, 1.0], [0.0, rho]]), np.array([[0.0], [1.0]])
+
+    def step(self, x, u):  # type: ignore[no-untyped-def]
+        return np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T
+
+    def jacobians(self, x, u):  # type: ignore[no-untyped-def]
+        batch = np.shape(x)[:-1]
+        return np.broadcast_to(self.A, (*batch, 2, 2)).copy(), np.broadcast_to(self.B, (*batch, 2, 1)).copy()
+
+
+class _Quadratic:
+    """Stable at 0 (Jacobian diag(0.9 + 0.3 x)), unstable away from it: the condition depends on the linearisation."""
+
+    nx, nu, dt = 2, 1, 1.0
+    x_min, x_max, u_min, u_max = np.full(2, -10.0), np.full(2, 10.0), np.full(1, -1.0), np.full(1, 1.0)
+
+    def step(self, x, u):  # type: ignore[no-untyped-def]
+        x, u = np.asarray(x), np.asarray(u)
+        first = 0.9 * x[..., 0] + 0.15 * x[..., 0] ** 2 + x[..., 1]
+        return np.stack([first, 0.9 * x[..., 1] + 0.15 * x[..., 1] ** 2 + u[..., 0]], -1)
+
+    def jacobians(self, x, u):  # type: ignore[no-untyped-def]
+        x = np.asarray(x)
+        batch = x.shape[:-1]
+        A = np.zeros((*batch, 2, 2))
+        A[..., 0, 0] = 0.9 + 0.3 * x[..., 0]
+        A[..., 0, 1] = 1.0
+        A[..., 1, 1] = 0.9 + 0.3 * x[..., 1]
+        B = np.zeros((*batch, 2, 1))
+        B[..., 1, 0] = 1.0
+        return A, B
+
+
 def test_an_ill_conditioned_condensed_qp_warns_and_is_marked_inaccurate() -> None:
     """An unstable system over a long horizon: DAQP reports solved with a plan far from the optimum; the controller says so."""
     from convexmpc import ConditioningWarning
     from convexmpc.control.condensed_qp import MAX_CONDITION
 
-    class Unstable:  # x+ = A x + B u, spectral radius 1.1 (a Jordan block)
-        nx, nu, dt, affine = 2, 1, 1.0, True
-        x_min, x_max, u_min, u_max = np.full(2, -10.0), np.full(2, 10.0), np.full(1, -1.0), np.full(1, 1.0)
-        A, B = np.array([[1.1, 1.0], [0.0, 1.1]]), np.array([[0.0], [1.0]])
-
-        def step(self, x, u):  # type: ignore[no-untyped-def]
-            return np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T
-
-        def jacobians(self, x, u):  # type: ignore[no-untyped-def]
-            batch = np.shape(x)[:-1]
-            return np.broadcast_to(self.A, (*batch, 2, 2)).copy(), np.broadcast_to(self.B, (*batch, 2, 1)).copy()
-
-    model = Unstable()
+    model = _Unstable()
     x = np.array([3.0, -0.5])
-    with pytest.warns(ConditioningWarning, match="condition number"):
+    with pytest.warns(ConditioningWarning, match="condition number") as record:
         bad = LMPC(model, 100, backend="daqp", x_lin=np.zeros(2))
+    assert record[0].filename == __file__  # attributed to the caller, not to the library
     assert bad.qp.condition > MAX_CONDITION
     sol = bad.step(x, np.zeros(2), np.zeros(1))
     assert sol.status is SolveStatus.SOLVED_INACCURATE and sol.qp_status == "solved inaccurate"
     assert model.u_min[0] <= sol.u[0] <= model.u_max[0]
-    # the same system over a short horizon is well-conditioned: no warning (an error under the test settings), trusted plans
-    good = LMPC(model, 10, backend="daqp", x_lin=np.zeros(2))
+    # the same system over a short horizon is well-conditioned: no warning, trusted plans
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConditioningWarning)
+        good = LMPC(model, 10, backend="daqp", x_lin=np.zeros(2))
     assert good.qp.condition < 1e5
     assert good.step(x, np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
     assert LMPC(TANK, 50, backend="daqp").qp.condition < 1e2
+
+
+def test_the_sqp_on_an_ill_conditioned_condensed_qp_is_not_reported_solved() -> None:
+    """NLMPC's SQP converges on DAQP's untrustworthy plans: its status says SOLVED_INACCURATE, as LMPC's does."""
+    from convexmpc import ConditioningWarning
+
+    with pytest.warns(ConditioningWarning):
+        ctrl = NLMPC(_Unstable(), 100, backend="daqp", x_setup=np.zeros(2))
+    sol = ctrl.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1))
+    assert sol.status is SolveStatus.SOLVED_INACCURATE
+
+
+def test_the_condition_follows_new_dynamics_and_weights() -> None:
+    """Recomputed whenever the condensed matrices are rebuilt: at LTV-MPC's new linearisation, after set_weights."""
+    from convexmpc import ConditioningWarning
+    from convexmpc.control.condensed_qp import MAX_CONDITION
+
+    ltv = LTVMPC(_Quadratic(), 60, backend="daqp", x_setup=np.zeros(2))  # stable at the setup point: no warning
+    assert ltv.qp.condition < MAX_CONDITION
+    x = np.array([1.0, 1.0])
+    with pytest.warns(ConditioningWarning):
+        sol = ltv.step(x, x, np.zeros(1))  # linearised where the model is unstable
+    assert ltv.qp.condition > MAX_CONDITION and sol.status is SolveStatus.SOLVED_INACCURATE
+    with pytest.warns(ConditioningWarning):
+        lmpc = LMPC(_Unstable(), 60, backend="daqp", x_lin=np.zeros(2))
+    assert lmpc.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED_INACCURATE
+    lmpc.set_weights(Q=1e-4 * np.eye(2), R=[[1e4]])  # the input weight dominates: well-conditioned again
+    assert lmpc.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
+    assert lmpc.qp.condition < MAX_CONDITION
+
+
+def test_auto_does_not_condense_an_ill_conditioned_qp() -> None:
+    """``backend="auto"`` would condense this small QP by size; its condition sends it to the sparse form, quietly."""
+    from convexmpc import ConditioningWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConditioningWarning)
+        auto = LMPC(_Unstable(1.5), 20, backend="auto", x_lin=np.zeros(2))
+    assert choose_backend(auto.problem) == "daqp"
+    assert auto.config.backend == "osqp" and isinstance(auto.qp, SparseMPCQP) and not isinstance(auto.qp, CondensedMPCQP)
+    assert auto.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
+    assert LMPC(TANK, backend="auto").config.backend == "daqp"

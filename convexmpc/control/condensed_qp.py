@@ -27,15 +27,15 @@ the SQP use either form unchanged.
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpocon, dpotrf
 
 from convexmpc.control.problem import MPCProblem
 from convexmpc.control.sparse_qp import SparseMPCQP
-from convexmpc.errors import ConditioningWarning
+from convexmpc.errors import ConditioningWarning, warn_caller
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.condensed import CondensedLayout, Prediction
 from convexmpc.qp.daqp_backend import DAQPBackend, DAQPSettings, daqp_status
@@ -46,13 +46,14 @@ __all__ = ["MAX_CONDITION", "CondensedMPCQP", "CondensedResult"]
 
 FloatArray = NDArray[np.float64]
 
-#: Largest condition number of the condensed Hessian's input block (``Γᵀ H_X Γ + H_U``) at
-#: setup for which DAQP's plans are trusted.  Measured on unstable systems
-#: (``A = [[ρ, 1], [0, ρ]]``, ``B = (0, 1)``, the default weights and soft bounds) against
-#: Clarabel on the sparse form over 8 closed-loop steps: up to 2.6e9 (ρ = 1.1, N = 50) the
-#: first input was within 3e-8 of the optimum; from 2.7e10 (ρ = 1.1, N = 60; ρ = 1.05,
-#: N = 100: 4.3e10) on it was 0.16-1.1 off while DAQP reported the QP solved.  The tank's is
-#: 6-38 (N = 5-50), the scaling study's stable random systems' at most 7e3.
+#: Largest condition number of the condensed Hessian's input block (``Γᵀ H_X Γ + H_U``; LAPACK's
+#: 1-norm estimate, ``dpocon``) for which DAQP's plans are trusted.  Measured on unstable
+#: systems (``A = [[ρ, 1], [0, ρ]]``, ``B = (0, 1)``, the default weights and soft bounds)
+#: against Clarabel on the sparse form over 8 closed-loop steps: up to an estimate of 4.9e9
+#: (2-norm 2.6e9; ρ = 1.1, N = 50) the first input was within 3e-8 of the optimum; from 5.3e10
+#: (2-norm 2.7e10; ρ = 1.1, N = 60; ρ = 1.05, N = 100: 8.4e10) on it was 0.16-1.1 off while
+#: DAQP reported the QP solved.  The tank's is below 1e2 (N = 5-50), the scaling study's
+#: stable random systems' at most about 1e4.
 MAX_CONDITION = 1e10
 
 
@@ -148,9 +149,14 @@ class CondensedMPCQP(SparseMPCQP):
         daqp_settings: DAQPSettings | None = None,
         *,
         curvature: bool = False,
+        warn_condition: bool = True,
     ) -> None:
         self.daqp_settings = daqp_settings or DAQPSettings()
         self._dyn = (np.array(A, dtype=np.float64), np.array(B, dtype=np.float64))
+        #: LAPACK's estimate of the condition number of the condensed Hessian's input block,
+        #: updated whenever the condensed matrices are rebuilt (inf for non-finite data)
+        self.condition = 1.0
+        self._warn_condition = warn_condition  # until the first warning
         super().__init__(problem, A, B, c, P_terminal, settings, curvature=curvature)
 
     # ---- setup ------------------------------------------------------------------------------
@@ -177,18 +183,6 @@ class CondensedMPCQP(SparseMPCQP):
         self._frozen = _Frozen(self)
         self._backend_d = DAQPBackend(self._H, self._f, self._Ac, self._lo, self._hi, cl.equality, self.daqp_settings)
         self._invalid: str | None = self._check(True)
-        nU = self._n_inputs  # the inputs' block (Γᵀ H_X Γ + H_U, positive definite with R): the slacks' is diagonal
-        self.condition = _condition(self._H[:nU, :nU]) if self._invalid is None else float("inf")
-        if self.condition > MAX_CONDITION:
-            warnings.warn(
-                ConditioningWarning(
-                    f"backend='daqp': the condensed Hessian's condition number is {self.condition:.1e} (above "
-                    f"{MAX_CONDITION:.0e}), so DAQP's plans may be far from the optimum although it reports them "
-                    "solved; they are marked SOLVED_INACCURATE. The condensed Hessian inherits the growth of the "
-                    "dynamics over the horizon (an unstable system over a long horizon); backend='osqp' does not condense."
-                ),
-                stacklevel=2,
-            )
         self._xm_dirty = False
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
@@ -220,6 +214,7 @@ class CondensedMPCQP(SparseMPCQP):
         K[2 * nv : 2 * nv + mg] = -Gphi
         K[3 * nv + mg :] = -Gphi
         self._K = K
+        self._check_condition(nU)
         # z = Z (x_m, v) + z0 (a dense map while small; else the structured products in solve())
         if n * (nx + nv) <= 60_000:
             Z = np.zeros((n, nx + nv))
@@ -264,6 +259,29 @@ class CondensedMPCQP(SparseMPCQP):
         z0 = np.zeros(lay.n)
         z0[nx:nxs] = wf
         self._z0 = z0
+
+    def _check_condition(self, nU: int) -> None:
+        """Estimate the condition of the inputs' block ``H[:nU, :nU]`` and warn the first time it is above :data:`MAX_CONDITION`.
+
+        The block is ``Γᵀ H_X Γ + H_U`` (positive definite with ``R``); the slacks' block is
+        diagonal.  Non-finite data are refused by :meth:`_check` (no warning here).
+        """
+        H = self._H[:nU, :nU]
+        if not np.isfinite(H).all():
+            self.condition = float("inf")
+            return
+        self.condition = _condition(H)
+        if self.condition > MAX_CONDITION and self._warn_condition:
+            self._warn_condition = False
+            warn_caller(
+                ConditioningWarning(
+                    f"backend='daqp': the condensed Hessian's condition number is about {self.condition:.1e} (above "
+                    f"{MAX_CONDITION:.0e}), so DAQP's plans may be far from the optimum although it reports them "
+                    "solved; they are reported SOLVED_INACCURATE while this lasts. The condensed Hessian inherits the "
+                    "growth of the dynamics over the horizon (an unstable system over a long horizon); backend='osqp' "
+                    "does not condense."
+                )
+            )
 
     def _state_terms(self) -> None:
         """``f`` and the bounds at the measured state: ``K x_m + (f0, lower0, upper0)``."""
@@ -434,10 +452,15 @@ class _Frozen:
 
 
 def _condition(H: FloatArray) -> float:
-    """The 2-norm condition number of the symmetric ``H`` (inf when singular or not finite)."""
+    """LAPACK's estimate of the 1-norm condition number of the symmetric finite ``H`` (inf when not positive definite).
+
+    A Cholesky factorisation (``dpotrf``) and the reciprocal condition estimate ``dpocon``:
+    ``O(n^3 / 3)``: 9 µs for a 10 x 10 block, 76 µs for 100 x 100 on the benchmark machine.
+    """
     if H.size == 0:
         return 1.0
-    if not np.isfinite(H).all():
+    L, info = dpotrf(H, lower=0, clean=0)
+    if info != 0:
         return float("inf")
-    lam = np.abs(np.linalg.eigvalsh(H))
-    return float(lam.max() / lam.min()) if lam.min() > 0 else float("inf")
+    rcond, info = dpocon(L, float(np.abs(H).sum(axis=0).max()))
+    return float("inf") if info != 0 or not rcond > 0 else float(1.0 / rcond)

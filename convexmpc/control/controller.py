@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from convexmpc.control.condensed_qp import CondensedMPCQP
+from convexmpc.control.condensed_qp import MAX_CONDITION, CondensedMPCQP
 from convexmpc.control.constraints import VariableScaling
 from convexmpc.control.options import ControllerConfig
 from convexmpc.control.problem import MPCProblem, References, as_weight
@@ -176,7 +176,11 @@ class MPCController:
         ``at`` is the setup state (for ``scaling="auto"``).
         """
         if self.config.backend == "daqp":
-            return CondensedMPCQP(self.problem, A, B, c, P, self.settings, curvature=curvature)
+            auto = self.config.auto_backend
+            qp = CondensedMPCQP(self.problem, A, B, c, P, self.settings, curvature=curvature, warn_condition=not auto)
+            if not (auto and qp.condition > MAX_CONDITION):
+                return qp
+            self.config = dataclasses.replace(self.config, backend="osqp")  # "auto": not condensed when DAQP cannot be trusted
         scale = self.variable_scale(self.config, at)
         return SparseMPCQP(self.problem, A, B, c, P, self.settings, curvature=curvature, scale=scale)
 

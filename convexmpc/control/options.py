@@ -133,7 +133,9 @@ def choose_backend(problem: MPCProblem, *, time_varying: bool = False) -> Litera
     ``N nu`` of 140-350), but its Hessian ``Γᵀ H_X Γ`` inherits the growth of ``A^N``: for an
     unstable system over a long horizon (spectral radius 1.1, ``N = 100``, condition number
     2e16) DAQP returned a plan marked solved that was not the optimum.  The small bound keeps
-    ``"auto"`` where neither happens.  With dynamics that change every step or
+    ``"auto"`` where neither happens, and a controller with ``"auto"`` takes the sparse form
+    when the condensed Hessian's condition number exceeds
+    :data:`~convexmpc.control.condensed_qp.MAX_CONDITION`.  With dynamics that change every step or
     SQP iteration (``time_varying``: LTV-MPC, NLMPC, NN-MPC) the condensing and the dense
     factorisation cost more than OSQP's sparse refactorisation: 7-28 % slower on the
     quadruple tank, 3-35 times on the chain of masses.
@@ -166,6 +168,10 @@ class ControllerConfig:
         The setup state given by the user.
     scaling : VariableScaling, "auto" or None
         The QP's variable scaling as given (checked against the dimensions).
+    auto_backend : bool
+        ``backend="auto"`` was asked for: a condensed QP whose Hessian is too ill-conditioned
+        for DAQP (:data:`~convexmpc.control.condensed_qp.MAX_CONDITION`) is set up in the
+        sparse form instead, and ``backend`` then reads ``"osqp"``.
     """
 
     problem: MPCProblem
@@ -175,6 +181,7 @@ class ControllerConfig:
     backend: Literal["osqp", "daqp"] = "osqp"
     x_setup: FloatArray | None = None
     scaling: VariableScaling | Literal["auto"] | None = None
+    auto_backend: bool = False
 
     @classmethod
     def build(cls, model: Model, horizon: int, options: MPCOptions, *, time_varying: bool = False) -> ControllerConfig:
@@ -252,4 +259,5 @@ class ControllerConfig:
             else backend,
             x_setup=x_setup,
             scaling=scaling,
+            auto_backend=backend == "auto",
         )

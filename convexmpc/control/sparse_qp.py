@@ -189,6 +189,7 @@ class SparseMPCQP:
         #: -C^T Q as it multiplies an output reference in q (Q itself when every state is tracked)
         self._Wq = pr.Q if pr.identity_outputs else pr.Q @ pr.C
         #: the stage cost block diag(C^T Q C, R) that set_curvature convexifies the curvature against
+        #: (a new array whenever the weights change: shift_curvature tells them apart by identity)
         n = pr.nx + pr.nu
         self._stage_block = np.zeros((n, n))
         self._stage_block[: pr.nx, : pr.nx] = pr.state_weight

@@ -139,8 +139,9 @@ class SQPSettings:
         after ``N`` such steps in a row (when every stage would be a copy of the repeated one)
         it is evaluated again.  The QPs after the first evaluate it at their iterate, and the
         stopping tests use the curvature the QP held, so a converged step meets the same
-        tolerances either way; a curvature gone stale costs at most more QPs.  Set it False
-        for a real-time iteration (:meth:`rti` does), whose single QP is the step.
+        tolerances either way; a curvature gone stale costs at most more QPs.  Not used with
+        ``max_iter=1`` (a real-time iteration, :meth:`rti`, whose single QP is the step); a
+        step that ``max_time`` stops after its first QP has used the shifted curvature.
     """
 
     max_iter: int = 100
@@ -209,7 +210,10 @@ class SQPSubproblem(Protocol):
         ...
 
     def shift_curvature(self, z_bar: FloatArray, max_shifts: int) -> FloatArray | None:
-        """The last convexified curvature shifted one stage, around ``z_bar``; None (nothing changed) if unavailable."""
+        """The last convexified curvature shifted one stage, around ``z_bar``; None (nothing changed) if unavailable.
+
+        Optional: a subproblem without it has its curvature evaluated on every QP.
+        """
         ...
 
     def clear_curvature(self) -> None:
@@ -511,7 +515,9 @@ def solve_sqp(
         ``hessian="exact"``).
     multipliers
         Estimate of the dynamics multipliers ``(N, nx)`` (solver scaling) for the first QP's
-        curvature (the previous step's, shifted); None: the first QP is Gauss-Newton.
+        curvature where it is evaluated (the previous step's, shifted; with
+        ``settings.reuse_hessian`` the QP's shifted curvature is taken instead while it is
+        available); None: the first QP is Gauss-Newton.
 
     Notes
     -----
@@ -585,8 +591,9 @@ class _Iterations:
                 qp.clear_curvature()
             else:
                 z = _flat(X, U, S)
-                if reuse:
-                    C = qp.shift_curvature(z, U.shape[0])
+                shift = getattr(qp, "shift_curvature", None) if reuse else None  # optional for a user's subproblem
+                if shift is not None:
+                    C = shift(z, U.shape[0])
                 if C is None:
                     C = qp.set_curvature(self.hessian(X[:-1], U, y), z)
         if first is not None:
@@ -665,7 +672,7 @@ class _Iterations:
                     curv = 2.0 * np.einsum("kij,kj->ki", C, w)
                 stat, defect = _kkt_residual(lin, old_lin, point.X, 2.0 * y_qp, curv)
                 if defect < s.tol_defect and stat < s.tol_kkt:
-                    status = SolveStatus.SOLVED
+                    status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE
                     converged = True
                     break
             else:
@@ -673,7 +680,7 @@ class _Iterations:
                 defect = float(np.abs(point.X[1:] - pred_new).max())
             step_norm = max(np.abs(done_step.X).max(), np.abs(done_step.U).max())
             if step_norm < s.tol_step and defect < s.tol_defect:
-                status = SolveStatus.SOLVED
+                status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE
                 converged = True
                 break
             slowest = max(slowest, time.perf_counter() - t_it)
