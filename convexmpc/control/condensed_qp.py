@@ -267,10 +267,10 @@ class CondensedMPCQP(SparseMPCQP):
         diagonal.  Non-finite data are refused by :meth:`_check` (no warning here).
         """
         H = self._H[:nU, :nU]
-        if not np.isfinite(H).all():
+        self.condition = _condition(H)
+        if self.condition > MAX_CONDITION and not np.isfinite(H).all():  # invalid data, not ill-conditioning
             self.condition = float("inf")
             return
-        self.condition = _condition(H)
         if self.condition > MAX_CONDITION and self._warn_condition:
             self._warn_condition = False
             warn_caller(
@@ -459,8 +459,11 @@ def _condition(H: FloatArray) -> float:
     """
     if H.size == 0:
         return 1.0
-    L, info = dpotrf(H, lower=0, clean=0)
+    H = np.asfortranarray(H)  # one copy of a strided block, factorised in place
+    L, info = dpotrf(H, lower=0, clean=0, overwrite_a=0)
     if info != 0:
         return float("inf")
-    rcond, info = dpocon(L, float(np.abs(H).sum(axis=0).max()))
-    return float("inf") if info != 0 or not rcond > 0 else float(1.0 / rcond)
+    with np.errstate(over="ignore", invalid="ignore"):  # inf (not a warning) for absurd or non-finite entries
+        anorm = float(np.abs(H).sum(axis=0).max())
+    rcond, info = dpocon(L, anorm)
+    return float(1.0 / rcond) if info == 0 and rcond > 0 and np.isfinite(anorm) else float("inf")

@@ -137,7 +137,7 @@ def choose_backend(problem: MPCProblem, *, time_varying: bool = False) -> Litera
     when the condensed Hessian's condition number exceeds
     :data:`~convexmpc.control.condensed_qp.MAX_CONDITION`.  With dynamics that change every step or
     SQP iteration (``time_varying``: LTV-MPC, NLMPC, NN-MPC) the condensing and the dense
-    factorisation cost more than OSQP's sparse refactorisation: 7-28 % slower on the
+    factorisation cost more than OSQP's sparse refactorisation: 18-36 % slower on the
     quadruple tank, 3-35 times on the chain of masses.
     """
     if time_varying:
