@@ -328,3 +328,29 @@ def test_auto_does_not_condense_an_ill_conditioned_qp() -> None:
     assert auto.config.backend == "osqp" and isinstance(auto.qp, SparseMPCQP) and not isinstance(auto.qp, CondensedMPCQP)
     assert auto.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
     assert LMPC(TANK, backend="auto").config.backend == "daqp"
+
+
+def test_a_failed_daqp_setup_falls_back_and_recovers() -> None:
+    """DAQP refuses a Hessian its factorisation finds indefinite: no raw error, a fallback, and a new setup on new matrices."""
+    from convexmpc import ConditioningWarning
+    from convexmpc.qp.daqp_backend import DAQPBackend
+
+    no_rows, bounds = np.zeros((0, 2)), np.ones(2)
+    backend = DAQPBackend(np.array([[1.0, 2.0], [2.0, 1.0]]), np.zeros(2), no_rows, -bounds, bounds, np.zeros(0, np.intp))
+    assert backend.setup_flag == -5
+    v, _, flag, info = backend.solve()
+    assert flag == -5 and info["iterations"] == 0 and np.all(v == 0)
+    backend.cold_start()
+    backend.update(f=np.ones(2))  # vectors alone: still not set up
+    assert backend.setup_flag == -5
+    backend.update(H=np.eye(2))
+    assert backend.setup_flag is None
+    v, _, flag, _ = backend.solve()
+    assert flag == 1
+    np.testing.assert_allclose(v, [-1.0, -1.0])
+    # in a controller: the condensed Hessian of rho = 3 over 60 steps is beyond double precision
+    with pytest.warns(ConditioningWarning):
+        ctrl = LMPC(_Unstable(3.0), 60, backend="daqp", x_lin=np.zeros(2))
+    sol = ctrl.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1))
+    assert sol.status is SolveStatus.FALLBACK and sol.qp_status == "non-convex problem"
+    assert -1.0 <= sol.u[0] <= 1.0

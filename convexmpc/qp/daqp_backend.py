@@ -114,20 +114,31 @@ class DAQPBackend:
         self.m = int(A.shape[0])
         self._sense0 = np.zeros(self.n + self.m, dtype=np.int32)
         self._sense0[equality] = SENSE_EQUALITY
+        self._data = {"H": H, "f": f, "A": A, "lower": lower, "upper": upper}
+        #: DAQP's exit flag of the last setup when it failed (-5: the Hessian is not positive
+        #: definite to its factorisation), else None; solves then report it without calling DAQP
+        self.setup_flag: int | None = None
+        self._setup()
+
+    def _setup(self) -> None:
+        d = self._data
         self._model = daqp.Model()
         self._model.settings = {
             "primal_tol": self.settings.primal_tol,
             "dual_tol": self.settings.dual_tol,
             "iter_limit": self.settings.iter_limit,
         }
-        self._model.setup(
-            np.ascontiguousarray(H),
-            np.ascontiguousarray(f),
-            np.ascontiguousarray(A),
-            np.ascontiguousarray(upper),
-            np.ascontiguousarray(lower),
-            self._sense0.copy(),
+        flag = int(
+            self._model.setup(
+                np.ascontiguousarray(d["H"]),
+                np.ascontiguousarray(d["f"]),
+                np.ascontiguousarray(d["A"]),
+                np.ascontiguousarray(d["upper"]),
+                np.ascontiguousarray(d["lower"]),
+                self._sense0.copy(),
+            )[0]
         )
+        self.setup_flag = flag if flag < 0 else None
 
     def update(
         self,
@@ -138,14 +149,31 @@ class DAQPBackend:
         lower: FloatArray | None = None,
         upper: FloatArray | None = None,
     ) -> None:
-        """Replace data (same shapes, C-contiguous); the working set is kept.  ``±inf`` bounds are absent."""
+        """Replace data (same shapes, C-contiguous); the working set is kept.  ``±inf`` bounds are absent.
+
+        After a failed setup, new matrices set the model up again (cold).
+        """
+        for name, value in (("H", H), ("f", f), ("A", A), ("lower", lower), ("upper", upper)):
+            if value is not None:
+                self._data[name] = value
+        if self.setup_flag is not None:
+            if H is not None or A is not None:  # new matrices: another try (vectors alone cannot mend it)
+                self._setup()
+            return
         self._model.update(H=H, f=f, A=A, bupper=upper, blower=lower)
 
     def cold_start(self) -> None:
         """Forget the working set: the next solve starts from the equality rows alone."""
-        self._model.update(sense=self._sense0.copy())
+        if self.setup_flag is None:
+            self._model.update(sense=self._sense0.copy())
 
     def solve(self) -> tuple[FloatArray, float, int, dict[str, Any]]:
-        """Solve: ``(v, objective, exit flag, info)``; ``info`` has ``lam`` (the multipliers), ``iterations``, ``solve_time``."""
+        """Solve: ``(v, objective, exit flag, info)``; ``info`` has ``lam`` (the multipliers), ``iterations``, ``solve_time``.
+
+        After a failed setup DAQP is not called: the exit flag is the setup's, ``v`` zeros.
+        """
+        if self.setup_flag is not None:
+            info = {"lam": np.zeros(self.n + self.m), "iterations": 0, "solve_time": 0.0}
+            return np.zeros(self.n), float("nan"), self.setup_flag, info
         x, fval, flag, info = self._model.solve()
         return x, float(fval), int(flag), info
