@@ -47,14 +47,15 @@ __all__ = ["MAX_CONDITION", "CondensedMPCQP", "CondensedResult"]
 FloatArray = NDArray[np.float64]
 
 #: Largest condition number of the condensed Hessian's input block (``Γᵀ H_X Γ + H_U``; LAPACK's
-#: 1-norm estimate, ``dpocon``) for which DAQP's plans are trusted.  Measured on unstable
-#: systems (``A = [[ρ, 1], [0, ρ]]``, ``B = (0, 1)``, the default weights and soft bounds)
-#: against Clarabel on the sparse form over 8 closed-loop steps: up to an estimate of 4.9e9
-#: (2-norm 2.6e9; ρ = 1.1, N = 50) the first input was within 3e-8 of the optimum; from 5.3e10
-#: (2-norm 2.7e10; ρ = 1.1, N = 60; ρ = 1.05, N = 100: 8.4e10) on it was 0.16-1.1 off while
-#: DAQP reported the QP solved.  The tank's is below 1e2 (N = 5-50), the scaling study's
-#: stable random systems' at most about 1e4.
-MAX_CONDITION = 1e10
+#: 1-norm estimate, ``dpocon``) for which DAQP's plans are trusted.  Measured
+#: (``benchmarks/condition_calibration.py``) on unstable systems with the default weights and
+#: soft bounds, DAQP's first inputs against the sparse form's polished OSQP plans over 4
+#: closed-loop steps: Jordan blocks ``A = [[ρ, 1], [0, ρ]]``, ``B = (0, 1)`` and 40 random
+#: systems (nx = 4, nu = 2, spectral radius 1.02-1.3, N = 20-100).  Up to 4.7e8 every plan was
+#: within 3e-9; of the five between 1.5e9 and 8.3e9 four were within 3e-8 and one (8.3e9) 8.5e-3 off; from
+#: 5.3e10 on every one was 0.06-1.1 off while DAQP reported it solved.  The tank's is below 1e2
+#: (N = 5-50), the scaling study's stable random systems' at most about 1e4.
+MAX_CONDITION = 1e9
 
 
 class CondensedResult(QPResult):
