@@ -495,3 +495,17 @@ def test_shifted_curvature_stays_convex_and_expires() -> None:
     assert ctrl.qp.shift_curvature(z, N) is None
     ctrl.qp.clear_curvature()
     assert ctrl.qp.shift_curvature(z, N) is None
+
+
+def test_the_convergence_warning_points_at_the_callers_line() -> None:
+    """Through the offset-free wrapper too, the warning names this file (a per-module filter works)."""
+    from convexmpc import OffsetFreeMPC
+
+    _, ctrl = _cstr_controller(max_iter=2)
+    wrapped = OffsetFreeMPC(ctrl)
+    x0 = np.array([0.877, 324.5])
+    xr, ur = cstr_steady_state(390.0)
+    with pytest.warns(ConvergenceWarning) as record:
+        sol = wrapped.step(x0, xr, ur)
+    assert sol.status is SolveStatus.MAX_ITER
+    assert record[0].filename == __file__

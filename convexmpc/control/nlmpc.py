@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -15,7 +14,7 @@ from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import Lazy, Solution, SolveStatus
 from convexmpc.control.sparse_qp import Multipliers
 from convexmpc.control.sqp import HessianChoice, Iterate, SQPSettings, solve_sqp
-from convexmpc.errors import ConfigurationError, ConvergenceWarning
+from convexmpc.errors import ConfigurationError, ConvergenceWarning, warn_caller
 from convexmpc.model.linearization import AffineModel
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.model.second_order import stack_hessians, weighted_hessians
@@ -163,11 +162,11 @@ class SQPController(MPCController):
             return sol
         if out.status.unconverged and not self._warned:
             self._warned = True
-            warnings.warn(
-                f"{type(self).__name__}: the SQP stopped unconverged ({out.status.value}, {out.qps} QPs); the best "
-                "iterate is applied (further unconverged steps are counted in the status, not warned)",
-                ConvergenceWarning,
-                stacklevel=2,
+            warn_caller(  # attributed to the user's call (NNMPC and OffsetFreeMPC step through this one)
+                ConvergenceWarning(
+                    f"{type(self).__name__}: the SQP stopped unconverged ({out.status.value}, {out.qps} QPs); the best "
+                    "iterate is applied (further unconverged steps are counted in the status, not warned)"
+                )
             )
         self._y_dyn = out.multipliers
         self._last = out.accepted_qp
