@@ -8,6 +8,7 @@ working.  Messages name the offending argument and say what was expected.
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -101,7 +102,7 @@ def missing_extra(package: str, extra: str, purpose: str) -> MissingDependencyEr
     )
 
 
-_PACKAGE = str(Path(__file__).resolve().parent)
+_PACKAGE = str(Path(__file__).resolve().parent) + os.sep  # the separator: not a sibling such as convexmpc_extra/
 
 
 def warn_caller(warning: Warning) -> None:

@@ -269,10 +269,12 @@ class CondensedMPCQP(SparseMPCQP):
         """
         H = self._H[:nU, :nU]
         self.condition = _condition(H)
-        if self.condition > MAX_CONDITION and not np.isfinite(H).all():  # invalid data, not ill-conditioning
+        if self.condition <= MAX_CONDITION:
+            return
+        if not np.isfinite(H).all():  # invalid data, not ill-conditioning
             self.condition = float("inf")
             return
-        if self.condition > MAX_CONDITION and self._warn_condition:
+        if self._warn_condition:
             self._warn_condition = False
             warn_caller(
                 ConditioningWarning(
