@@ -23,33 +23,12 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from scaling_study import LinearSystem
 
 from convexmpc import LMPC, ConditioningWarning
 
 
-class _Linear:
-    """``x+ = A x + B u`` through the Model protocol (batched)."""
-
-    dt, affine = 1.0, True
-
-    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
-        self.A, self.B = A, B
-        self.nx, self.nu = A.shape[0], B.shape[1]
-        self.x_min, self.x_max = np.full(self.nx, -10.0), np.full(self.nx, 10.0)
-        self.u_min, self.u_max = np.full(self.nu, -1.0), np.full(self.nu, 1.0)
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T
-
-    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        batch = np.shape(x)[:-1]
-        return (
-            np.broadcast_to(self.A, (*batch, self.nx, self.nx)).copy(),
-            np.broadcast_to(self.B, (*batch, self.nx, self.nu)).copy(),
-        )
-
-
-def _compare(model: _Linear, N: int, x0: np.ndarray, steps: int = 4) -> tuple[float, float, str]:
+def _compare(model: LinearSystem, N: int, x0: np.ndarray, steps: int = 4) -> tuple[float, float, str]:
     """(condition estimate, largest first-input difference, DAQP's last reported status)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConditioningWarning)
@@ -69,7 +48,7 @@ def main() -> int:
     rows = []
     for rho in (1.05, 1.1):
         for N in (20, 40, 50, 60, 80, 100):
-            model = _Linear(np.array([[rho, 1.0], [0.0, rho]]), np.array([[0.0], [1.0]]))
+            model = LinearSystem(np.array([[rho, 1.0], [0.0, rho]]), np.array([[0.0], [1.0]]))
             rows.append(("jordan", rho, N, *_compare(model, N, np.array([3.0, -0.5]))))
     rng = np.random.default_rng(0)
     for _ in range(40):
@@ -78,7 +57,7 @@ def main() -> int:
         A = M / np.abs(np.linalg.eigvals(M)).max() * rho
         B = rng.standard_normal((4, 2))
         N = int(rng.choice([20, 40, 60, 80, 100]))
-        rows.append(("random", rho, N, *_compare(_Linear(A, B), N, rng.uniform(-1.0, 1.0, 4))))
+        rows.append(("random", rho, N, *_compare(LinearSystem(A, B), N, rng.uniform(-1.0, 1.0, 4))))
     rows.sort(key=lambda r: r[3])
     for family, rho, N, cond, err, status in rows:
         print(f"{family:6s} rho {rho:.2f} N {N:3d}  condition {cond:9.2e}  max |du0| {err:8.1e}  daqp {status}")

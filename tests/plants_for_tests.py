@@ -5,6 +5,7 @@
   temperature ``Tc`` (K); time in minutes, ``dt = 0.1`` min.  Open-loop unstable between
   about ``Tc = 300`` and ``305`` K.
 - :func:`double_integrator`: position and velocity, input the acceleration; linear.
+- :class:`LinearSystem`: any ``x+ = A x + B u`` with ``|x| <= 10``, ``|u| <= 1``.
 - :func:`scaled_reactor`: a badly scaled van de Vusse reactor (Klatt-Engell parameters):
   concentrations of order 1 mol/L next to temperatures of order 400 K, a dilution rate of
   order 10 1/h next to a jacket heat duty of order -1e3..-1e4 kJ/h, and a reactor
@@ -19,6 +20,28 @@ from __future__ import annotations
 import numpy as np
 
 from convexmpc.model import RK4Model
+
+
+class LinearSystem:
+    """``x+ = A x + B u`` behind the Model protocol (affine), ``|x| <= 10``, ``|u| <= 1``, nominal state 0."""
+
+    affine = True
+
+    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
+        self.A, self.B = A, B
+        self.nx, self.nu = B.shape
+        self.dt = 1.0
+        self.x_min, self.x_max = np.full(self.nx, -10.0), np.full(self.nx, 10.0)
+        self.u_min, self.u_max = np.full(self.nu, -1.0), np.full(self.nu, 1.0)
+        self.nominal_state = np.zeros(self.nx)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.asarray(np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T)
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lead = np.shape(x)[:-1]
+        return np.broadcast_to(self.A, (*lead, self.nx, self.nx)), np.broadcast_to(self.B, (*lead, self.nx, self.nu))
+
 
 # CSTR parameters (Hedengren, APMonitor "CSTR control" benchmark)
 Q_FLOW, V, RHO, CP = 100.0, 100.0, 1000.0, 0.239  # L/min, L, g/L, J/(g K)

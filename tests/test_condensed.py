@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from plants_for_tests import LinearSystem
 from test_general_problem import CASES, TANK, TANK_REF, _check_against_oracle, _make
 
 from convexmpc import LMPC, LTVMPC, NLMPC, ConfigurationError, OffsetFreeMPC, SolveStatus
@@ -225,21 +226,9 @@ def test_daqp_carries_its_working_set_from_step_to_step() -> None:
     assert it_warm < 0.5 * it_cold, (it_warm, it_cold)
 
 
-class _Unstable:
+def _unstable(rho: float = 1.1) -> LinearSystem:
     """``x+ = A x + B u`` with a Jordan block of spectral radius ``rho``: the condensed Hessian grows like ``rho^(2N)``."""
-
-    nx, nu, dt, affine = 2, 1, 1.0, True
-    x_min, x_max, u_min, u_max = np.full(2, -10.0), np.full(2, 10.0), np.full(1, -1.0), np.full(1, 1.0)
-
-    def __init__(self, rho: float = 1.1) -> None:
-        self.A, self.B = np.array([[rho, 1.0], [0.0, rho]]), np.array([[0.0], [1.0]])
-
-    def step(self, x, u):  # type: ignore[no-untyped-def]
-        return np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T
-
-    def jacobians(self, x, u):  # type: ignore[no-untyped-def]
-        batch = np.shape(x)[:-1]
-        return np.broadcast_to(self.A, (*batch, 2, 2)).copy(), np.broadcast_to(self.B, (*batch, 2, 1)).copy()
+    return LinearSystem(np.array([[rho, 1.0], [0.0, rho]]), np.array([[0.0], [1.0]]))
 
 
 class _Quadratic:
@@ -270,7 +259,7 @@ def test_an_ill_conditioned_condensed_qp_warns_and_is_marked_inaccurate() -> Non
     from convexmpc import ConditioningWarning
     from convexmpc.control.condensed_qp import MAX_CONDITION
 
-    model = _Unstable()
+    model = _unstable()
     x = np.array([3.0, -0.5])
     with pytest.warns(ConditioningWarning, match="condition number") as record:
         bad = LMPC(model, 100, backend="daqp", x_lin=np.zeros(2))
@@ -293,7 +282,7 @@ def test_the_sqp_on_an_ill_conditioned_condensed_qp_is_not_reported_solved() -> 
     from convexmpc import ConditioningWarning
 
     with pytest.warns(ConditioningWarning):
-        ctrl = NLMPC(_Unstable(), 100, backend="daqp", x_setup=np.zeros(2))
+        ctrl = NLMPC(_unstable(), 100, backend="daqp", x_setup=np.zeros(2))
     sol = ctrl.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1))
     assert sol.status is SolveStatus.SOLVED_INACCURATE
 
@@ -310,7 +299,7 @@ def test_the_condition_follows_new_dynamics_and_weights() -> None:
         sol = ltv.step(x, x, np.zeros(1))  # linearised where the model is unstable
     assert ltv.qp.condition > MAX_CONDITION and sol.status is SolveStatus.SOLVED_INACCURATE
     with pytest.warns(ConditioningWarning):
-        lmpc = LMPC(_Unstable(), 60, backend="daqp", x_lin=np.zeros(2))
+        lmpc = LMPC(_unstable(), 60, backend="daqp", x_lin=np.zeros(2))
     assert lmpc.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED_INACCURATE
     lmpc.set_weights(Q=1e-4 * np.eye(2), R=[[1e4]])  # the input weight dominates: well-conditioned again
     assert lmpc.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
@@ -323,7 +312,7 @@ def test_auto_does_not_condense_an_ill_conditioned_qp() -> None:
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConditioningWarning)
-        auto = LMPC(_Unstable(1.5), 20, backend="auto", x_lin=np.zeros(2))
+        auto = LMPC(_unstable(1.5), 20, backend="auto", x_lin=np.zeros(2))
     assert choose_backend(auto.problem) == "daqp"
     assert auto.config.backend == "osqp" and isinstance(auto.qp, SparseMPCQP) and not isinstance(auto.qp, CondensedMPCQP)
     assert auto.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1)).status is SolveStatus.SOLVED
@@ -350,7 +339,7 @@ def test_a_failed_daqp_setup_falls_back_and_recovers() -> None:
     np.testing.assert_allclose(v, [-1.0, -1.0])
     # in a controller: the condensed Hessian of rho = 3 over 60 steps is beyond double precision
     with pytest.warns(ConditioningWarning):
-        ctrl = LMPC(_Unstable(3.0), 60, backend="daqp", x_lin=np.zeros(2))
+        ctrl = LMPC(_unstable(3.0), 60, backend="daqp", x_lin=np.zeros(2))
     sol = ctrl.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1))
     assert sol.status is SolveStatus.FALLBACK and sol.qp_status == "non-convex problem"
     assert -1.0 <= sol.u[0] <= 1.0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from plants_for_tests import LinearSystem
 from test_lmpc import cvxpy_oracle
 
 from convexmpc import LMPC
@@ -24,33 +25,12 @@ from convexmpc.qp.osqp_backend import (
 from plants import QuadrupleTank
 
 
-class _Linear:
-    """``x+ = A x + B u`` behind the Model protocol, |x| <= 10, |u| <= 1."""
-
-    affine = True
-
-    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
-        self.A, self.B = A, B
-        self.nx, self.nu = B.shape
-        self.dt = 1.0
-        self.x_min, self.x_max = np.full(self.nx, -10.0), np.full(self.nx, 10.0)
-        self.u_min, self.u_max = np.full(self.nu, -1.0), np.full(self.nu, 1.0)
-        self.nominal_state = np.zeros(self.nx)
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.asarray(np.asarray(x) @ self.A.T + np.asarray(u) @ self.B.T)
-
-    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lead = np.shape(x)[:-1]
-        return np.broadcast_to(self.A, (*lead, self.nx, self.nx)), np.broadcast_to(self.B, (*lead, self.nx, self.nu))
-
-
-def _random_stable(nx: int, seed: int) -> tuple[_Linear, np.ndarray]:
+def _random_stable(nx: int, seed: int) -> tuple[LinearSystem, np.ndarray]:
     rng = np.random.default_rng(seed)
     M = rng.standard_normal((nx, nx))
     A = 0.97 * M / np.abs(np.linalg.eigvals(M)).max()
     B = rng.standard_normal((nx, nx // 2)) / np.sqrt(nx)
-    return _Linear(A, B), rng.uniform(-4.0, 4.0, nx)
+    return LinearSystem(A, B), rng.uniform(-4.0, 4.0, nx)
 
 
 def test_the_default_tolerances_follow_the_size() -> None:

@@ -141,17 +141,31 @@ def _cstr_controller(**sqp):
     return m, NLMPC(m, horizon=20, Q=Q, R=[[0.01]], P=10 * Q, sqp=SQPSettings(**sqp))
 
 
-def test_convexified_qp_is_positive_semidefinite() -> None:
-    """Across the unstable band the Lagrangian's Hessian is indefinite; the QP's cost matrix is not."""
-    _, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+def _across_the_band(ctrl: NLMPC, steps: int = 1) -> None:
+    """Step the CSTR's controller ``steps`` times from its nominal state towards 390 K (unconverged steps allowed).
+
+    The set-point lies across the open-loop unstable band: the Lagrangian's Hessian is
+    indefinite there and the convexification clips it.
+    """
     x0 = np.array([0.877, 324.5])
     xr, ur = cstr_steady_state(390.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        ctrl.step(x0, xr, ur)
-    data = ctrl.qp.data()
-    P = data.P.toarray()
-    P = np.triu(P) + np.triu(P, 1).T
+        for _ in range(steps):
+            ctrl.step(x0, xr, ur)
+
+
+def _cost_matrix(ctrl: NLMPC) -> np.ndarray:
+    """The QP's full symmetric cost matrix (OSQP holds its upper triangle)."""
+    P = ctrl.qp.data().P.toarray()
+    return np.triu(P) + np.triu(P, 1).T
+
+
+def test_convexified_qp_is_positive_semidefinite() -> None:
+    """Across the unstable band the Lagrangian's Hessian is indefinite; the QP's cost matrix is not."""
+    _, ctrl = _cstr_controller(hessian="exact", max_iter=3)
+    _across_the_band(ctrl)
+    P = _cost_matrix(ctrl)
     lam = np.linalg.eigvalsh(P)
     assert lam.min() >= -1e-9 * lam.max()
     # and the curvature is really there: the x-u cross blocks are non-zero
@@ -457,12 +471,7 @@ def test_the_real_time_iteration_evaluates_its_hessian_every_step() -> None:
 def test_shifted_curvature_stays_convex_and_expires() -> None:
     """``shift_curvature`` moves the convexified blocks one stage, keeps them PSD, and is refused when stale."""
     _, ctrl = _cstr_controller(hessian="exact", max_iter=3)
-    x0 = np.array([0.877, 324.5])
-    xr, ur = cstr_steady_state(390.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        ctrl.step(x0, xr, ur)  # across the unstable band: the clipping is active
-        ctrl.step(x0, xr, ur)
+    _across_the_band(ctrl, 2)  # the clipping is active
     qp = ctrl.qp
     nx, N = 2, 20
     C_old = qp._curv_last[0].copy()
@@ -478,18 +487,13 @@ def test_shifted_curvature_stays_convex_and_expires() -> None:
         M = (base + C[k])[nx:, nx:] if k == 0 else base + C[k]
         lam = np.linalg.eigvalsh(M)
         assert lam.min() >= -1e-12 * max(1.0, np.abs(lam).max()), k
-    P = qp.data().P.toarray()
-    P = np.triu(P) + np.triu(P, 1).T
-    lam = np.linalg.eigvalsh(P)
+    lam = np.linalg.eigvalsh(_cost_matrix(ctrl))
     assert lam.min() >= -1e-9 * lam.max()
     for _ in range(N - 1):
         assert qp.shift_curvature(z, N) is not None
     assert qp.shift_curvature(z, N) is None  # N shifts in a row: every stage a copy of the repeated one
     ctrl.reset()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        ctrl.step(x0, xr, ur)
-        ctrl.step(x0, xr, ur)
+    _across_the_band(ctrl, 2)
     assert ctrl.qp.shift_curvature(z, N) is not None
     ctrl.set_weights(Q=np.diag([20.0, 0.2]))  # convexified against other stage weights: not reused
     assert ctrl.qp.shift_curvature(z, N) is None
