@@ -13,6 +13,11 @@ Usage::
 
     python benchmarks/nnmpc_ab.py --b reuse_hessian=False
     python benchmarks/nnmpc_ab.py --plant paper --offset-free --rounds 3 --b reuse_hessian=False
+    python benchmarks/nnmpc_ab.py --b-network numpy      # the compiled network against numpy's
+
+``--a-network`` / ``--b-network`` choose the network's evaluation path of each side
+(``NetworkModel(jacobians=...)``: ``compiled``, ``numpy`` or ``autograd``; default the
+model's own).
 """
 
 from __future__ import annotations
@@ -38,23 +43,33 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--offset-free", action="store_true", help="wrap both in OffsetFreeMPC (the levels controlled)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--b", action="append", default=[], metavar="KEY=VALUE", help="SQPSettings field of B (repeatable)")
+    paths = ("compiled", "numpy", "autograd")
+    parser.add_argument("--a-network", choices=paths, help="evaluation path of A's network (default: the model's)")
+    parser.add_argument("--b-network", choices=paths, help="evaluation path of B's network (default: the model's)")
     args = parser.parse_args(argv)
     changes = _pairs(args.b)
     network = prediction_model("nnmpc", args.plant)
+    networks = {
+        side: network if path is None else network.with_jacobians(path)
+        for side, path in (("A", args.a_network), ("B", args.b_network))
+    }
 
-    def make(sqp: SQPSettings | None) -> Any:
-        ctrl = NNMPC(network, sqp=sqp)  # type: ignore[arg-type]
+    def make(sqp: SQPSettings | None, side: str = "A") -> Any:
+        ctrl = NNMPC(networks[side], sqp=sqp)  # type: ignore[arg-type]
         return OffsetFreeMPC(ctrl, controlled=SETPOINT_LEVELS) if args.offset_free else ctrl
 
-    b_settings = SQPSettings(hessian=NNMPC.default_hessian, **changes)  # type: ignore[arg-type]
+    b_settings = SQPSettings(hessian=NNMPC.default_hessian, **changes) if changes else None  # type: ignore[arg-type]
     schedule = paper_schedule(QuadrupleTank())
     warnings.simplefilter("ignore", ConvergenceWarning)
     traj = simulate(make_plant(args.plant), make(None), schedule, PAPER_X0)  # type: ignore[arg-type]
     ys, xr, ur = traj.y[:-1], traj.x_ref, traj.u_ref
-    print(f"plant {args.plant}{' +OF' if args.offset_free else ''}: A = defaults, B = {changes}; {len(ys)} states")
+    print(
+        f"plant {args.plant}{' +OF' if args.offset_free else ''}: A = defaults ({networks['A'].jacobian_path} network), "
+        f"B = {changes} ({networks['B'].jacobian_path} network); {len(ys)} states"
+    )
     with threadpool_limits(limits=1, user_api="blas"):
         for r in range(args.rounds):
-            ctrls = {"A": make(None), "B": make(b_settings)}
+            ctrls = {"A": make(None, "A"), "B": make(b_settings, "B")}
             times = {k: np.empty(len(ys)) for k in ctrls}
             inputs = {k: np.empty((len(ys), traj.u.shape[1])) for k in ctrls}
             for k in range(len(ys)):

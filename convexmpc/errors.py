@@ -86,7 +86,7 @@ class MissingDependencyError(ConvexMPCError, ImportError):
 
 #: The extras of the distribution and what each brings.
 EXTRAS = {
-    "nn": "torch and safetensors (neural-network models, NN-MPC with the shipped network)",
+    "nn": "torch, safetensors and numba (neural-network models, NN-MPC with the shipped network, compiled network evaluation)",
     "plot": "matplotlib (figures)",
     "fmi": "fmpy and pythonfmu (FMU export and FMU plants)",
     "cvxpy": "CVXPY (the reference formulation)",

@@ -4,22 +4,30 @@ r"""A trained network as a prediction model (:class:`convexmpc.model.protocol.Mo
 state/input bounds of the plant it imitates.  ``step`` and the Jacobians are batched over
 leading axes like every model.
 
-Two Jacobian paths give the same numbers (to rounding, in float64):
+The weights are exported once to float64 numpy arrays with the standardisation folded
+into the first and last layers, so the network is a plain MLP
+``y = W_L s(... s(W_0 v + b_0) ...) + b_L (+ x)``.  Three evaluation paths give the same
+numbers (to rounding, in float64):
 
-``"numpy"`` (default)
-    The weights are exported once to float64 numpy arrays with the standardisation folded
-    into the first and last layers, so the network is a plain MLP
-    ``y = W_L s(... s(W_0 v + b_0) ...) + b_L (+ x)``.  The Jacobian is the chain rule
+``"compiled"`` (the default when numba is installed)
+    :mod:`nn.kernels`: the prediction, the Jacobians and the weighted Hessians as compiled
+    loops over the points, a third to a quarter of the numpy path's time at an MPC
+    horizon's batch.
+``"numpy"`` (the default without numba)
+    The same arithmetic batched in numpy.  The Jacobian is the chain rule
     ``W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0`` with
     ``silu'(z) = sigma(z) + z sigma(z) (1 - sigma(z))``: a few small matrix products per layer
-    for the whole batch, fast enough inside an MPC step.
-``"autograd"``
+    for the whole batch, where the overhead of the small array operations outweighs their
+    arithmetic.
+``"autograd"`` (Jacobians only; the prediction and Hessians as ``"numpy"``)
     A float64 copy of the torch module differentiated by
     ``torch.func.vmap(torch.func.jacrev(...))`` over all points in one call: the reference.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -34,10 +42,10 @@ if TYPE_CHECKING:
 
     from nn.network import FNN
 
-__all__ = ["JacobianPath", "NetworkModel"]
+__all__ = ["JacobianPath", "NetworkModel", "compiled_available"]
 
 FloatArray = NDArray[np.float64]
-JacobianPath = Literal["numpy", "autograd"]
+JacobianPath = Literal["compiled", "numpy", "autograd"]
 
 
 def _bound(value: ArrayLike, n: int, name: str) -> FloatArray:
@@ -65,7 +73,9 @@ class NetworkModel:
     x_min, x_max, u_min, u_max
         Bounds of the states and inputs (those of the plant the data came from).
     jacobians
-        ``"numpy"`` (analytic, default) or ``"autograd"`` (torch.func reference).
+        The evaluation path: ``"compiled"`` (numba), ``"numpy"`` or ``"autograd"`` (the
+        torch.func reference for the Jacobians); default ``"compiled"`` when numba imports,
+        else ``"numpy"``.
     nominal_state
         Optional state at which controllers make their first linearisation.
 
@@ -84,14 +94,16 @@ class NetworkModel:
         x_max: ArrayLike,
         u_min: ArrayLike,
         u_max: ArrayLike,
-        jacobians: JacobianPath = "numpy",
+        jacobians: JacobianPath | None = None,
         nominal_state: ArrayLike | None = None,
     ) -> None:
         weights = network if isinstance(network, NetworkWeights) else _weights_of(network)
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ConfigurationError(f"dt: expected a finite positive number of seconds, got {dt!r}")
-        if jacobians not in ("numpy", "autograd"):
-            raise ConfigurationError(f"jacobians: expected 'numpy' or 'autograd', got {jacobians!r}")
+        if jacobians is None:
+            jacobians = "compiled" if compiled_available() else "numpy"
+        if jacobians not in ("compiled", "numpy", "autograd"):
+            raise ConfigurationError(f"jacobians: expected 'compiled', 'numpy' or 'autograd', got {jacobians!r}")
         arch = weights.architecture
         self._nx, self._nu, self._dt = arch.nx, arch.nu, float(dt)
         self._x_min, self._x_max = _bound(x_min, arch.nx, "x_min"), _bound(x_max, arch.nx, "x_max")
@@ -122,6 +134,10 @@ class NetworkModel:
         # the hidden layers at the last point evaluated with slopes: (v, z_l, sigmoid(z_l), silu'(z_l)).
         # The exact-Hessian SQP asks for the Hessians where it has just asked for the Jacobians.
         self._memo: tuple[FloatArray, list[FloatArray], list[FloatArray], list[FloatArray]] | None = None
+        self._kernels: Any = None  # nn.kernels, imported on the first compiled evaluation
+        if jacobians == "compiled":
+            self._kernels = _import_kernels()
+            self._params, self._layout = self._kernels.pack(self._w, self._b)
 
     @property
     def _torch(self) -> Any:
@@ -146,6 +162,19 @@ class NetworkModel:
         return cls(network, dt=plant.dt, x_min=plant.x_min, x_max=plant.x_max, u_min=plant.u_min, u_max=plant.u_max, **kwargs)
 
     # ---- protocol attributes ----------------------------------------------------------
+    def with_jacobians(self, jacobians: JacobianPath) -> NetworkModel:
+        """The same network, bounds and ``dt`` evaluated by another path (see the module docstring)."""
+        return NetworkModel(
+            self._weights,
+            dt=self._dt,
+            x_min=self._x_min,
+            x_max=self._x_max,
+            u_min=self._u_min,
+            u_max=self._u_max,
+            jacobians=jacobians,
+            nominal_state=self._nominal,
+        )
+
     @property
     def nx(self) -> int:
         """Number of states."""
@@ -238,6 +267,8 @@ class NetworkModel:
     def step(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Predicted state after ``dt``, shape ``broadcast(x, u)[:-1] + (nx,)``."""
         v, batch = self._inputs(x, u)
+        if self._kernels is not None:
+            return self._kernels.forward(v, self._params, self._layout, self.residual).reshape(*batch, self._nx)  # type: ignore[no-any-return]
         _, _, h = self._hidden(v)
         return self._output(v, h).reshape(*batch, self._nx)
 
@@ -246,6 +277,10 @@ class NetworkModel:
         if self.jacobian_path == "autograd":
             return self.step_and_jacobians_autograd(x, u)
         v, batch = self._inputs(x, u)
+        nx, nu = self._nx, self._nu
+        if self._kernels is not None:
+            yk, ak, bk = self._kernels.step_and_jacobians(v, self._params, self._layout, self.residual)
+            return yk.reshape(*batch, nx), ak.reshape(*batch, nx, nx), bk.reshape(*batch, nx, nu)
         zs, sig, h = self._hidden(v)
         slopes = _silu_slopes(zs, sig)
         self._memo = (v, zs, sig, slopes)
@@ -255,7 +290,6 @@ class NetworkModel:
         for i in range(len(w) - 2, 0, -1):
             j = (j @ w[i]) * slopes[i - 1][:, None, :]
         j = j @ w[0]  # (n, nx, nu + nx)
-        nx, nu = self._nx, self._nu
         a = j[:, :, nu:] + self._eye if self.residual else j[:, :, nu:]
         return y.reshape(*batch, nx), a.reshape(*batch, nx, nx), j[:, :, :nu].reshape(*batch, nx, nu)
 
@@ -280,6 +314,10 @@ class NetworkModel:
         if wa.shape != (*batch, nx):
             wa = np.broadcast_to(wa, (*batch, nx))
         wa = wa.reshape(-1, nx)
+        if self._kernels is not None:
+            Hk = self._kernels.weighted_hessians(v, np.ascontiguousarray(wa), self._params, self._layout)
+            Hk = Hk.reshape(*batch, nx + nu, nx + nu)
+            return Hk[..., :nx, :nx], Hk[..., :nx, nx:], Hk[..., nx:, nx:]
         ws = self._w
         last = len(ws) - 1
         memo = self._memo
@@ -330,6 +368,18 @@ class NetworkModel:
             np.ascontiguousarray(j[:, :, nu:]).reshape(*batch, nx, nx),
             np.ascontiguousarray(j[:, :, :nu]).reshape(*batch, nx, nu),
         )
+
+
+def compiled_available() -> bool:
+    """True when numba is installed (the ``"compiled"`` path is available)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def _import_kernels() -> Any:
+    try:
+        return importlib.import_module("nn.kernels")
+    except ImportError as exc:  # the optional extra is not installed
+        raise missing_extra("numba", "nn", "the compiled evaluation of a network") from exc
 
 
 def _silu_slopes(zs: list[FloatArray], sig: list[FloatArray]) -> list[FloatArray]:

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from convexmpc import ConfigurationError, DimensionError, NotFiniteError, SQPController
-from convexmpc.errors import BoundsError
+from convexmpc.errors import BoundsError, MissingDependencyError
 from convexmpc.model import Model
 from nn.architecture_sweep import SweepResult, paper_grid, sweep
 from nn.artifact import ArtifactError, hash_arrays, load_network, read_card, save_network
@@ -323,9 +323,10 @@ def model_points(n: int, seed: int = 5) -> tuple[np.ndarray, np.ndarray]:
     return rng.uniform(PLANT.x_min, PLANT.x_max, (n, 4)), rng.uniform(PLANT.u_min, PLANT.u_max, (n, 2))
 
 
+@pytest.mark.parametrize("path", ["compiled", "numpy"])
 @pytest.mark.parametrize("residual", [True, False])
-def test_numpy_jacobians_equal_autograd_and_finite_differences(residual):
-    model = NetworkModel.like(PLANT, random_network(residual))
+def test_analytic_jacobians_equal_autograd_and_finite_differences(residual, path):
+    model = NetworkModel.like(PLANT, random_network(residual), jacobians=path)
     x, u = model_points(5)
     y, a, b = model.step_and_jacobians(x, u)
     y2, a2, b2 = model.step_and_jacobians_autograd(x, u)
@@ -344,6 +345,45 @@ def test_numpy_jacobians_equal_autograd_and_finite_differences(residual):
         assert np.abs(fd - b[:, :, j]).max() < 1e-6
     auto = NetworkModel.like(PLANT, random_network(residual), jacobians="autograd")
     assert np.abs(auto.jacobians(x, u)[0] - a).max() < 1e-8
+
+
+@pytest.mark.parametrize(("hidden", "residual"), [((9,), True), ((7, 5, 6), False), ((6, 8, 5, 7), True)])
+def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
+    numpy_model = NetworkModel.like(PLANT, random_network(residual, hidden), jacobians="numpy")
+    compiled = numpy_model.with_jacobians("compiled")
+    assert compiled.jacobian_path == "compiled" and numpy_model.jacobian_path == "numpy"
+    x, u = model_points(7, seed=8)
+    w = np.random.default_rng(9).normal(size=(7, 4))
+    np.testing.assert_allclose(compiled.step(x, u), numpy_model.step(x, u), rtol=0, atol=1e-14)
+    for got, ref in zip(compiled.step_and_jacobians(x, u), numpy_model.step_and_jacobians(x, u), strict=True):
+        assert got.shape == ref.shape
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
+    hessians = compiled.weighted_hessians(x, u, w)
+    for got, ref in zip(hessians, numpy_model.weighted_hessians(x, u, w), strict=True):
+        assert np.abs(ref).max() > 1e-6
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    full = np.block([[hessians[0], hessians[1]], [np.swapaxes(hessians[1], -1, -2), hessians[2]]])
+    assert np.array_equal(full, np.swapaxes(full, -1, -2))  # mirrored, not symmetric to rounding
+    # batch shapes and broadcasting as the numpy path
+    a, b = compiled.jacobians(x[:6].reshape(2, 3, 4), u[:6].reshape(2, 3, 2))
+    assert a.shape == (2, 3, 4, 4) and b.shape == (2, 3, 4, 2)
+    np.testing.assert_allclose(compiled.step(x, u[0]), numpy_model.step(x, u[0]), rtol=0, atol=1e-14)
+    assert compiled.step(x[0], u[0]).shape == (4,)
+    assert compiled.weighted_hessians(x[0], u[0], w[0])[0].shape == (4, 4)
+    with pytest.raises(NotFiniteError):
+        compiled.step_and_jacobians(np.array([0.5, np.inf, 0.5, 0.5]), np.ones(2))
+
+
+def test_default_path_is_compiled_with_numba_else_numpy(monkeypatch):
+    import nn.model
+
+    assert NetworkModel.like(PLANT, random_network(True)).jacobian_path == "compiled"
+    monkeypatch.setattr(nn.model, "compiled_available", lambda: False)
+    assert NetworkModel.like(PLANT, random_network(True)).jacobian_path == "numpy"
+    monkeypatch.setitem(sys.modules, "numba", None)  # numba not installed: asking for the path says which extra
+    monkeypatch.delitem(sys.modules, "nn.kernels", raising=False)
+    with pytest.raises(MissingDependencyError, match="numba"):
+        NetworkModel.like(PLANT, random_network(True), jacobians="compiled")
 
 
 def test_model_step_matches_the_torch_network_and_batches(trained):

@@ -1,0 +1,259 @@
+r"""Compiled (numba) evaluation of a SiLU MLP: the prediction, its Jacobians and weighted Hessians.
+
+The network is ``y = W_L s(... s(W_0 v + b_0) ...) + b_L (+ x)`` with ``v = (u, x)``,
+``s(z) = z sigma(z)`` (SiLU) on the hidden layers and the residual ``+ x`` optional: the
+plain MLP :class:`nn.model.NetworkModel` exports.  The weights travel as one flat array
+(:func:`pack`) with a ``(L, 4)`` integer table of each layer's rows, columns and the offsets
+of its weight matrix (row-major) and bias, so a call passes three arrays however deep the
+network is.
+
+For a batch of ``n`` points the kernels loop over the points and evaluate each one with
+scalar loops.  At the sizes of an MPC horizon (a few points, layers of tens of neurons) a
+call takes a third to a quarter of the batched numpy path's time, whose small array
+operations cost more in overhead than in arithmetic (the shipped 15x3 network, five points,
+the prediction with its Jacobians: 19-27 us against 55-106 us).  The arithmetic is that of the numpy path, in
+another order of summation: the results agree to rounding.
+
+Every kernel takes the points ``v`` ``(n, nu + nx)`` (rows ``(u, x)``, finite: the caller
+checks) and the packed weights.
+
+This module imports numba; :class:`nn.model.NetworkModel` imports it on the first use of the
+compiled path.  Compiled code is cached on disk next to this file (numba's ``cache=True``), so
+a new process compiles only when the source or numba changed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+__all__ = ["forward", "pack", "step_and_jacobians", "weighted_hessians"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def pack(weights: Sequence[FloatArray], biases: Sequence[FloatArray]) -> tuple[FloatArray, IntArray]:
+    """The layers ``(W_l, b_l)`` (``W_l`` of shape ``(out, in)``) as one flat array and its layout table.
+
+    Row ``l`` of the table is ``(rows, columns, offset of W_l, offset of b_l)``.
+    """
+    parts: list[FloatArray] = []
+    rows: list[tuple[int, int, int, int]] = []
+    offset = 0
+    for W, b in zip(weights, biases, strict=True):
+        r, c = W.shape
+        rows.append((r, c, offset, offset + r * c))
+        parts += [np.asarray(W, dtype=np.float64).ravel(), np.asarray(b, dtype=np.float64).ravel()]
+        offset += r * c + r
+    params = np.ascontiguousarray(np.concatenate(parts))
+    params.flags.writeable = False
+    layout = np.array(rows, dtype=np.int64)
+    layout.flags.writeable = False
+    return params, layout
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def _width(layout: IntArray, n_in: int) -> int:
+    w = n_in
+    for l in range(layout.shape[0]):
+        w = max(w, layout[l, 0])
+    return w
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> FloatArray:
+    """The predictions ``(n, nx)`` at the points ``v`` (``residual``: the network adds ``x``)."""
+    n, n_in = v.shape
+    L = layout.shape[0]
+    nx = layout[L - 1, 0]
+    nu = n_in - nx
+    Y = np.empty((n, nx))
+    wmax = _width(layout, n_in)
+    h = np.empty(wmax)
+    z = np.empty(wmax)
+    for p in range(n):
+        for j in range(n_in):
+            h[j] = v[p, j]
+        for l in range(L - 1):
+            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+            for i in range(r):
+                acc = P[ob + i]
+                base = ow + i * c
+                for j in range(c):
+                    acc += P[base + j] * h[j]
+                z[i] = acc
+            for i in range(r):
+                h[i] = z[i] / (1.0 + np.exp(-z[i]))
+        r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
+        for i in range(r):
+            acc = P[ob + i]
+            base = ow + i * c
+            for j in range(c):
+                acc += P[base + j] * h[j]
+            if residual:
+                acc += v[p, nu + i]
+            Y[p, i] = acc
+    return Y
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def step_and_jacobians(
+    v: FloatArray, P: FloatArray, layout: IntArray, residual: bool
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(y, A, B)``: the predictions and the Jacobians ``dy/dx`` ``(n, nx, nx)`` and ``dy/du`` ``(n, nx, nu)``.
+
+    By the forward chain rule ``dh_l/dv = diag(s'(z_l)) W_l dh_{l-1}/dv``.
+    """
+    n, n_in = v.shape
+    L = layout.shape[0]
+    nx = layout[L - 1, 0]
+    nu = n_in - nx
+    Y = np.empty((n, nx))
+    A = np.empty((n, nx, nx))
+    B = np.empty((n, nx, nu))
+    wmax = _width(layout, n_in)
+    h = np.empty(wmax)
+    z = np.empty(wmax)
+    G = np.empty((wmax, n_in))  # d h_l / d v
+    Gz = np.empty((wmax, n_in))  # d z_l / d v
+    for p in range(n):
+        for j in range(n_in):
+            h[j] = v[p, j]
+        for l in range(L - 1):
+            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+            for i in range(r):
+                acc = P[ob + i]
+                base = ow + i * c
+                for j in range(c):
+                    acc += P[base + j] * h[j]
+                z[i] = acc
+                if l == 0:
+                    for k in range(n_in):
+                        Gz[i, k] = P[base + k]
+                else:
+                    for k in range(n_in):
+                        Gz[i, k] = 0.0
+                    for j in range(c):
+                        wij = P[base + j]
+                        for k in range(n_in):
+                            Gz[i, k] += wij * G[j, k]
+            for i in range(r):
+                s = 1.0 / (1.0 + np.exp(-z[i]))
+                h[i] = z[i] * s
+                slope = s + z[i] * (s - s * s)
+                for k in range(n_in):
+                    G[i, k] = Gz[i, k] * slope
+        r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
+        for i in range(r):
+            acc = P[ob + i]
+            base = ow + i * c
+            for j in range(c):
+                acc += P[base + j] * h[j]
+            if residual:
+                acc += v[p, nu + i]
+            Y[p, i] = acc
+            for k in range(n_in):
+                Gz[0, k] = 0.0
+            for j in range(c):
+                wij = P[base + j]
+                for k in range(n_in):
+                    Gz[0, k] += wij * G[j, k]
+            for k in range(nu):
+                B[p, i, k] = Gz[0, k]
+            for k in range(nx):
+                A[p, i, k] = Gz[0, nu + k]
+            if residual:
+                A[p, i, i] += 1.0
+    return Y, A, B
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntArray) -> FloatArray:
+    """The Hessians ``(n, nx + nu, nx + nu)`` of ``w_p^T y(v_p)`` in ``(x, u)`` order, exactly symmetric.
+
+    ``sum_l J_l^T diag(a_l s''(z_l)) J_l`` with ``J_l = dz_l/d(x, u)``, ``a_l`` the adjoint of
+    the ``l``-th hidden output and ``s''(z) = s (1 - s) (2 + z - 2 z s)``, ``s = sigma(z)``;
+    ``w`` is ``(n, nx)``.
+    """
+    n, n_in = v.shape
+    L = layout.shape[0]
+    nx = layout[L - 1, 0]
+    nu = n_in - nx
+    H = np.zeros((n, n_in, n_in))
+    wmax = _width(layout, n_in)
+    h = np.empty(wmax)
+    zs = np.empty((L - 1, wmax))
+    d1 = np.empty((L - 1, wmax))  # s'(z_l)
+    d2 = np.empty((L - 1, wmax))  # s''(z_l)
+    J = np.empty((L - 1, wmax, n_in))  # d z_l / d(x, u)
+    adj = np.empty(wmax)
+    nxt = np.empty(wmax)
+    perm = np.empty(n_in, dtype=np.int64)  # column of v for each (x, u) index
+    for k in range(nx):
+        perm[k] = nu + k
+    for k in range(nu):
+        perm[nx + k] = k
+    for p in range(n):
+        for j in range(n_in):
+            h[j] = v[p, j]
+        for l in range(L - 1):
+            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+            for i in range(r):
+                acc = P[ob + i]
+                base = ow + i * c
+                for j in range(c):
+                    acc += P[base + j] * h[j]
+                zs[l, i] = acc
+                if l == 0:
+                    for k in range(n_in):
+                        J[0, i, k] = P[base + perm[k]]
+                else:
+                    for k in range(n_in):
+                        J[l, i, k] = 0.0
+                    for j in range(c):
+                        wij = P[base + j] * d1[l - 1, j]
+                        for k in range(n_in):
+                            J[l, i, k] += wij * J[l - 1, j, k]
+            for i in range(r):
+                zi = zs[l, i]
+                s = 1.0 / (1.0 + np.exp(-zi))
+                h[i] = zi * s
+                d1[l, i] = s + zi * (s - s * s)
+                d2[l, i] = (s - s * s) * (2.0 + zi - 2.0 * zi * s)
+        # adjoint of the last hidden output: w^T W_L
+        r, c, ow = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2]
+        for j in range(c):
+            adj[j] = 0.0
+        for i in range(r):
+            wi = w[p, i]
+            base = ow + i * c
+            for j in range(c):
+                adj[j] += wi * P[base + j]
+        for l in range(L - 2, -1, -1):
+            r = layout[l, 0]
+            for i in range(r):
+                curv = adj[i] * d2[l, i]
+                if curv != 0.0:
+                    for a in range(n_in):
+                        ja = curv * J[l, i, a]
+                        for b in range(a, n_in):
+                            H[p, a, b] += ja * J[l, i, b]
+            if l > 0:
+                c, ow = layout[l, 1], layout[l, 2]
+                for j in range(c):
+                    nxt[j] = 0.0
+                for i in range(r):
+                    ai = adj[i] * d1[l, i]
+                    base = ow + i * c
+                    for j in range(c):
+                        nxt[j] += ai * P[base + j]
+                for j in range(c):
+                    adj[j] = nxt[j]
+        for a in range(n_in):
+            for b in range(a + 1, n_in):
+                H[p, b, a] = H[p, a, b]
+    return H
