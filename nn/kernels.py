@@ -106,7 +106,8 @@ def step_and_jacobians(
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """``(y, A, B)``: the predictions and the Jacobians ``dy/dx`` ``(n, nx, nx)`` and ``dy/du`` ``(n, nx, nu)``.
 
-    By the forward chain rule ``dh_l/dv = diag(s'(z_l)) W_l dh_{l-1}/dv``.
+    By the reverse chain rule ``dy/dv = W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0``,
+    multiplied from the left: ``nx`` rows through every layer.
     """
     n, n_in = v.shape
     L = layout.shape[0]
@@ -118,8 +119,9 @@ def step_and_jacobians(
     wmax = _width(layout, n_in)
     h = np.empty(wmax)
     z = np.empty(wmax)
-    G = np.empty((wmax, n_in))  # d h_l / d v
-    Gz = np.empty((wmax, n_in))  # d z_l / d v
+    slopes = np.empty((max(L - 1, 1), wmax))  # s'(z_l)
+    R = np.empty((nx, wmax))  # dy / d h_l, then dy / d v
+    T = np.empty((nx, wmax))
     for p in range(n):
         for j in range(n_in):
             h[j] = v[p, j]
@@ -131,43 +133,39 @@ def step_and_jacobians(
                 for j in range(c):
                     acc += P[base + j] * h[j]
                 z[i] = acc
-                if l == 0:
-                    for k in range(n_in):
-                        Gz[i, k] = P[base + k]
-                else:
-                    for k in range(n_in):
-                        Gz[i, k] = 0.0
-                    for j in range(c):
-                        wij = P[base + j]
-                        for k in range(n_in):
-                            Gz[i, k] += wij * G[j, k]
             for i in range(r):
                 s = 1.0 / (1.0 + np.exp(-z[i]))
                 h[i] = z[i] * s
-                slope = s + z[i] * (s - s * s)
-                for k in range(n_in):
-                    G[i, k] = Gz[i, k] * slope
+                slopes[l, i] = s + z[i] * (s - s * s)
         r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
         for i in range(r):
             acc = P[ob + i]
             base = ow + i * c
             for j in range(c):
                 acc += P[base + j] * h[j]
+                R[i, j] = P[base + j]
             if residual:
                 acc += v[p, nu + i]
             Y[p, i] = acc
-            for k in range(n_in):
-                Gz[0, k] = 0.0
-            for j in range(c):
-                wij = P[base + j]
-                for k in range(n_in):
-                    Gz[0, k] += wij * G[j, k]
+        for l in range(L - 2, -1, -1):  # R <- (R diag(s'(z_l))) W_l
+            r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+            for o in range(nx):
+                for j in range(c):
+                    T[o, j] = 0.0
+                for i in range(r):
+                    a = R[o, i] * slopes[l, i]
+                    base = ow + i * c
+                    for j in range(c):
+                        T[o, j] += a * P[base + j]
+                for j in range(c):
+                    R[o, j] = T[o, j]
+        for o in range(nx):
             for k in range(nu):
-                B[p, i, k] = Gz[0, k]
+                B[p, o, k] = R[o, k]
             for k in range(nx):
-                A[p, i, k] = Gz[0, nu + k]
+                A[p, o, k] = R[o, nu + k]
             if residual:
-                A[p, i, i] += 1.0
+                A[p, o, o] += 1.0
     return Y, A, B
 
 

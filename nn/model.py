@@ -138,6 +138,11 @@ class NetworkModel:
         if jacobians == "compiled":
             self._kernels = _import_kernels()
             self._params, self._layout = self._kernels.pack(self._w, self._b)
+            # compile (or load from numba's cache) now, not at a controller's first steps
+            v0, w0 = np.zeros((1, arch.nu + arch.nx)), np.zeros((1, arch.nx))
+            self._kernels.forward(v0, self._params, self._layout, self.residual)
+            self._kernels.step_and_jacobians(v0, self._params, self._layout, self.residual)
+            self._kernels.weighted_hessians(v0, w0, self._params, self._layout)
 
     @property
     def _torch(self) -> Any:

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from typing_extensions import Unpack
 
-from convexmpc.control.controller import MPCController, Target, _tie_needed
+from convexmpc.control.controller import MPCController, Target, _clip, _tie_needed
 from convexmpc.control.options import ControllerConfig, MPCOptions
 from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import Lazy, Solution, SolveStatus
@@ -170,7 +170,7 @@ class SQPController(MPCController):
             )
         self._y_dyn = out.multipliers
         self._last = out.accepted_qp
-        U = np.clip(out.point.U, pr.u_min, pr.u_max)
+        U = _clip(out.point.U, pr.u_min, pr.u_max)
         X = out.point.X
         self._last_X, self._last_U = X, U
         S = np.maximum(out.point.S, 0.0)

@@ -318,15 +318,15 @@ class SparseMPCQP:
     def flush(self) -> None:
         """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
         self._write_vectors()
-        backend = self._backend
-        if self._q_dirty or self._lu_dirty:
-            backend.update(
+        lu = self._lu_dirty
+        if self._q_dirty or lu or self._Px_dirty or self._Ax_dirty:
+            self._backend.update(
                 q=self._q_sent() if self._q_dirty else None,
-                l=self._l if self._lu_dirty else None,
-                u=self._u if self._lu_dirty else None,
+                l=self._l if lu else None,
+                u=self._u if lu else None,
+                Px=self._P_sent() if self._Px_dirty else None,
+                Ax=self._Ax if self._Ax_dirty else None,
             )
-        if self._Px_dirty or self._Ax_dirty:
-            backend.update(Px=self._P_sent() if self._Px_dirty else None, Ax=self._Ax if self._Ax_dirty else None)
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     def _write_vectors(self) -> None:

@@ -312,7 +312,7 @@ StageHessians = Callable[[FloatArray, FloatArray, FloatArray], FloatArray]
 
 def _offsets(lin: Linearization, X: FloatArray, U: FloatArray, d: FloatArray) -> FloatArray:
     fk, A, B = lin
-    return fk - d - np.einsum("kij,kj->ki", A, X[:-1]) - np.einsum("kij,kj->ki", B, U)
+    return fk - d - (A @ X[:-1, :, None])[:, :, 0] - (B @ U[:, :, None])[:, :, 0]  # matmul: einsum costs more here
 
 
 def _flat(X: FloatArray, U: FloatArray, S: FloatArray) -> FloatArray:
@@ -331,8 +331,9 @@ def _kkt_residual(
     fn, An, Bn = new
     _, A, B = old
     nx = X.shape[1]
-    rx = np.einsum("kij,ki->kj", An - A, y)
-    ru = np.einsum("kij,ki->kj", Bn - B, y)
+    yr = y[:, None, :]
+    rx = (yr @ (An - A))[:, 0, :]
+    ru = (yr @ (Bn - B))[:, 0, :]
     if curv is not None:
         rx = rx - curv[:, :nx]
         ru = ru - curv[:, nx:]
@@ -669,7 +670,7 @@ class _Iterations:
                 curv = None
                 if C is not None:
                     w = np.concatenate([done_step.X[:-1], done_step.U], axis=-1)
-                    curv = 2.0 * np.einsum("kij,kj->ki", C, w)
+                    curv = 2.0 * (C @ w[:, :, None])[:, :, 0]
                 stat, defect = _kkt_residual(lin, old_lin, point.X, 2.0 * y_qp, curv)
                 if defect < s.tol_defect and stat < s.tol_kkt:
                     status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE

@@ -229,45 +229,51 @@ class OSQPBackend:
         without calling OSQP, until an update makes the data valid; then everything held
         is sent.
         """
-        given: dict[str, FloatArray] = {}
-        if q is not None:
-            given["q"] = q
         if l is not None:
-            given["l"] = np.maximum(l, -self._infty)
+            l = np.maximum(l, -self._infty)
         if u is not None:
-            given["u"] = np.minimum(u, self._infty)
-        if Px is not None:
-            given["Px"] = Px
-        if Ax is not None:
-            given["Ax"] = Ax
+            u = np.minimum(u, self._infty)
         if self._held:  # earlier refused data: still to be sent, unless replaced now
-            given = {**self._held, **given}
-        problem = self._check(given)
+            held = self._held
+            q = held.get("q") if q is None else q
+            l = held.get("l") if l is None else l
+            u = held.get("u") if u is None else u
+            Px = held.get("Px") if Px is None else Px
+            Ax = held.get("Ax") if Ax is None else Ax
+        problem = self._check(q, l, u, Px, Ax)
         if problem is not None:
-            self._held, self._invalid = given, problem
+            given = {"q": q, "l": l, "u": u, "Px": Px, "Ax": Ax}
+            self._held = {k: v for k, v in given.items() if v is not None}
+            self._invalid = problem
             return
         self._held, self._invalid = {}, None
-        vec = [given.get(k) for k in ("q", "l", "u")]
-        if any(v is not None for v in vec):
-            if self._solver.update_data_vec(q=vec[0], l=vec[1], u=vec[2]) != 0:  # pragma: no cover - checked above
+        if q is not None or l is not None or u is not None:
+            if self._solver.update_data_vec(q=q, l=l, u=u) != 0:  # pragma: no cover - checked above
                 self._invalid = "OSQP refused the vectors q, l, u"
-            if vec[1] is not None:
-                self._l_sent = vec[1]
-            if vec[2] is not None:
-                self._u_sent = vec[2]
-        if "Px" in given or "Ax" in given:
-            if self._solver.update_data_mat(P_x=given.get("Px"), P_i=None, A_x=given.get("Ax"), A_i=None) != 0:
+            if l is not None:
+                self._l_sent = l
+            if u is not None:
+                self._u_sent = u
+        if Px is not None or Ax is not None:
+            if self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None) != 0:
                 self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
 
-    def _check(self, given: dict[str, FloatArray]) -> str | None:
-        """What OSQP would refuse in ``given`` (None: nothing)."""
-        for name in ("q", "Px", "Ax"):
-            if name in given:
-                problem = values_problem(name, given[name])
+    def _check(
+        self,
+        q: FloatArray | None,
+        l: FloatArray | None,
+        u: FloatArray | None,
+        Px: FloatArray | None,
+        Ax: FloatArray | None,
+    ) -> str | None:
+        """What OSQP would refuse in the data given (None: nothing)."""
+        for name, values in (("q", q), ("Px", Px), ("Ax", Ax)):
+            if values is not None:
+                problem = values_problem(name, values)
                 if problem is not None:
                     return problem
-        if "l" in given or "u" in given:
-            return bounds_problem(given.get("l", self._l_sent), given.get("u", self._u_sent))
+        if l is not None or u is not None:
+            return bounds_problem(self._l_sent if l is None else l, self._u_sent if u is None else u)
         return None
 
     def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
