@@ -363,6 +363,11 @@ class MPCProblem:
         return None
 
     @cached_property
+    def _half_l1(self) -> FloatArray:
+        """Half the l1 weights of the slacks (the gradient's constant part)."""
+        return 0.5 * self._slack_weights[0]
+
+    @cached_property
     def _slack_weights(self) -> tuple[FloatArray, FloatArray]:
         l1 = [np.tile(self.state_l1, self.horizon)] if self.soft is not None else []
         q = [np.tile(self.state_quadratic, self.horizon)] if self.soft is not None else []
@@ -390,7 +395,7 @@ class MPCProblem:
             dx = X - refs.states
             gx = dx @ Q
             gx[N] = P @ dx[N]
-            J_x = (gx * dx).sum()
+            J_x = np.vdot(gx, dx)
         else:
             C = self.C
             ey = X[:N] @ C.T - refs.y[:N]
@@ -402,7 +407,7 @@ class MPCProblem:
             J_x = (gy * ey).sum() + eN @ gx[N]
         du = U - refs.u
         gu = du @ R
-        J = float(J_x + (gu * du).sum())
+        J = float(J_x + np.vdot(gu, du))
         if self.du_weight is not None:
             prev = np.concatenate([refs.u_prev[None, :], U[:-1]]) if refs.u_prev is not None else U[:-1]
             rate = U - prev if refs.u_prev is not None else U[1:] - prev
@@ -425,8 +430,9 @@ class MPCProblem:
             J += w1 * float(S.sum()) + w2 * float(S @ S)
             return CostEvaluation(J, gx, gu, 0.5 * w1 + w2 * S)
         l1, q = self._slack_weights
-        J += float(l1 @ S) + float((q * S) @ S)
-        return CostEvaluation(J, gx, gu, 0.5 * l1 + q * S)
+        qS = q * S
+        J += float(l1 @ S) + float(qS @ S)
+        return CostEvaluation(J, gx, gu, self._half_l1 + qS)
 
     def check_terminal(self, P: ArrayLike) -> FloatArray:
         """Validate a terminal weight: shape ``(nx, nx)``, symmetric PSD; returns it symmetrised."""
