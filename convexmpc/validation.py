@@ -23,6 +23,7 @@ __all__ = [
     "check_in_box",
     "check_positive_int",
     "check_psd",
+    "is_finite",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -48,6 +49,15 @@ def _all_finite(arr: FloatArray) -> bool:
     if arr.size <= _PYTHON_SUM_SIZE:
         return math.isfinite(sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist()))
     return bool(_AND(_ISFINITE(arr), axis=None))
+
+
+def is_finite(arr: FloatArray) -> bool:
+    """True if every entry of the float array ``arr`` is finite (no floating-point warning either way).
+
+    The fast check of :func:`_all_finite` first (a Python sum for small arrays), then the
+    entry-by-entry one only when the sum is not finite.
+    """
+    return _all_finite(arr) or bool(_AND(_ISFINITE(arr), axis=None))
 
 
 _AND = np.logical_and.reduce

@@ -35,6 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
 from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, missing_extra
+from convexmpc.validation import is_finite
 from nn.architecture import NetworkWeights
 
 if TYPE_CHECKING:
@@ -243,7 +244,7 @@ class NetworkModel:
             v[..., :nu] = ua
             v[..., nu:] = xa
             v = v.reshape(-1, nu + nx)
-        if not np.isfinite(v).all():
+        if not is_finite(v):
             raise NotFiniteError("x, u: expected finite states and inputs, got NaN or inf")
         return v, batch
 

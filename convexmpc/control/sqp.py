@@ -61,6 +61,7 @@ Only ``model.step`` and ``model.jacobians`` (or ``step_and_jacobians``) are need
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -315,6 +316,19 @@ def _offsets(lin: Linearization, X: FloatArray, U: FloatArray, d: FloatArray) ->
     return fk - d - (A @ X[:-1, :, None])[:, :, 0] - (B @ U[:, :, None])[:, :, 0]  # matmul: einsum costs more here
 
 
+def _linf(a: FloatArray) -> float:
+    """``max |a|`` (0 for an empty array), by the ufunc's reduce: ``ndarray.max`` adds a Python wrapper."""
+    return float(_MAX(_ABS(a), axis=None, initial=0.0))
+
+
+def _l1(a: FloatArray) -> float:
+    """``sum |a|``."""
+    return float(_ADD(_ABS(a), axis=None))
+
+
+_MAX, _ADD, _ABS = np.maximum.reduce, np.add.reduce, np.abs
+
+
 def _flat(X: FloatArray, U: FloatArray, S: FloatArray) -> FloatArray:
     return np.concatenate([X.ravel(), U.ravel(), S.ravel()])
 
@@ -337,8 +351,8 @@ def _kkt_residual(
     if curv is not None:
         rx = rx - curv[:, :nx]
         ru = ru - curv[:, nx:]
-    stat = max(np.abs(rx[1:]).max(initial=0.0), np.abs(ru).max())
-    return float(stat), float(np.abs(X[1:] - fn).max())
+    stat = max(_linf(rx[1:]), _linf(ru))
+    return stat, _linf(X[1:] - fn)
 
 
 class _Acceptance(Protocol):
@@ -369,12 +383,12 @@ class _ArmijoRule:
 
     def accepts(self, J: float, D: float, alpha: float, full: bool) -> tuple[bool, bool]:
         phi = J + self.mu * D
-        if not np.isfinite(phi):
+        if not math.isfinite(phi):
             return False, False
         return (full and self.dphi >= 0) or phi <= self.phi0 + self.armijo * alpha * self.dphi, False
 
     def corrects(self, J: float, D: float) -> bool:
-        return bool(np.isfinite(J + self.mu * D))
+        return math.isfinite(J + self.mu * D)
 
     def taken(self, f_type: bool) -> None:
         return None
@@ -398,7 +412,7 @@ class _FilterRule:
         self.theta_max, self.armijo = theta_max, armijo
 
     def accepts(self, J: float, D: float, alpha: float, full: bool) -> tuple[bool, bool]:
-        if not (np.isfinite(J) and np.isfinite(D)) or D > self.theta_max:
+        if not (math.isfinite(J) and math.isfinite(D)) or D > self.theta_max:
             return False, False
         g_theta, g_phi = self.g_theta, self.g_phi
         for Df, Jf in self.pairs:
@@ -410,7 +424,7 @@ class _FilterRule:
         return D <= (1.0 - g_theta) * D0 or J <= J0 - g_phi * D0, False
 
     def corrects(self, J: float, D: float) -> bool:
-        return bool(np.isfinite(J)) and D >= self.D0
+        return math.isfinite(J) and D >= self.D0
 
     def taken(self, f_type: bool) -> None:
         if not f_type:
@@ -440,7 +454,7 @@ class _Merit:
         if self.here is None:
             self.here = self.cost(point.X, point.U, point.S)
         if self.here_defect is None:
-            self.here_defect = float(np.abs(point.X[1:] - prediction).sum())
+            self.here_defect = _l1(point.X[1:] - prediction)
         return self.here.value, self.here_defect
 
     def move(self, cost: CostEvaluation, defect: float) -> None:
@@ -452,18 +466,18 @@ class _Merit:
         here = self.here
         if here is None:  # pragma: no cover - at() runs first
             raise ConfigurationError("merit: slope before the cost at the iterate")
-        return 2.0 * ((here.grad_x * step.X).sum() + (here.grad_u * step.U).sum() + (here.grad_s * step.S).sum()) - (
+        return 2.0 * float(np.vdot(here.grad_x, step.X) + np.vdot(here.grad_u, step.U) + np.vdot(here.grad_s, step.S)) - (
             self.mu * defect0
         )
 
     def evaluate(self, point: Iterate, prediction: FloatArray) -> tuple[CostEvaluation, float]:
         """The cost evaluation and the l1 dynamics defect at a trial point."""
-        return self.cost(point.X, point.U, point.S), float(np.abs(point.X[1:] - prediction).sum())
+        return self.cost(point.X, point.U, point.S), _l1(point.X[1:] - prediction)
 
     def remember(self, point: Iterate, prediction: FloatArray, y: FloatArray | None) -> None:
         """Record an iterate (for the best iterate of an unconverged stop)."""
         J, D = self.at(point, prediction)
-        if np.isfinite(J) and np.isfinite(D):
+        if math.isfinite(J) and math.isfinite(D):
             self.history.append((J, D, point, y))
 
     def best(self) -> tuple[Iterate, FloatArray | None] | None:
@@ -678,8 +692,8 @@ class _Iterations:
                     break
             else:
                 lin = lin_new
-                defect = float(np.abs(point.X[1:] - pred_new).max())
-            step_norm = max(np.abs(done_step.X).max(), np.abs(done_step.U).max())
+                defect = _linf(point.X[1:] - pred_new)
+            step_norm = max(_linf(done_step.X), _linf(done_step.U))
             if step_norm < s.tol_step and defect < s.tol_defect:
                 status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE
                 converged = True
@@ -719,7 +733,7 @@ class _Iterations:
         if not s.line_search:  # the full step, unevaluated: at() evaluates the new iterate when asked
             merit.here = merit.here_defect = None
             return full, 1.0, lin_full, lin_full[0], None
-        merit.mu = max(merit.mu, 1.5 * float(np.abs(y).max(initial=0.0)) + 1e-6)
+        merit.mu = max(merit.mu, 1.5 * _linf(y) + 1e-6)
         if not merit.history:
             merit.remember(at, lin[0], None)
         J0, D0 = merit.at(at, lin[0])
@@ -771,7 +785,7 @@ class _Iterations:
             trial = Iterate(at.X + alpha * step.X, at.U + alpha * step.U, at.S + alpha * step.S)
             pred = self.predict(trial.X[:-1], trial.U)
             cost_t, D_t = merit.evaluate(trial, pred)
-            finite = bool(np.isfinite(cost_t.value + merit.mu * D_t))
+            finite = math.isfinite(cost_t.value + merit.mu * D_t)
             ok, f_type = rule.accepts(cost_t.value, D_t, alpha, False)
             if ok or (finite and alpha <= s.min_alpha):
                 rule.taken(f_type and ok)

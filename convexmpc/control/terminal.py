@@ -10,6 +10,7 @@ from scipy.linalg.lapack import dpotrf
 
 from convexmpc.errors import BoundsError, NotFiniteError
 from convexmpc.linalg import solve
+from convexmpc.validation import is_finite
 
 __all__ = ["dlyap_terminal", "is_definite", "spectral_radius", "terminal_weight_for"]
 
@@ -28,7 +29,7 @@ def is_definite(M: FloatArray) -> bool:
     the exception handling and array checks of :func:`numpy.linalg.cholesky` (a few
     microseconds against ten or more for the small weights of an MPC).
     """
-    if not np.isfinite(M).all():
+    if not is_finite(M):
         return False
     return bool(dpotrf(M)[1] == 0)
 
@@ -93,7 +94,7 @@ def dlyap_terminal(A: FloatArray, Q: FloatArray, *, q_definite: bool | None = No
     NotFiniteError
         If ``A`` or ``Q`` has a NaN or infinite entry (a model linearised where it overflows).
     """
-    if not (np.isfinite(A).all() and np.isfinite(Q).all()):
+    if not (is_finite(A) and is_finite(Q)):
         raise NotFiniteError("A, Q: the terminal weight from P - A'PA = Q needs finite matrices, got NaN or inf")
     nx = A.shape[0]
     p = _kronecker(A, Q) if nx <= KRONECKER_MAX_NX else _doubling(A, Q)

@@ -9,9 +9,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from convexmpc.validation import is_finite
+
 __all__ = ["INVALID_DATA", "bounds_problem", "qp_data_problem", "values_problem"]
 
 FloatArray = NDArray[np.float64]
+
+_AND = np.logical_and.reduce  # the ufunc itself: ndarray.all() adds a Python wrapper's microseconds
 
 #: Status of a solve refused because its data are not valid (the solver was not called).
 INVALID_DATA = "invalid data"
@@ -19,17 +23,16 @@ INVALID_DATA = "invalid data"
 
 def values_problem(name: str, values: FloatArray) -> str | None:
     """None if every entry of ``values`` is finite, else which entry is not (no floating-point warning either way)."""
-    finite = np.isfinite(values)
-    if finite.all():
+    if is_finite(values):
         return None
-    i = int(np.flatnonzero(~finite)[0])
+    i = int(np.flatnonzero(~np.isfinite(values))[0])
     return f"{name}[{i}] = {float(values[i])!r} is not finite"
 
 
 def bounds_problem(l: FloatArray, u: FloatArray) -> str | None:
     """None if ``l <= u`` everywhere (a NaN fails the comparison), else the first row where not."""
     ok = l <= u
-    if ok.all():
+    if _AND(ok, axis=None):
         return None
     i = int(np.flatnonzero(~ok)[0])
     if np.isnan(l[i]) or np.isnan(u[i]):

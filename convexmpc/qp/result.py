@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from convexmpc.validation import is_finite
+
 __all__ = ["QPResult"]
 
 FloatArray = NDArray[np.float64]
@@ -41,7 +43,7 @@ class QPResult:
     @property
     def acceptable(self) -> bool:
         """Solved, or solved to reduced accuracy (finite solution available)."""
-        return self.status in _ACCEPTABLE and bool(np.isfinite(self.x).all())
+        return self.status in _ACCEPTABLE and is_finite(self.x)
 
     @property
     def solved(self) -> bool:
