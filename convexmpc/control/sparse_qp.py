@@ -154,7 +154,8 @@ class SparseMPCQP:
         self._cost_const_stages = 0.0
         self._pending_start: tuple[FloatArray, FloatArray] | None = None
         self._damped = False
-        self._q_dirty = True
+        self._q_dirty = True  # q to be sent
+        self._q_refs_dirty = True  # the references' part of q to be written first
         self._qN_dirty = True
         self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
         # the split of a primal vector (plain ints: split() runs on every step)
@@ -217,7 +218,7 @@ class SparseMPCQP:
         pr = self.problem
         old = self._refs
         self._refs = refs
-        self._q_dirty = True
+        self._q_dirty = self._q_refs_dirty = True
         if pr.terminal_equality:
             self._lu_dirty = True
         prev_changed = (old.u_prev is None) != (refs.u_prev is None) or (
@@ -302,7 +303,7 @@ class SparseMPCQP:
         self._write_offsets(None)
         if problem.rate_limited and self._refs.u_prev is not None:
             self.rate_conflict = lay.first_input_bounds(self._refs.u_prev)[2]
-        self._q_dirty = True
+        self._q_dirty = self._q_refs_dirty = True
 
     def _write_offsets(self, c: FloatArray | None) -> None:
         nx, N = self.problem.nx, self.problem.horizon
@@ -334,7 +335,7 @@ class SparseMPCQP:
         pr = self.problem
         N, nx = pr.horizon, pr.nx
         refs = self._refs
-        if self._q_dirty:  # references changed: the whole linear cost
+        if self._q_refs_dirty:  # references (or weights) changed: the whole linear cost
             yr, ur = refs.y, refs.u
             # constant of the cost (stage part), to report the MPC objective from OSQP's
             if refs.constant:  # one vector each, held over the horizon: write -C^T Q y_r, -R u_r into views of q
@@ -351,6 +352,7 @@ class SparseMPCQP:
                 self._cost_const_stages = float(((yr[:N] @ pr.Q) * yr[:N]).sum() + ((ur @ pr.R) * ur).sum())
             if pr.du_weight is not None and refs.u_prev is not None:
                 self._cost_const_stages += float(refs.u_prev @ pr.du_weight @ refs.u_prev)
+            self._q_refs_dirty = False
             self._qN_dirty = True
         if self._qN_dirty:  # terminal weight (or references) changed: the terminal block only
             xN = refs.x_terminal
