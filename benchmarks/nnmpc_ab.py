@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         ctrl = NNMPC(networks[side], sqp=sqp)  # type: ignore[arg-type]
         return OffsetFreeMPC(ctrl, controlled=SETPOINT_LEVELS) if args.offset_free else ctrl
 
-    b_settings = SQPSettings(hessian=NNMPC.default_hessian, **changes) if changes else None  # type: ignore[arg-type]
+    b_settings = SQPSettings(**{"hessian": NNMPC.default_hessian, **changes}) if changes else None  # type: ignore[arg-type]
     schedule = paper_schedule(QuadrupleTank())
     warnings.simplefilter("ignore", ConvergenceWarning)
     traj = simulate(make_plant(args.plant), make(None), schedule, PAPER_X0)  # type: ignore[arg-type]
