@@ -135,15 +135,31 @@ class NetworkModel:
         # the hidden layers at the last point evaluated with slopes: (v, z_l, sigmoid(z_l), silu'(z_l)).
         # The exact-Hessian SQP asks for the Hessians where it has just asked for the Jacobians.
         self._memo: tuple[FloatArray, list[FloatArray], list[FloatArray], list[FloatArray]] | None = None
-        self._kernels: Any = None  # nn.kernels, imported on the first compiled evaluation
+        self._kernels: Any = None  # the module nn.kernels on the compiled path
         if jacobians == "compiled":
-            self._kernels = _import_kernels()
-            self._params, self._layout = self._kernels.pack(self._w, self._b)
-            # compile (or load from numba's cache) now, not at a controller's first steps
-            v0, w0 = np.zeros((1, arch.nu + arch.nx)), np.zeros((1, arch.nx))
-            self._kernels.forward(v0, self._params, self._layout, self.residual)
-            self._kernels.step_and_jacobians(v0, self._params, self._layout, self.residual)
-            self._kernels.weighted_hessians(v0, w0, self._params, self._layout)
+            self._load_kernels()
+
+    def _load_kernels(self) -> None:
+        """Import :mod:`nn.kernels` and compile (or load from numba's cache) now, not at a controller's first steps."""
+        self._kernels = _import_kernels()
+        self._params, self._layout = self._kernels.pack(self._w, self._b)
+        v0, w0 = np.zeros((1, self._nu + self._nx)), np.zeros((1, self._nx))
+        self._kernels.forward(v0, self._params, self._layout, self.residual)
+        self._kernels.step_and_jacobians(v0, self._params, self._layout, self.residual)
+        self._kernels.weighted_hessians(v0, w0, self._params, self._layout)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The model without its compiled kernels (a module); unpickling loads them again."""
+        state = self.__dict__.copy()
+        state["_kernels"] = None
+        state["_memo"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled model (its kernels compiled or loaded again on the compiled path)."""
+        self.__dict__.update(state)
+        if self.jacobian_path == "compiled":
+            self._load_kernels()
 
     @property
     def _torch(self) -> Any:

@@ -374,6 +374,25 @@ def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
         compiled.step_and_jacobians(np.array([0.5, np.inf, 0.5, 0.5]), np.ones(2))
 
 
+@pytest.mark.parametrize("path", ["compiled", "numpy"])
+def test_network_model_and_nnmpc_pickle_on_every_path(path):
+    """A process pool receives controllers pickled: the compiled kernels (a module) are loaded again."""
+    import pickle
+
+    from convexmpc import NNMPC
+
+    model = NetworkModel.like(PLANT, random_network(True), jacobians=path)
+    again = pickle.loads(pickle.dumps(model))
+    assert again.jacobian_path == path
+    x, u = model_points(4, seed=11)
+    for got, ref in zip(again.step_and_jacobians(x, u), model.step_and_jacobians(x, u), strict=True):
+        assert np.array_equal(got, ref)
+    ctrl = NNMPC(model)
+    copy = pickle.loads(pickle.dumps(ctrl))
+    x_ss, u_ss = PLANT.steady_state(0.5, 0.75)
+    assert np.array_equal(copy.step(PLANT.nominal_state, x_ss, u_ss).u, ctrl.step(PLANT.nominal_state, x_ss, u_ss).u)
+
+
 def test_default_path_is_compiled_with_numba_else_numpy(monkeypatch):
     import nn.model
 
