@@ -51,13 +51,16 @@ def _all_finite(arr: FloatArray) -> bool:
     return bool(_AND(_ISFINITE(arr), axis=None))
 
 
-def is_finite(arr: FloatArray) -> bool:
-    """True if every entry of the float array ``arr`` is finite (no floating-point warning either way).
+def is_finite(arr: ArrayLike) -> bool:
+    """True if every entry of ``arr`` (an array or nested sequence of numbers) is finite; no floating-point warning.
 
-    The fast check of :func:`_all_finite` first (a Python sum for small arrays), then the
-    entry-by-entry one only when the sum is not finite.
+    For a real float array the fast check of :func:`_all_finite` comes first (a Python sum
+    for small arrays), the entry-by-entry one only when the sum is not finite.
     """
-    return _all_finite(arr) or bool(_AND(_ISFINITE(arr), axis=None))
+    a = arr if isinstance(arr, np.ndarray) else np.asarray(arr)
+    if a.dtype.kind == "f" and _all_finite(a):
+        return True
+    return bool(_AND(_ISFINITE(a), axis=None))
 
 
 _AND = np.logical_and.reduce

@@ -17,8 +17,8 @@ another order of summation: the results agree to rounding.
 Every kernel takes the points ``v`` ``(n, nu + nx)`` (rows ``(u, x)``, finite: the caller
 checks) and the packed weights.
 
-This module imports numba; :class:`nn.model.NetworkModel` imports it on the first use of the
-compiled path.  Compiled code is cached on disk next to this file (numba's ``cache=True``), so
+This module imports numba; :class:`nn.model.NetworkModel` imports it, and compiles the kernels,
+when a model on the compiled path is built.  Compiled code is cached on disk next to this file (numba's ``cache=True``), so
 a new process compiles only when the source or numba changed.
 """
 
@@ -87,7 +87,7 @@ def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> F
                     acc += P[base + j] * h[j]
                 z[i] = acc
             for i in range(r):
-                h[i] = z[i] / (1.0 + np.exp(-z[i]))
+                h[i] = z[i] * (1.0 / (1.0 + np.exp(-z[i])))  # as step_and_jacobians: the same bits
         r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
         for i in range(r):
             acc = P[ob + i]

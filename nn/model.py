@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
-from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError, missing_extra
+from convexmpc.errors import ConfigurationError, DimensionError, MissingDependencyError, NotFiniteError, missing_extra
 from convexmpc.validation import is_finite
 from nn.architecture import NetworkWeights
 
@@ -101,6 +101,7 @@ class NetworkModel:
         weights = network if isinstance(network, NetworkWeights) else _weights_of(network)
         if not (isinstance(dt, (int, float)) and np.isfinite(dt) and dt > 0):
             raise ConfigurationError(f"dt: expected a finite positive number of seconds, got {dt!r}")
+        self._path_given = jacobians is not None  # a default "compiled" falls back to numpy where numba fails
         if jacobians is None:
             jacobians = "compiled" if compiled_available() else "numpy"
         if jacobians not in ("compiled", "numpy", "autograd"):
@@ -140,13 +141,31 @@ class NetworkModel:
             self._load_kernels()
 
     def _load_kernels(self) -> None:
-        """Import :mod:`nn.kernels` and compile (or load from numba's cache) now, not at a controller's first steps."""
-        self._kernels = _import_kernels()
-        self._params, self._layout = self._kernels.pack(self._w, self._b)
-        v0, w0 = np.zeros((1, self._nu + self._nx)), np.zeros((1, self._nx))
-        self._kernels.forward(v0, self._params, self._layout, self.residual)
-        self._kernels.step_and_jacobians(v0, self._params, self._layout, self.residual)
-        self._kernels.weighted_hessians(v0, w0, self._params, self._layout)
+        """Import :mod:`nn.kernels` and compile (or load from numba's cache) now, not at a controller's first steps.
+
+        Where numba is found but fails (it refuses the installed numpy, or has nowhere to
+        cache the compiled code), a path chosen by default becomes ``"numpy"``; one asked
+        for raises :class:`~convexmpc.errors.MissingDependencyError` from the cause.
+        """
+        try:
+            kernels = _import_kernels()
+            params, layout = kernels.pack(self._w, self._b)
+            v0, w0 = np.zeros((1, self._nu + self._nx)), np.zeros((1, self._nx))
+            kernels.forward(v0, params, layout, self.residual)
+            kernels.step_and_jacobians(v0, params, layout, self.residual)
+            kernels.weighted_hessians(v0, w0, params, layout)
+        except (MissingDependencyError, ImportError, RuntimeError, OSError) as exc:
+            if self._path_given:
+                if isinstance(exc, MissingDependencyError):
+                    raise
+                raise MissingDependencyError(
+                    f"jacobians='compiled': numba is installed but cannot compile the network ({type(exc).__name__}: {exc}); "
+                    "use jacobians='numpy'"
+                ) from exc
+            self.jacobian_path = "numpy"
+            self._kernels = None
+            return
+        self._kernels, self._params, self._layout = kernels, params, layout
 
     def __getstate__(self) -> dict[str, Any]:
         """The model without its compiled kernels (a module); unpickling loads them again."""
@@ -156,10 +175,18 @@ class NetworkModel:
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        """Restore a pickled model (its kernels compiled or loaded again on the compiled path)."""
+        """Restore a pickled model (its kernels compiled or loaded again on the compiled path).
+
+        A model whose compiled path was the default is evaluated by numpy where numba is
+        missing or fails (a worker without it).
+        """
         self.__dict__.update(state)
+        self._path_given = state.get("_path_given", True)
         if self.jacobian_path == "compiled":
-            self._load_kernels()
+            if not self._path_given and not compiled_available():
+                self.jacobian_path = "numpy"
+            else:
+                self._load_kernels()
 
     @property
     def _torch(self) -> Any:
@@ -250,7 +277,7 @@ class NetworkModel:
             raise DimensionError(f"u: expected shape (..., {nu}), got {ua.shape}")
         batch = xa.shape[:-1]
         if ua.shape[:-1] == batch:  # the usual case: one input per state
-            v = np.concatenate([ua, xa], axis=-1).reshape(-1, nu + nx)
+            v = np.ascontiguousarray(np.concatenate([ua, xa], axis=-1).reshape(-1, nu + nx))  # F-ordered inputs stay F
         else:
             try:
                 batch = np.broadcast_shapes(batch, ua.shape[:-1])
@@ -393,7 +420,7 @@ class NetworkModel:
 
 
 def compiled_available() -> bool:
-    """True when numba is installed (the ``"compiled"`` path is available)."""
+    """True when numba can be found (the default path is then ``"compiled"``, if numba works)."""
     return importlib.util.find_spec("numba") is not None
 
 

@@ -122,6 +122,11 @@ def test_models_and_qp_checks_refuse_infinities_of_both_signs_without_a_warning(
     assert np.isfinite(tank.step([1e308, 1e308, 0.5, 0.5], [1.0, 1.0])).all()
     assert values_problem("q", np.array([0.0, np.inf, -np.inf])) == "q[1] = inf is not finite"
     assert values_problem("q", np.array([1e308, 1e308])) is None
+    from convexmpc.control.terminal import is_definite
+    from convexmpc.validation import is_finite
+
+    assert is_finite([1.0, 2.0]) and not is_finite([1.0, np.nan]) and not is_finite(np.array([1j, np.inf]))
+    assert is_finite(np.arange(3)) and is_definite([[2.0, 0.0], [0.0, 1.0]]) and not is_definite([[1.0, np.nan], [np.nan, 1.0]])
     torch = pytest.importorskip("torch")
     from nn import Architecture, NetworkModel
     from nn.network import FNN

@@ -347,7 +347,7 @@ def test_analytic_jacobians_equal_autograd_and_finite_differences(residual, path
     assert np.abs(auto.jacobians(x, u)[0] - a).max() < 1e-8
 
 
-@pytest.mark.parametrize(("hidden", "residual"), [((9,), True), ((7, 5, 6), False), ((6, 8, 5, 7), True)])
+@pytest.mark.parametrize(("hidden", "residual"), [((9,), True), ((7, 5), False), ((7, 5, 6), False), ((6, 8, 5, 7), True)])
 def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
     numpy_model = NetworkModel.like(PLANT, random_network(residual, hidden), jacobians="numpy")
     compiled = numpy_model.with_jacobians("compiled")
@@ -372,6 +372,16 @@ def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
     assert compiled.weighted_hessians(x[0], u[0], w[0])[0].shape == (4, 4)
     with pytest.raises(NotFiniteError):
         compiled.step_and_jacobians(np.array([0.5, np.inf, 0.5, 0.5]), np.ones(2))
+    assert np.array_equal(compiled.step(x, u), compiled.step_and_jacobians(x, u)[0])  # the same bits
+    kernels = compiled._kernels
+    signatures = len(kernels.step_and_jacobians.signatures)
+    for got, ref in zip(
+        compiled.step_and_jacobians(np.asfortranarray(x[:5].T).T, np.asfortranarray(u[:5].T).T),
+        compiled.step_and_jacobians(x[:5], u[:5]),
+        strict=True,
+    ):
+        assert np.array_equal(got, ref)
+    assert len(kernels.step_and_jacobians.signatures) == signatures  # Fortran-ordered inputs: no new compilation
 
 
 @pytest.mark.parametrize("path", ["compiled", "numpy"])
@@ -391,6 +401,31 @@ def test_network_model_and_nnmpc_pickle_on_every_path(path):
     copy = pickle.loads(pickle.dumps(ctrl))
     x_ss, u_ss = PLANT.steady_state(0.5, 0.75)
     assert np.array_equal(copy.step(PLANT.nominal_state, x_ss, u_ss).u, ctrl.step(PLANT.nominal_state, x_ss, u_ss).u)
+
+
+def test_a_numba_that_fails_leaves_the_default_on_numpy(monkeypatch):
+    """numba found but unusable (refusing the numpy, no cache location): the default path is numpy, an explicit one says why."""
+    import pickle
+
+    import nn.model
+
+    model = NetworkModel.like(PLANT, random_network(True))
+    assert model.jacobian_path == "compiled"
+    pickled = pickle.dumps(model)
+
+    def broken() -> None:
+        raise RuntimeError("cannot cache function '_width': no locator available")
+
+    monkeypatch.setattr(nn.model, "_import_kernels", broken)
+    fallback = NetworkModel.like(PLANT, random_network(True))
+    assert fallback.jacobian_path == "numpy"
+    x, u = model_points(3)
+    np.testing.assert_allclose(fallback.step(x, u), model.step(x, u), rtol=0, atol=1e-14)
+    with pytest.raises(MissingDependencyError, match="cannot cache"):
+        NetworkModel.like(PLANT, random_network(True), jacobians="compiled")
+    assert pickle.loads(pickled).jacobian_path == "numpy"  # unpickled in a worker where numba fails
+    monkeypatch.setattr(nn.model, "compiled_available", lambda: False)
+    assert pickle.loads(pickled).jacobian_path == "numpy"  # ... or where it is missing
 
 
 def test_default_path_is_compiled_with_numba_else_numpy(monkeypatch):
