@@ -75,8 +75,8 @@ class NetworkModel:
         Bounds of the states and inputs (those of the plant the data came from).
     jacobians
         The evaluation path: ``"compiled"`` (numba), ``"numpy"`` or ``"autograd"`` (the
-        torch.func reference for the Jacobians); default ``"compiled"`` when numba imports,
-        else ``"numpy"``.
+        torch.func reference for the Jacobians); default ``"compiled"`` when numba is found
+        and compiles the kernels, else ``"numpy"`` (the attribute ``jacobian_path`` says which).
     nominal_state
         Optional state at which controllers make their first linearisation.
 
