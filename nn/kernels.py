@@ -64,6 +64,31 @@ def _width(layout: IntArray, n_in: int) -> int:
     return w
 
 
+@njit(cache=True, nogil=True, inline="always")  # type: ignore[misc]
+def _affine(P: FloatArray, layout: IntArray, l: int, h: FloatArray, out: FloatArray) -> None:
+    """``out[:rows] = W_l h + b_l`` (layer ``l``)."""
+    r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+    for i in range(r):
+        acc = P[ob + i]
+        base = ow + i * c
+        for j in range(c):
+            acc += P[base + j] * h[j]
+        out[i] = acc
+
+
+@njit(cache=True, nogil=True, inline="always")  # type: ignore[misc]
+def _times_weights(P: FloatArray, layout: IntArray, l: int, a: FloatArray, out: FloatArray) -> None:
+    """``out[:columns] = a^T W_l`` (the row vector ``a`` of length ``rows`` through layer ``l`` backwards)."""
+    r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+    for j in range(c):
+        out[j] = 0.0
+    for i in range(r):
+        ai = a[i]
+        base = ow + i * c
+        for j in range(c):
+            out[j] += ai * P[base + j]
+
+
 @njit(cache=True, nogil=True)  # type: ignore[misc]
 def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> FloatArray:
     """The predictions ``(n, nx)`` at the points ``v`` (``residual``: the network adds ``x``)."""
@@ -79,24 +104,12 @@ def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> F
         for j in range(n_in):
             h[j] = v[p, j]
         for l in range(L - 1):
-            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
-            for i in range(r):
-                acc = P[ob + i]
-                base = ow + i * c
-                for j in range(c):
-                    acc += P[base + j] * h[j]
-                z[i] = acc
-            for i in range(r):
+            _affine(P, layout, l, h, z)
+            for i in range(layout[l, 0]):
                 h[i] = z[i] * (1.0 / (1.0 + np.exp(-z[i])))  # as step_and_jacobians: the same bits
-        r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
-        for i in range(r):
-            acc = P[ob + i]
-            base = ow + i * c
-            for j in range(c):
-                acc += P[base + j] * h[j]
-            if residual:
-                acc += v[p, nu + i]
-            Y[p, i] = acc
+        _affine(P, layout, L - 1, h, z)
+        for i in range(nx):
+            Y[p, i] = z[i] + v[p, nu + i] if residual else z[i]
     return Y
 
 
@@ -121,44 +134,28 @@ def step_and_jacobians(
     z = np.empty(wmax)
     slopes = np.empty((max(L - 1, 1), wmax))  # s'(z_l)
     R = np.empty((nx, wmax))  # dy / d h_l, then dy / d v
-    T = np.empty((nx, wmax))
+    scaled = np.empty(wmax)
     for p in range(n):
         for j in range(n_in):
             h[j] = v[p, j]
         for l in range(L - 1):
-            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
-            for i in range(r):
-                acc = P[ob + i]
-                base = ow + i * c
-                for j in range(c):
-                    acc += P[base + j] * h[j]
-                z[i] = acc
-            for i in range(r):
+            _affine(P, layout, l, h, z)
+            for i in range(layout[l, 0]):
                 s = 1.0 / (1.0 + np.exp(-z[i]))
                 h[i] = z[i] * s
                 slopes[l, i] = s + z[i] * (s - s * s)
-        r, c, ow, ob = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2], layout[L - 1, 3]
-        for i in range(r):
-            acc = P[ob + i]
-            base = ow + i * c
+        _affine(P, layout, L - 1, h, z)
+        c, ow = layout[L - 1, 1], layout[L - 1, 2]
+        for i in range(nx):
+            Y[p, i] = z[i] + v[p, nu + i] if residual else z[i]
             for j in range(c):
-                acc += P[base + j] * h[j]
-                R[i, j] = P[base + j]
-            if residual:
-                acc += v[p, nu + i]
-            Y[p, i] = acc
+                R[i, j] = P[ow + i * c + j]
         for l in range(L - 2, -1, -1):  # R <- (R diag(s'(z_l))) W_l
-            r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+            r = layout[l, 0]
             for o in range(nx):
-                for j in range(c):
-                    T[o, j] = 0.0
                 for i in range(r):
-                    a = R[o, i] * slopes[l, i]
-                    base = ow + i * c
-                    for j in range(c):
-                        T[o, j] += a * P[base + j]
-                for j in range(c):
-                    R[o, j] = T[o, j]
+                    scaled[i] = R[o, i] * slopes[l, i]
+                _times_weights(P, layout, l, scaled, R[o])
         for o in range(nx):
             for k in range(nu):
                 B[p, o, k] = R[o, k]
@@ -189,7 +186,7 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
     d2 = np.empty((L - 1, wmax))  # s''(z_l)
     J = np.empty((L - 1, wmax, n_in))  # d z_l / d(x, u)
     adj = np.empty(wmax)
-    nxt = np.empty(wmax)
+    scaled = np.empty(wmax)
     perm = np.empty(n_in, dtype=np.int64)  # column of v for each (x, u) index
     for k in range(nx):
         perm[k] = nu + k
@@ -199,13 +196,10 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
         for j in range(n_in):
             h[j] = v[p, j]
         for l in range(L - 1):
-            r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+            _affine(P, layout, l, h, zs[l])
+            r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
             for i in range(r):
-                acc = P[ob + i]
                 base = ow + i * c
-                for j in range(c):
-                    acc += P[base + j] * h[j]
-                zs[l, i] = acc
                 if l == 0:
                     for k in range(n_in):
                         J[0, i, k] = P[base + perm[k]]
@@ -222,15 +216,7 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
                 h[i] = zi * s
                 d1[l, i] = s + zi * (s - s * s)
                 d2[l, i] = (s - s * s) * (2.0 + zi - 2.0 * zi * s)
-        # adjoint of the last hidden output: w^T W_L
-        r, c, ow = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2]
-        for j in range(c):
-            adj[j] = 0.0
-        for i in range(r):
-            wi = w[p, i]
-            base = ow + i * c
-            for j in range(c):
-                adj[j] += wi * P[base + j]
+        _times_weights(P, layout, L - 1, w[p], adj)  # adjoint of the last hidden output: w^T W_L
         for l in range(L - 2, -1, -1):
             r = layout[l, 0]
             for i in range(r):
@@ -241,16 +227,9 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
                         for b in range(a, n_in):
                             H[p, a, b] += ja * J[l, i, b]
             if l > 0:
-                c, ow = layout[l, 1], layout[l, 2]
-                for j in range(c):
-                    nxt[j] = 0.0
                 for i in range(r):
-                    ai = adj[i] * d1[l, i]
-                    base = ow + i * c
-                    for j in range(c):
-                        nxt[j] += ai * P[base + j]
-                for j in range(c):
-                    adj[j] = nxt[j]
+                    scaled[i] = adj[i] * d1[l, i]
+                _times_weights(P, layout, l, scaled, adj)
         for a in range(n_in):
             for b in range(a + 1, n_in):
                 H[p, b, a] = H[p, a, b]
