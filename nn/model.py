@@ -183,10 +183,7 @@ class NetworkModel:
         self.__dict__.update(state)
         self._path_given = state.get("_path_given", True)
         if self.jacobian_path == "compiled":
-            if not self._path_given and not compiled_available():
-                self.jacobian_path = "numpy"
-            else:
-                self._load_kernels()
+            self._load_kernels()
 
     @property
     def _torch(self) -> Any:
@@ -210,7 +207,6 @@ class NetworkModel:
         kwargs.setdefault("nominal_state", getattr(plant, "nominal_state", None))
         return cls(network, dt=plant.dt, x_min=plant.x_min, x_max=plant.x_max, u_min=plant.u_min, u_max=plant.u_max, **kwargs)
 
-    # ---- protocol attributes ----------------------------------------------------------
     def with_jacobians(self, jacobians: JacobianPath) -> NetworkModel:
         """The same network, bounds and ``dt`` evaluated by another path (see the module docstring)."""
         return NetworkModel(
@@ -224,6 +220,7 @@ class NetworkModel:
             nominal_state=self._nominal,
         )
 
+    # ---- protocol attributes ----------------------------------------------------------
     @property
     def nx(self) -> int:
         """Number of states."""

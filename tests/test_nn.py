@@ -424,8 +424,10 @@ def test_a_numba_that_fails_leaves_the_default_on_numpy(monkeypatch):
     with pytest.raises(MissingDependencyError, match="cannot cache"):
         NetworkModel.like(PLANT, random_network(True), jacobians="compiled")
     assert pickle.loads(pickled).jacobian_path == "numpy"  # unpickled in a worker where numba fails
-    monkeypatch.setattr(nn.model, "compiled_available", lambda: False)
-    assert pickle.loads(pickled).jacobian_path == "numpy"  # ... or where it is missing
+    monkeypatch.undo()
+    monkeypatch.setitem(sys.modules, "numba", None)  # ... or where it is missing
+    monkeypatch.delitem(sys.modules, "nn.kernels", raising=False)
+    assert pickle.loads(pickled).jacobian_path == "numpy"
 
 
 def test_default_path_is_compiled_with_numba_else_numpy(monkeypatch):
