@@ -46,9 +46,10 @@ offsets corrected by the defect at the trial point: only vectors change, no refa
 is tried before backtracking; it avoids the Maratos effect, where a good step raises the
 defect to second order.  After a step the line search had to shorten, a proximal term
 (Levenberg-Marquardt damping) shortens the next QP's step, and is relaxed again after full
-steps.  Iterations stop when the KKT conditions of the nonlinear program hold at the new
-iterate (dynamics defect and Lagrangian stationarity with the QP's multipliers below
-tolerance), or when the step and the defect are below tolerance.
+steps.  Iterations stop when the KKT conditions of the nonlinear program hold at the end
+of the full step of an undamped QP (dynamics defect and Lagrangian stationarity with the
+QP's multipliers below tolerance; tested before the line search, which such a point
+does not need), or when the accepted step and the defect are below tolerance.
 
 A step that stops unconverged (the iteration cap ``max_iter`` or the time budget
 ``max_time``) returns the best iterate met (the lowest merit), says so in its status
@@ -101,10 +102,10 @@ class SQPSettings:
     tol_defect : float
         ... and the largest dynamics defect ``|x_{k+1} - f(x_k, u_k)|`` is below this.
     tol_kkt : float
-        Alternatively, stop after a full step when the defect is below ``tol_defect`` and
-        the stationarity residual of the NLP's Lagrangian (with the QP's multipliers, in
-        units of the cost gradient) is below this; this saves the QP that would only
-        confirm a small step.  On the paper's benchmark the first input is then within
+        Alternatively, stop at the full step of an undamped QP when the defect there is
+        below ``tol_defect`` and the stationarity residual of the NLP's Lagrangian (with the
+        QP's multipliers, in units of the cost gradient) is below this, without a line
+        search; this saves the QP that would only confirm a small step.  On the paper's benchmark the first input is then within
         ~2e-6 m³/h of a solve to 1e-10 (measured over 800 closed-loop states).
     line_search : bool
         Backtracking line search (the acceptance test of ``globalization``); off means full steps.
@@ -663,7 +664,21 @@ class _Iterations:
                 status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
                 converged = True
                 break
-            new_point, alpha, lin_new, pred_new, soc_res = self._line_search(point, step, lin, c, 2.0 * y_qp)
+            full = Iterate(point.X + step.X, point.U + step.U, point.S + step.S)
+            lin_full = self.linearize(full.X[:-1], full.U)
+            tested = damping == 0.0  # the KKT test needs the undamped QP's multipliers
+            if tested:
+                curv = None
+                if C is not None:
+                    w = np.concatenate([full.X[:-1] - point.X[:-1], full.U - point.U], axis=-1)  # the step as taken
+                    curv = 2.0 * (C @ w[:, :, None])[:, :, 0]
+                stat, defect = _kkt_residual(lin_full, lin, full.X, 2.0 * y_qp, curv)
+                if defect < s.tol_defect and stat < s.tol_kkt:  # the full step ends at a KKT point: no line search
+                    point, lin, y_point = full, lin_full, y_qp
+                    status = SolveStatus.SOLVED if res.solved else SolveStatus.SOLVED_INACCURATE
+                    converged = True
+                    break
+            new_point, alpha, lin_new, pred_new, soc_res = self._line_search(point, step, full, lin_full, lin, c, 2.0 * y_qp)
             if soc_res is not None:
                 res = accepted = soc_res
                 y_qp = qp.dynamics_duals(soc_res.y).copy()
@@ -671,27 +686,14 @@ class _Iterations:
                 status = SolveStatus.MAX_ITER
                 break
             y_point = y_qp if (y_point is None or alpha == 1.0) else y_point + alpha * (y_qp - y_point)
-            used = damping
             damping = damping / 4.0 if alpha == 1.0 else max(4.0 * damping, s.damping)
             if damping < 1e-3 * s.damping or s.damping == 0.0:
                 damping = 0.0
             done_step = Iterate(new_point.X - point.X, new_point.U - point.U, new_point.S - point.S)
-            old_lin = lin
             point = new_point
             merit.remember(point, pred_new, y_point)
-            if alpha == 1.0 and used == 0.0 and lin_new is not None and soc_res is None:
-                lin = lin_new
-                curv = None
-                if C is not None:
-                    w = np.concatenate([done_step.X[:-1], done_step.U], axis=-1)
-                    curv = 2.0 * (C @ w[:, :, None])[:, :, 0]
-                stat, defect = _kkt_residual(lin, old_lin, point.X, 2.0 * y_qp, curv)
-                if defect < s.tol_defect and stat < s.tol_kkt:
-                    status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE
-                    converged = True
-                    break
-            else:
-                lin = lin_new
+            lin = lin_new
+            if not (tested and alpha == 1.0 and soc_res is None):  # else: the full step's defect, tested above
                 defect = _linf(point.X[1:] - pred_new)
             step_norm = max(_linf(done_step.X), _linf(done_step.U))
             if step_norm < s.tol_step and defect < s.tol_defect:
@@ -718,18 +720,24 @@ class _Iterations:
         )
 
     def _line_search(
-        self, at: Iterate, step: Iterate, lin: Linearization, c: FloatArray, y: FloatArray
+        self,
+        at: Iterate,
+        step: Iterate,
+        full: Iterate,
+        lin_full: Linearization,
+        lin: Linearization,
+        c: FloatArray,
+        y: FloatArray,
     ) -> tuple[Iterate, float, Linearization | None, FloatArray, QPResult | None]:
         """Backtracking (with a second-order correction first) along ``step`` from ``at``.
 
-        Returns the accepted point, the step fraction (0: nothing finite along the step), the
+        ``full`` is ``at + step`` and ``lin_full`` the linearisation there.  Returns the
+        accepted point, the step fraction (0: nothing finite along the step), the
         linearisation there when computed, the prediction there, and the corrected QP's
         result when the correction was taken.
         """
         s = self.settings
         merit = self.merit
-        full = Iterate(at.X + step.X, at.U + step.U, at.S + step.S)
-        lin_full = self.linearize(full.X[:-1], full.U)
         if not s.line_search:  # the full step, unevaluated: at() evaluates the new iterate when asked
             merit.here = merit.here_defect = None
             return full, 1.0, lin_full, lin_full[0], None
