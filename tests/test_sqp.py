@@ -744,3 +744,40 @@ def test_solution_contract(name: str) -> None:
             J = nlp_cost(sol.X, sol.U, xr, ur, ctrl.terminal_weight)
             np.testing.assert_allclose(sol.objective, J, rtol=1e-9, atol=1e-12)
             x = PLANT.step(x, sol.u)
+
+
+class DoubleIntegrator:
+    """x+ = A x + B u exactly (a linear model: its linearisation is the model)."""
+
+    nx, nu, dt = 2, 1, 0.1
+    x_min = np.array([-10.0, -10.0])
+    x_max = np.array([10.0, 10.0])
+    u_min = np.array([-1.0])
+    u_max = np.array([1.0])
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    B = np.array([[0.005], [0.1]])
+
+    def step(self, x, u):
+        return np.asarray(x, dtype=float) @ self.A.T + np.asarray(u, dtype=float) @ self.B.T
+
+    def jacobians(self, x, u):
+        batch = np.broadcast_shapes(np.shape(x)[:-1], np.shape(u)[:-1])
+        return np.broadcast_to(self.A, (*batch, 2, 2)).copy(), np.broadcast_to(self.B, (*batch, 2, 1)).copy()
+
+
+def test_full_step_at_a_kkt_point_is_taken_without_the_merit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a linear model the first QP's full step is the NLP's solution: one QP, and no cost evaluated for a line search."""
+    ctrl = SQPController(DoubleIntegrator(), horizon=10, Q=np.eye(2), R=0.1 * np.eye(1))
+    lmpc = LMPC(DoubleIntegrator(), horizon=10, Q=np.eye(2), R=0.1 * np.eye(1), x_lin=np.zeros(2), u_lin=np.zeros(1))
+    calls = []
+    real = type(ctrl.problem).cost
+    monkeypatch.setattr(type(ctrl.problem), "cost", lambda self, *a, **k: calls.append(1) or real(self, *a, **k))
+    x, xr, ur = np.array([2.0, -0.5]), np.zeros(2), np.zeros(1)
+    for _ in range(3):
+        sol = ctrl.step(x, xr, ur)
+        assert sol.status is SolveStatus.SOLVED and sol.sqp_iterations == 1
+        np.testing.assert_allclose(sol.U, lmpc.step(x, xr, ur).U, rtol=0, atol=1e-5)
+        x = DoubleIntegrator().step(x, sol.u)
+    assert calls == []
+    assert np.isfinite(sol.objective)  # the plan's cost is evaluated when read
+    assert calls == [1]
