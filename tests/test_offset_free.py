@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 
 from convexmpc import LMPC, LTVMPC, NLMPC, Schedule, simulate
-from convexmpc.errors import ConfigurationError, NotFiniteError
+from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
 from convexmpc.estimation.kalman import DisturbanceEKF, EstimatorSettings
 from convexmpc.estimation.offset_free import OffsetFreeMPC
 from convexmpc.model.derived import AffineStepModel, ZOHStepModel
+from convexmpc.model.protocol import step_and_jacobians
 from convexmpc.sim.metrics import steady_state_error
 from convexmpc.study.benchmark import PAPER_X0, paper_schedule, schedule_from_levels
 from convexmpc.targets.affine import AffineTargets
 from convexmpc.targets.references import affine_references_target
-from convexmpc.targets.setpoint import LastEvaluation, affine_setpoint_target
+from convexmpc.targets.setpoint import LastEvaluation, affine_setpoint_target, setpoint_system
 from convexmpc.targets.setpoint import steady_target as _steady_target
 from convexmpc.targets.steady import Controlled, within_bounds
 from plants import FineEffects, FinePlant, QuadrupleTank
@@ -548,3 +549,76 @@ def test_filter_with_an_output_matrix_equals_the_kalman_filter_by_hand() -> None
     K = Pp @ H.T @ np.linalg.inv(H @ Pp @ H.T + np.diag([1e-6, 4e-6]))
     zc = zp + K @ (y - H @ zp)
     np.testing.assert_allclose(np.r_[ekf.x_hat, ekf.d_hat], zc, rtol=0, atol=1e-12)
+
+
+def test_nlmpc_hands_its_last_linearisation_to_the_filter() -> None:
+    """After a converged SQP step, ``evaluated_at(x, u)`` is the model's step and ``A`` there; elsewhere None."""
+    nl, lmpc = NLMPC(MODEL), LMPC(MODEL)
+    xr, ur = MODEL.steady_state(0.5, 0.75)
+    x = 1.05 * xr  # near the set-point: the inputs are inside their bounds (a clipped input is another point)
+    assert nl.evaluated_at(x, ur) is None  # nothing evaluated yet
+    sol = nl.step(x, xr, ur)
+    lmpc.step(x, xr, ur)
+    got = nl.evaluated_at(x, sol.u)
+    assert got is not None
+    f, A, _ = MODEL.step_and_jacobians(x, sol.u)
+    np.testing.assert_allclose(got[0], f, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(got[1], A, rtol=1e-14, atol=1e-16)
+    assert nl.evaluated_at(x, sol.u + 1e-12) is None  # another point
+    assert nl.evaluated_at(x + 1e-12, sol.u) is None
+    assert lmpc.evaluated_at(x, sol.u) is None  # LMPC's model is not evaluated at the state
+    nl.reset()
+    assert nl.evaluated_at(x, sol.u) is None
+
+
+def test_filter_time_update_from_the_controllers_evaluation_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """OffsetFreeMPC over NLMPC: the estimate with the SQP's evaluation equals the filter's own evaluation."""
+    plant = BiasedPumps()
+    sched = paper_schedule(MODEL)
+    shared = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
+    own = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
+    monkeypatch.setattr(own.controller, "evaluated_at", lambda x, u: None)  # the filter evaluates the model itself
+    handed = []
+    real = shared.controller.evaluated_at
+    monkeypatch.setattr(shared.controller, "evaluated_at", lambda x, u: handed.append(real(x, u) is not None) or real(x, u))
+    x = np.array(PAPER_X0, dtype=float)
+    for k in range(60):
+        xr, _ = sched.at(k * plant.dt)
+        a, b = shared.step(x, xr), own.step(x, xr)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(shared.x_hat, own.x_hat, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(shared.d_hat, own.d_hat, rtol=0, atol=1e-12)
+        x = plant.step(x, a.u)
+    assert sum(handed) >= 55, f"the SQP's evaluation was handed over on {sum(handed)} of 60 steps"
+
+
+@pytest.mark.parametrize("affine", [False, True], ids=["EKF", "steady-state gain"])
+def test_time_update_with_a_given_evaluation_equals_the_filters_own(affine: bool) -> None:
+    model = LMPC(MODEL).prediction_model() if affine else MODEL
+    a, b = DisturbanceEKF(model), DisturbanceEKF(model)
+    assert a.steady_state is affine
+    rng = np.random.default_rng(3)
+    x = np.full(4, 0.6)
+    for _ in range(5):
+        y = x + rng.normal(0.0, 1e-3, 4)
+        a.correct(y)
+        b.correct(y)
+        u = rng.uniform([0.5, 0.5], [3.0, 3.5])
+        f, A, _ = step_and_jacobians(model, a.x_hat, u)
+        a.predict(u)
+        b.predict(u, (f, A))
+        np.testing.assert_array_equal(a.x_hat, b.x_hat)
+        np.testing.assert_array_equal(a.d_hat, b.d_hat)
+        np.testing.assert_array_equal(a.covariance, b.covariance)
+        x = MODEL.step(x, u)
+
+
+def test_free_columns_are_the_minus_identity_of_the_setpoint_matrix() -> None:
+    c = Controlled.of((0, 1), 4)
+    E = c.free_columns
+    np.testing.assert_array_equal(E, [[0, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0, 0], [0, 1, 0, 0]])
+    A, B = MODEL.jacobians(np.full(4, 0.6), np.array([1.6, 1.9]))
+    J = setpoint_system(A, B, c)
+    np.testing.assert_array_equal(J, np.hstack([(A - np.eye(4))[:, [2, 3]], B]))
+    with pytest.raises(DimensionError, match="free_columns"):
+        _ = Controlled.of(np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]), 4).free_columns

@@ -283,6 +283,16 @@ class MPCController:
         """
         return None
 
+    def evaluated_at(self, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """``(f(x, u), d f/dx (x, u))`` of :meth:`prediction_model` where the last :meth:`step` evaluated it there, else None.
+
+        For a state estimator's time update after the step (``x`` the state the step was
+        given, ``u`` the input it returned): a controller that linearised its model at that
+        point hands the evaluation over instead of the estimator repeating it.  ``x`` and
+        ``u`` must equal the evaluated point bit for bit.  The base class keeps none.
+        """
+        return None
+
     # ---- public API ------------------------------------------------------------------------
     def reset(self, u_prev: ArrayLike | None = None) -> None:
         """Forget the previous solution (the next step starts cold) and set the last applied input.

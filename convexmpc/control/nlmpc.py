@@ -91,6 +91,21 @@ class SQPController(MPCController):
         self._fd_scale = (np.maximum(width, 1e-12), np.maximum(pr.u_max - pr.u_min, 1e-12))
         self._P_fixed = config.P
         self._controlled = Controlled.of(self.problem.C, self.problem.nx, "outputs")
+        #: (x_0, u_0, f(x_0, u_0), A_0) of the step's last linearisation (see evaluated_at)
+        self._first_stage: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None
+
+    def evaluated_at(self, x: FloatArray, u: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+        """The model's step and state Jacobian at ``(x, u)`` from the last step's last linearisation, if there.
+
+        The SQP ends by linearising at its solution, so after a converged step the first
+        stage of that linearisation is ``(f(x, u_0), A_0)`` at the measured state and the
+        first input (unless the returned input was clipped).  As
+        :meth:`convexmpc.control.controller.MPCController.evaluated_at`.
+        """
+        first = self._first_stage
+        if first is None or x.tobytes() != first[0].tobytes() or u.tobytes() != first[1].tobytes():
+            return None
+        return first[2], first[3]
 
     def multipliers(self) -> Multipliers | None:
         """Multipliers of the last accepted QP (None before the first step or after a fallback)."""
@@ -122,9 +137,12 @@ class SQPController(MPCController):
         dist = qp.disturbance if qp._d_preview is None else qp.disturbance + qp._d_preview
         qp.set_state(xv)
         self._start_qp()
+        self._first_stage = None
+        last: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = []  # the last linearisation's first stage
 
         def linearize(X: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
             f, A, B = step_and_jacobians(model, X, U)
+            last[:] = [(X[0], U[0], f[0], A[0])]
             return f + dist, A, B  # the prediction model is f + d (d is zero unless offset-free or measured)
 
         def predict(X: FloatArray, U: FloatArray) -> FloatArray:
@@ -172,6 +190,8 @@ class SQPController(MPCController):
         self._last = out.accepted_qp
         U = _clip(out.point.U, pr.u_min, pr.u_max)
         X = out.point.X
+        if last:  # copied: a model may reuse its output arrays
+            self._first_stage = tuple(a.copy() for a in last[0])  # type: ignore[assignment]
         self._last_X, self._last_U = X, U
         S = np.maximum(out.point.S, 0.0)
         P = qp.terminal_weight  # replaced, not written into, by the next step's set_terminal
@@ -211,6 +231,7 @@ class SQPController(MPCController):
         super().reset(u_prev)
         self._y_dyn = None
         self._warned = False
+        self._first_stage = None
 
     def _steady_target(self, y_ref: FloatArray, d: FloatArray, x: FloatArray, u_seed: FloatArray) -> Target:
         """The model's steady state with ``C x_s = y_ref``, else the closest in the bounds (least squares in ``Q``).

@@ -45,7 +45,7 @@ from convexmpc.errors import ConfigurationError, DimensionError, NotFiniteError
 from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, is_affine, step_and_jacobians
 from convexmpc.targets.steady import Controlled
-from convexmpc.validation import as_vector
+from convexmpc.validation import as_vector, is_finite
 
 __all__ = ["DisturbanceEKF", "DisturbanceModel", "EstimatorSettings"]
 
@@ -252,6 +252,9 @@ class DisturbanceEKF:
         self._P0_d = s.vector("initial_disturbance", self.nd, ds)
         self._P0_x = s.vector("initial_state", nx, xs)
         self._H = np.hstack([dm.C_m, dm.C_d])
+        F = np.eye(nx + self.nd)  # the augmented Jacobian's constant part; A is written into copies
+        F[:nx, nx:] = dm.B_d
+        self._F_template = F
         self._simple = dm.full_state and dm.kind == "state"  # H = [I 0]: the quadruple tank's case
         lo, hi = np.asarray(model.x_min, dtype=np.float64), np.asarray(model.x_max, dtype=np.float64)
         mid = 0.5 * (np.where(np.isfinite(lo), lo, 0.0) + np.where(np.isfinite(hi), hi, 0.0))
@@ -341,8 +344,7 @@ class DisturbanceEKF:
         """
         nx, ny = self.nx, self.ny
         yv = as_vector("y", y, ny, finite=False)
-        seen = np.isfinite(yv)
-        complete = bool(seen.all())
+        complete = is_finite(yv)
         if not complete and np.isinf(yv).any():
             raise NotFiniteError(f"y: expected finite readings or NaN for a missing one, got {yv}")
         if self._z is None:
@@ -364,14 +366,14 @@ class DisturbanceEKF:
                 S = PC[:, :nx] + self._R
                 innovation = yv - self._z[:nx]
             else:
-                rows = np.flatnonzero(seen)
+                rows = np.flatnonzero(np.isfinite(yv))
                 if rows.size == 0:
                     return
                 PC = P[rows]
                 S = PC[:, rows] + self._R[np.ix_(rows, rows)]
                 innovation = yv[rows] - self._z[rows]
         else:
-            rows = np.flatnonzero(seen)
+            rows = np.flatnonzero(np.isfinite(yv))
             if rows.size == 0:
                 return
             H = self._H[rows]
@@ -387,10 +389,8 @@ class DisturbanceEKF:
 
     def _augmented(self, A: FloatArray) -> FloatArray:
         """Jacobian of the augmented model ``(x, d) -> (f(x, u) + B_d d, d)``: ``[[A, B_d], [0, I]]``."""
-        nx, nd = self.nx, self.nd
-        F = np.eye(nx + nd)
-        F[:nx, :nx] = A
-        F[:nx, nx:] = self.dist.B_d
+        F = self._F_template.copy()
+        F[: self.nx, : self.nx] = A
         return F
 
     def predict_linear(self, f: FloatArray, A: FloatArray) -> None:
@@ -407,14 +407,23 @@ class DisturbanceEKF:
         P = F @ self._P @ F.T + self._Qw
         self._P = 0.5 * (P + P.T)
 
-    def predict(self, u: ArrayLike) -> None:
-        """Time update through ``x+ = f(x, u) + B_d d``, ``d+ = d`` with the applied input ``u``."""
+    def predict(self, u: ArrayLike, evaluated: tuple[FloatArray, FloatArray] | None = None) -> None:
+        """Time update through ``x+ = f(x, u) + B_d d``, ``d+ = d`` with the applied input ``u``.
+
+        ``evaluated``: ``(f(x_hat, u), d f/dx (x_hat, u))`` where the caller has them already
+        (the controller's model at the estimate and the applied input), else None: the
+        model is evaluated here.
+        """
         z = self._require()
         nx = self.nx
         x, d = z[:nx], z[nx:]
         if self._K is not None and not self._tv:
-            self._z = np.concatenate([np.asarray(self.model.step(x, np.asarray(u, dtype=np.float64))) + self.dist.B_d @ d, d])
+            f = evaluated[0] if evaluated is not None else self.model.step(x, np.asarray(u, dtype=np.float64))
+            self._z = np.concatenate([np.asarray(f) + self.dist.B_d @ d, d])
             self._P = self._P_pred
             return
-        f, A, _ = step_and_jacobians(self.model, x, np.asarray(u, dtype=np.float64))
+        if evaluated is None:
+            f, A, _ = step_and_jacobians(self.model, x, np.asarray(u, dtype=np.float64))
+        else:
+            f, A = evaluated
         self.predict_linear(f, A)

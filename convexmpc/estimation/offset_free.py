@@ -281,10 +281,13 @@ class OffsetFreeMPC:
             if dm is not None:
                 f = f + (dm if dm.ndim == 1 else dm[0])
             self.estimator.predict_linear(f, used.A)
-        elif dm is None:
-            self.estimator.predict(u)
         else:
-            f, A, _ = step_and_jacobians(self.predictor, x_hat, u)
+            # the controller's evaluation at (x_hat, u) where its step ended there (the SQP's last linearisation)
+            done = self.controller.evaluated_at(x_hat, u) if self.predictor is self.estimator.model else None
+            if dm is None:
+                self.estimator.predict(u, done)
+                return
+            f, A = done if done is not None else step_and_jacobians(self.predictor, x_hat, u)[:2]
             self.estimator.predict_linear(f + (dm if dm.ndim == 1 else dm[0]), A)
 
     def _steady_target(

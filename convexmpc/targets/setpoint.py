@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.steady import Controlled, box_of, closest_steady_state, steady_state_of, within_bounds
+from convexmpc.validation import is_finite
 
 __all__ = ["LastEvaluation", "affine_setpoint_target", "meets", "setpoint_system", "steady_target"]
 
@@ -71,9 +72,8 @@ def setpoint_system(A: FloatArray, B: FloatArray, controlled: Controlled) -> Flo
     if controlled.size != nu:
         return None
     if controlled.free is not None:
-        free = controlled.free
-        J = np.concatenate([A[:, free], B], axis=1)
-        J[free, np.arange(free.size)] -= 1.0
+        J = np.concatenate((A[:, controlled.free], B), axis=1)
+        J -= controlled.free_columns
         return J
     top = np.concatenate([A - np.eye(nx), B], axis=1)
     return np.vstack([top, np.concatenate([controlled.matrix, np.zeros((nu, nu))], axis=1)])
@@ -232,11 +232,11 @@ def steady_target(
     x = np.array(guess[0], dtype=np.float64)
     u = np.array(guess[1], dtype=np.float64)
     nu = u.size
-    lo, hi = box_of(model)
     memo = memo if memo is not None else LastEvaluation()
     newton_ok = controlled.size == nu and _newton(model, controlled, r, dv, x, u, tol, max_iter, step_tol, memo)
     if newton_ok and within_bounds(model, x, u):
         return x, u, True
+    lo, hi = box_of(model)
     closest = _closest_steady_state_slp(model, controlled, r, dv, guess, lo, hi, weight=weight, tie=tie)
     if closest is not None:
         return closest[0], closest[1], meets(controlled.matrix @ closest[0], r)
@@ -288,7 +288,7 @@ def _newton(
         res = f + d - x
         if idx is None:
             res = np.concatenate([res, controlled.matrix @ x - r])
-        if np.abs(res).max() < tol:
+        if _MAX(_ABS(res)) < tol:
             return True
         J = setpoint_system(A, B, controlled)
         if J is None:
@@ -303,11 +303,14 @@ def _newton(
         else:
             x += step[:nx]
             u += step[nx:]
-        if not np.isfinite(x).all() or not np.isfinite(u).all():
+        if not (is_finite(x) and is_finite(u)):
             return False
-        if np.abs(step).max() < step_tol:
+        if _MAX(_ABS(step)) < step_tol:
             return True
     return False
+
+
+_MAX, _ABS = np.maximum.reduce, np.abs  # ufunc reduce: ndarray.max adds a Python wrapper
 
 
 def _closest_steady_state_slp(

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -60,6 +61,20 @@ class Controlled:
     def size(self) -> int:
         """Number of controlled variables ``nc``."""
         return int(self.matrix.shape[0])
+
+    @cached_property
+    def free_columns(self) -> FloatArray:
+        """``(nx, nx)``: column ``i`` the unit vector on state ``free[i]``, zero beyond ``len(free)`` (needs ``free``).
+
+        The ``-I`` part of the square set-point matrix ``[(A - I)[:, free], B]``.
+        """
+        if self.free is None:
+            raise DimensionError("free_columns: defined when C selects states (free is None for a general C)")
+        nx = self.matrix.shape[1]
+        E = np.zeros((nx, nx))
+        E[self.free, np.arange(self.free.size)] = 1.0
+        E.flags.writeable = False
+        return E
 
     @classmethod
     def of(cls, spec: ArrayLike | Sequence[int] | Controlled | None, nx: int, name: str = "controlled") -> Controlled:
