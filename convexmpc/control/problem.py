@@ -345,9 +345,13 @@ class MPCProblem:
     def slack_values(self, X: FloatArray, U: FloatArray) -> FloatArray:
         """The least slacks that make the plan feasible for the softened constraints, shape ``(n_slack,)``."""
         parts = [self.violation(X).ravel()] if self.soft is not None else []
-        for g, val in zip(self.row_groups, self.row_values(X, U), strict=True):
-            if g.soft:
-                parts.append(np.maximum(0.0, np.maximum(g.lower - val, val - g.upper)).ravel())
+        groups = self.row_groups
+        if groups:
+            for g, val in zip(groups, self.row_values(X, U), strict=True):
+                if g.soft:
+                    parts.append(np.maximum(0.0, np.maximum(g.lower - val, val - g.upper)).ravel())
+        if len(parts) == 1:
+            return parts[0]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def slack_weights(self) -> tuple[FloatArray, FloatArray]:

@@ -438,11 +438,11 @@ class SparseMPCQP:
         Pc = self._Pc if self._Pc is not None else np.zeros_like(self._Px)
         Pc[self._curv_dst] = C.reshape(-1)[self._curv_src]
         self._Pc = Pc
-        X, U = lay.split(z_bar)
+        X, U = self.split(z_bar)
         qc = self._qc if self._qc is not None else np.zeros(lay.n)
         w = np.concatenate([X[:-1], U], axis=-1)
         g = (C @ w[:, :, None])[:, :, 0]
-        qx, qu = lay.split(qc)
+        qx, qu = self.split(qc)
         np.negative(g[:, :nx], out=qx[:-1])
         np.negative(g[:, nx:], out=qu)
         self._qc = qc

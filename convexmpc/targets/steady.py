@@ -126,7 +126,10 @@ class Controlled:
 
 def within_bounds(model: Any, x: FloatArray, u: FloatArray) -> bool:
     """True if ``x`` and ``u`` are inside the model's state and input bounds."""
-    return bool((x >= model.x_min).all() and (x <= model.x_max).all() and (u >= model.u_min).all() and (u <= model.u_max).all())
+    return bool(_AND(x >= model.x_min) and _AND(x <= model.x_max) and _AND(u >= model.u_min) and _AND(u <= model.u_max))
+
+
+_AND = np.logical_and.reduce  # the ufunc itself: ndarray.all() adds a Python wrapper
 
 
 def box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
