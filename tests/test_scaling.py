@@ -13,21 +13,23 @@ from plants_for_tests import scaled_reactor, scaled_reactor_steady_state
 from convexmpc import LMPC, NLMPC, SolveStatus, VariableScaling, load_controller
 from convexmpc.errors import ConfigurationError, DimensionError
 from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
+from convexmpc.qp.refine import solve_clarabel
 from convexmpc.qp.scaling import ScaledBackend, row_scale
 from plants import QuadrupleTank
 
 RNG = np.random.default_rng(1604)
 
 
-def _random_qp(n: int = 8, m: int = 6):
-    d = 10.0 ** RNG.uniform(-2, 4, n)  # variables of very different sizes
-    M = RNG.normal(size=(n, n))
+def _random_qp(n: int = 8, m: int = 6, rng: np.random.Generator = RNG):
+    """A random QP whose variables differ in size by up to 1e6 (``d``: their typical magnitudes)."""
+    d = 10.0 ** rng.uniform(-2, 4, n)  # variables of very different sizes
+    M = rng.normal(size=(n, n))
     P = sp.csc_matrix(np.triu(np.diag(1 / d) @ (M @ M.T + np.eye(n)) @ np.diag(1 / d)))
-    q = RNG.normal(size=n) / d
-    A = sp.csc_matrix(np.vstack([np.eye(n), RNG.normal(size=(m - n, n)) / d if m > n else np.zeros((0, n))]))
-    z0 = RNG.normal(size=n) * d
-    lo = A @ z0 - np.abs(RNG.normal(size=A.shape[0])) * (np.abs(A) @ d) * 0.3
-    hi = A @ z0 + np.abs(RNG.normal(size=A.shape[0])) * (np.abs(A) @ d) * 0.3
+    q = rng.normal(size=n) / d
+    A = sp.csc_matrix(np.vstack([np.eye(n), rng.normal(size=(m - n, n)) / d if m > n else np.zeros((0, n))]))
+    z0 = rng.normal(size=n) * d
+    lo = A @ z0 - np.abs(rng.normal(size=A.shape[0])) * (np.abs(A) @ d) * 0.3
+    hi = A @ z0 + np.abs(rng.normal(size=A.shape[0])) * (np.abs(A) @ d) * 0.3
     hi[0] = np.inf
     return P, q, A, lo, hi, d
 
@@ -46,16 +48,23 @@ def test_scaled_backend_returns_the_unscaled_solution_and_multipliers() -> None:
     np.testing.assert_allclose(Pf @ scaled.x + q + A.T @ scaled.y, 0.0, atol=1e-6 * np.abs(q).max())
 
 
-def test_scaled_backend_updates_and_warm_starts_in_unscaled_units() -> None:
-    P, q, A, lo, hi, d = _random_qp(6, 9)
+@pytest.mark.parametrize("seed", [1604, 1, 2, 3, 4])
+def test_scaled_backend_updates_and_warm_starts_in_unscaled_units(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    P, q, A, lo, hi, d = _random_qp(6, 9, rng)
     settings = OSQPSettings(eps_abs=1e-10, eps_rel=1e-10, max_iter=100000)
     sb = ScaledBackend(lambda *a: OSQPBackend(*a, settings), P, q, A, lo, hi, d)
     first = sb.solve()
-    q2 = q + RNG.normal(size=q.size) / d
+    q2 = q + rng.normal(size=q.size) / d
     sb.update(q=q2, Px=P.data * 2.0)
     sb.warm_start(first.x, first.y)
     got = sb.solve()
-    ref = OSQPBackend(sp.csc_matrix((P.data * 2.0, P.indices, P.indptr), shape=P.shape), q2, A, lo, hi, settings).solve()
+    P2 = sp.csc_matrix((P.data * 2.0, P.indices, P.indptr), shape=P.shape)
+    rebuilt = ScaledBackend(lambda *a: OSQPBackend(*a, settings), P2, q2, A, lo, hi, d).solve()
+    # the oracle is an interior-point solve: unscaled OSQP itself can stop 1e-5 off on these data
+    ref = solve_clarabel(P2, q2, A, lo, hi)
+    assert got.status == rebuilt.status == "solved" and ref.status == "solved"
+    np.testing.assert_allclose(got.x, rebuilt.x, rtol=1e-7, atol=1e-9 * np.abs(ref.x).max())  # update = rebuild
     np.testing.assert_allclose(got.x, ref.x, rtol=1e-6, atol=1e-8 * np.abs(ref.x).max())
     # refused data are held by the inner backend, as without scaling
     sb.update(q=np.full(q.size, np.nan))
