@@ -22,7 +22,7 @@ from plants_for_tests import LinearSystem
 from test_general_problem import CASES, TANK, TANK_REF, _check_against_oracle, _make
 
 from convexmpc import LMPC, LTVMPC, NLMPC, ConfigurationError, OffsetFreeMPC, SolveStatus
-from convexmpc.control.condensed_qp import CondensedMPCQP
+from convexmpc.control.condensed_qp import CondensedMPCQP, CondensedResult
 from convexmpc.control.constraints import LinearConstraint
 from convexmpc.control.options import choose_backend
 from convexmpc.control.persistence import load_controller
@@ -343,3 +343,12 @@ def test_a_failed_daqp_setup_falls_back_and_recovers() -> None:
     sol = ctrl.step(np.array([3.0, -0.5]), np.zeros(2), np.zeros(1))
     assert sol.status is SolveStatus.FALLBACK and sol.qp_status == "non-convex problem"
     assert -1.0 <= sol.u[0] <= 1.0
+
+
+def test_a_condensed_result_with_non_finite_inputs_is_not_acceptable() -> None:
+    ctrl = LMPC(TANK, backend="daqp")
+    ctrl.step(TANK_REF[0], TANK_REF[0], TANK_REF[1])
+    res = ctrl._last
+    assert isinstance(res, CondensedResult) and res.acceptable
+    bad = CondensedResult(np.full_like(res.v, np.nan), res._data, res._xm, res._fval, res._flag, res._lam, "solved", 1, 0.0)
+    assert not bad.acceptable

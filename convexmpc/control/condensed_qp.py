@@ -41,6 +41,7 @@ from convexmpc.qp.condensed import CondensedLayout, Prediction
 from convexmpc.qp.daqp_backend import DAQPBackend, DAQPSettings, daqp_status
 from convexmpc.qp.osqp_backend import OSQPSettings
 from convexmpc.qp.result import QPResult
+from convexmpc.validation import is_finite
 
 __all__ = ["MAX_CONDITION", "CondensedMPCQP", "CondensedResult"]
 
@@ -122,8 +123,8 @@ class CondensedResult(QPResult):
 
     @property
     def acceptable(self) -> bool:
-        """Solved, or solved on an ill-conditioned QP (the primal vector of a solve on valid data is finite)."""
-        return self.status == "solved" or self.status == "solved inaccurate"
+        """Solved, or solved on an ill-conditioned QP, with finite inputs and slacks ``v``."""
+        return (self.status == "solved" or self.status == "solved inaccurate") and is_finite(self.v)
 
 
 class CondensedMPCQP(SparseMPCQP):
