@@ -48,7 +48,7 @@ def _all_finite(arr: FloatArray) -> bool:
     """
     if arr.size <= _PYTHON_SUM_SIZE:
         return math.isfinite(sum(arr.tolist() if arr.ndim == 1 else arr.ravel().tolist()))
-    return bool(_AND(_ISFINITE(arr), axis=None))
+    return bool(_COUNT(_ISFINITE(arr)) == arr.size)
 
 
 def is_finite(arr: ArrayLike) -> bool:
@@ -60,10 +60,10 @@ def is_finite(arr: ArrayLike) -> bool:
     a = arr if isinstance(arr, np.ndarray) else np.asarray(arr)
     if a.dtype.kind == "f" and _all_finite(a):
         return True
-    return bool(_AND(_ISFINITE(a), axis=None))
+    return bool(_COUNT(_ISFINITE(a)) == a.size)
 
 
-_AND = np.logical_and.reduce
+_COUNT = np.count_nonzero  # of a boolean array: faster than a logical_and reduce
 _ISFINITE = np.isfinite
 #: Up to this many entries :func:`_all_finite` sums Python floats instead of calling numpy.
 _PYTHON_SUM_SIZE = 32

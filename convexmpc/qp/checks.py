@@ -15,7 +15,6 @@ __all__ = ["INVALID_DATA", "bounds_problem", "qp_data_problem", "values_problem"
 
 FloatArray = NDArray[np.float64]
 
-_AND = np.logical_and.reduce  # the ufunc itself: ndarray.all() adds a Python wrapper's microseconds
 
 #: Status of a solve refused because its data are not valid (the solver was not called).
 INVALID_DATA = "invalid data"
@@ -32,7 +31,7 @@ def values_problem(name: str, values: FloatArray) -> str | None:
 def bounds_problem(l: FloatArray, u: FloatArray) -> str | None:
     """None if ``l <= u`` everywhere (a NaN fails the comparison), else the first row where not."""
     ok = l <= u
-    if _AND(ok, axis=None):
+    if np.count_nonzero(ok) == ok.size:
         return None
     i = int(np.flatnonzero(~ok)[0])
     if np.isnan(l[i]) or np.isnan(u[i]):

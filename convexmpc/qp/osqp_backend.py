@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
-from convexmpc.validation import check_positive_int
+from convexmpc.validation import check_positive_int, is_finite
 
 __all__ = [
     "INVALID_DATA",
@@ -267,11 +267,14 @@ class OSQPBackend:
         Ax: FloatArray | None,
     ) -> str | None:
         """What OSQP would refuse in the data given (None: nothing)."""
-        for name, values in (("q", q), ("Px", Px), ("Ax", Ax)):
-            if values is not None:
-                problem = values_problem(name, values)
-                if problem is not None:
-                    return problem
+        given = [v for v in (q, Px, Ax) if v is not None]
+        # one check of all the values (the usual case: all finite), entry by entry only to name a bad one
+        if given and not is_finite(given[0] if len(given) == 1 else np.concatenate(given)):
+            for name, values in (("q", q), ("Px", Px), ("Ax", Ax)):
+                if values is not None:
+                    problem = values_problem(name, values)
+                    if problem is not None:
+                        return problem
         if l is not None or u is not None:
             return bounds_problem(self._l_sent if l is None else l, self._u_sent if u is None else u)
         return None

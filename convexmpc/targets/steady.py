@@ -126,10 +126,12 @@ class Controlled:
 
 def within_bounds(model: Any, x: FloatArray, u: FloatArray) -> bool:
     """True if ``x`` and ``u`` are inside the model's state and input bounds."""
-    return bool(_AND(x >= model.x_min) and _AND(x <= model.x_max) and _AND(u >= model.u_min) and _AND(u <= model.u_max))
+    n, m = x.size, u.size
+    inside_x = _COUNT(x >= model.x_min) == n and _COUNT(x <= model.x_max) == n
+    return bool(inside_x and _COUNT(u >= model.u_min) == m and _COUNT(u <= model.u_max) == m)
 
 
-_AND = np.logical_and.reduce  # the ufunc itself: ndarray.all() adds a Python wrapper
+_COUNT = np.count_nonzero  # of a boolean array: faster than ndarray.all()
 
 
 def box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
