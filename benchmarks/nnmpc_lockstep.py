@@ -1,10 +1,10 @@
-"""NN-MPC of two checkouts of convexmpc, stepped in lockstep through the same states (paired A/B of code versions).
+"""NN-MPC (or NLMPC) of two checkouts of convexmpc, stepped in lockstep through the same states (paired A/B of code versions).
 
 ``nnmpc_ab.py`` pairs two settings in one process; this script pairs two *versions of the
 code*: one worker process per checkout (``--a`` and ``--b``, each a directory holding
 ``convexmpc``, ``nn`` and ``plants``), both pinned to the same core, step the same recorded
 closed-loop states in turn (the order alternating every step), each timing its own
-``controller.step``.  The states are those of NN-MPC's closed loop on the fine plant over the
+``controller.step``.  The states are those of the controller's own closed loop on the plant over the
 paper's schedule, recorded once by checkout B.  Printed: the median step of each, the ratio
 of the medians, the median of the per-step ratios and the largest difference of the inputs.
 
@@ -16,6 +16,7 @@ Usage::
     git worktree add /tmp/base 92276d8
     python benchmarks/nnmpc_lockstep.py --a /tmp/base --b . --plant rig
     python benchmarks/nnmpc_lockstep.py --a /tmp/base --b . --plant paper --offset-free --core 1
+    python benchmarks/nnmpc_lockstep.py --a /tmp/base --b . --plant paper --controller nlmpc
 """
 
 from __future__ import annotations
@@ -33,18 +34,18 @@ _WORKER = r"""
 import sys, time, warnings
 import numpy as np
 from threadpoolctl import threadpool_limits
-from convexmpc import NNMPC, ConvergenceWarning, OffsetFreeMPC, simulate
+from convexmpc import NLMPC, NNMPC, ConvergenceWarning, OffsetFreeMPC, simulate
 from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from convexmpc.study.registry import SETPOINT_LEVELS, make_plant, prediction_model
 from plants import QuadrupleTank
 
-plant, offset_free, states, out = sys.argv[1], sys.argv[2] == "1", sys.argv[3], sys.argv[4]
-net = prediction_model("nnmpc", plant)
+plant, offset_free, states, out, kind = sys.argv[1], sys.argv[2] == "1", sys.argv[3], sys.argv[4], sys.argv[5]
+model = prediction_model(kind, plant)
 warnings.simplefilter("ignore", ConvergenceWarning)
 threadpool_limits(1, "blas")
 
 def make():
-    ctrl = NNMPC(net)
+    ctrl = NNMPC(model) if kind == "nnmpc" else NLMPC(model)
     return OffsetFreeMPC(ctrl, controlled=SETPOINT_LEVELS) if offset_free else ctrl
 
 if out == "record":
@@ -78,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--a", type=Path, required=True, help="checkout A (the base)")
     parser.add_argument("--b", type=Path, required=True, help="checkout B (the change)")
     parser.add_argument("--plant", default="rig", help="plant key of the compare registry (default: rig)")
-    parser.add_argument("--offset-free", action="store_true", help="wrap NN-MPC in OffsetFreeMPC (the levels controlled)")
+    parser.add_argument("--offset-free", action="store_true", help="wrap the controller in OffsetFreeMPC (the levels controlled)")
+    parser.add_argument("--controller", choices=("nnmpc", "nlmpc"), default="nnmpc", help="NN-MPC (default) or NLMPC")
     parser.add_argument("--core", type=int, default=0, help="the core both workers run on (default 0)")
     args = parser.parse_args(argv)
     trees = {"A": args.a.resolve(), "B": args.b.resolve()}
@@ -86,13 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         states = str(Path(tmp) / "states.npz")
         subprocess.run(
-            [sys.executable, "-c", _WORKER, args.plant, of, states, "record"], env=_env(trees["B"]), cwd=trees["B"], check=True
+            [sys.executable, "-c", _WORKER, args.plant, of, states, "record", args.controller],
+            env=_env(trees["B"]),
+            cwd=trees["B"],
+            check=True,
         )
         n = len(np.load(states)["y"])
         procs = {}
         for name, tree in trees.items():
             procs[name] = subprocess.Popen(
-                [sys.executable, "-c", _WORKER, args.plant, of, states, str(Path(tmp) / f"{name}.npz")],
+                [sys.executable, "-c", _WORKER, args.plant, of, states, str(Path(tmp) / f"{name}.npz"), args.controller],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,
@@ -115,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         a, b = np.load(Path(tmp) / "A.npz"), np.load(Path(tmp) / "B.npz")
     ta, tb = a["t"], b["t"]
     print(
-        f"plant {args.plant}{' +OF' if args.offset_free else ''}, core {args.core}, {n} states: "
+        f"{args.controller} on {args.plant}{' +OF' if args.offset_free else ''}, core {args.core}, {n} states: "
         f"A {1e6 * np.median(ta):.0f} us, B {1e6 * np.median(tb):.0f} us, B/A {np.median(tb) / np.median(ta):.3f}, "
         f"per-step B/A median {np.median(tb / ta):.3f}, max |u_A - u_B| {np.abs(a['u'] - b['u']).max():.1e}"
     )
