@@ -568,3 +568,27 @@ def test_osqp_settings_rejected(kw: dict[str, object], name: str) -> None:
 def test_osqp_settings_valid() -> None:
     s = OSQPSettings(eps_abs=1e-4, max_iter=100, alpha=1.0)
     assert s.to_osqp()["max_iter"] == 100
+
+
+def test_osqp_update_names_the_bad_array_and_takes_arrays_of_any_shape() -> None:
+    """One finite check of q, Px and Ax together; the bad one is named, whichever it is; no warning."""
+    import scipy.sparse as sp
+
+    from convexmpc.qp.osqp_backend import OSQPBackend
+    from convexmpc.targets.steady import within_bounds
+
+    P = sp.csc_matrix(np.diag([2.0, 1.0]))
+    A = sp.csc_matrix(np.eye(2))
+    backend = OSQPBackend(P, np.zeros(2), A, -np.ones(2), np.ones(2))
+    for name, kwargs in (
+        ("q", {"q": np.array([0.0, np.nan])}),
+        ("Px", {"q": np.zeros(2), "Px": np.array([2.0, np.inf])}),
+        ("Ax", {"q": np.zeros(2), "Px": np.array([2.0, 1.0]), "Ax": np.array([1.0, -np.inf])}),
+    ):
+        backend.update(**kwargs)
+        assert backend.invalid is not None and backend.invalid.startswith(f"{name}[1] = ")
+    backend.update(q=np.zeros((2, 1)), Px=np.array([2.0, 1.0]), Ax=np.array([1.0, 1.0]))  # a column q is OSQP's to read
+    assert backend.invalid is None and backend.solve().status == "solved"
+    tank = QuadrupleTank()
+    assert not within_bounds(tank, np.array([0.5, np.nan, 0.5, 0.5]), np.array([1.0, 1.0]))
+    assert within_bounds(tank, np.full(4, 0.5), np.array([1.0, 1.0]))

@@ -569,6 +569,18 @@ def test_nlmpc_hands_its_last_linearisation_to_the_filter() -> None:
     assert lmpc.evaluated_at(x, sol.u) is None  # LMPC's model is not evaluated at the state
     nl.reset()
     assert nl.evaluated_at(x, sol.u) is None
+    far = np.array(PAPER_X0, dtype=float)  # from here the first input is clipped onto its bound: another point
+    sol = nl.step(far, xr, ur)
+    assert nl._first_stage is not None and not np.array_equal(nl._first_stage[1], sol.u)
+    assert nl.evaluated_at(far, sol.u) is None
+
+    class OtherPredictor(NLMPC):  # predicts with another model than the one it linearises
+        def prediction_model(self):  # type: ignore[no-untyped-def]
+            return QuadrupleTank()
+
+    other = OtherPredictor(MODEL)
+    sol = other.step(x, xr, ur)
+    assert other.evaluated_at(x, sol.u) is None
 
 
 def test_filter_time_update_from_the_controllers_evaluation_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:

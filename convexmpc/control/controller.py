@@ -289,7 +289,8 @@ class MPCController:
         For a state estimator's time update after the step (``x`` the state the step was
         given, ``u`` the input it returned): a controller that linearised its model at that
         point hands the evaluation over instead of the estimator repeating it.  ``x`` and
-        ``u`` must equal the evaluated point bit for bit.  The base class keeps none.
+        ``u`` must equal the evaluated point bit for bit; the values equal the model's own
+        evaluation there to rounding.  The base class keeps none.
         """
         return None
 

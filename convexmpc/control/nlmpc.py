@@ -99,7 +99,10 @@ class SQPController(MPCController):
 
         The SQP ends by linearising at its solution, so after a converged step the first
         stage of that linearisation is ``(f(x, u_0), A_0)`` at the measured state and the
-        first input (unless the returned input was clipped).  As
+        first input (unless the returned input was clipped).  It comes from the batched
+        evaluation of the whole plan, which for some models rounds differently from an
+        evaluation of the single point (by a few units in the last place).  None where
+        :meth:`prediction_model` is not the model the SQP linearises.  As
         :meth:`convexmpc.control.controller.MPCController.evaluated_at`.
         """
         first = self._first_stage
@@ -142,7 +145,7 @@ class SQPController(MPCController):
 
         def linearize(X: FloatArray, U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
             f, A, B = step_and_jacobians(model, X, U)
-            last[:] = [(X[0], U[0], f[0], A[0])]
+            last[:] = [(X[0], U[0], f[0].copy(), A[0].copy())]  # copied: a model may reuse its output arrays
             return f + dist, A, B  # the prediction model is f + d (d is zero unless offset-free or measured)
 
         def predict(X: FloatArray, U: FloatArray) -> FloatArray:
@@ -190,8 +193,8 @@ class SQPController(MPCController):
         self._last = out.accepted_qp
         U = _clip(out.point.U, pr.u_min, pr.u_max)
         X = out.point.X
-        if last:  # copied: a model may reuse its output arrays
-            self._first_stage = tuple(a.copy() for a in last[0])  # type: ignore[assignment]
+        if last and self.prediction_model() is model:
+            self._first_stage = last[0]
         self._last_X, self._last_U = X, U
         S = np.maximum(out.point.S, 0.0)
         P = qp.terminal_weight  # replaced, not written into, by the next step's set_terminal

@@ -411,8 +411,8 @@ class DisturbanceEKF:
         """Time update through ``x+ = f(x, u) + B_d d``, ``d+ = d`` with the applied input ``u``.
 
         ``evaluated``: ``(f(x_hat, u), d f/dx (x_hat, u))`` where the caller has them already
-        (the controller's model at the estimate and the applied input), else None: the
-        model is evaluated here.
+        (the controller's model at the estimate and the applied input, equal to this filter's
+        own evaluation to rounding), else None: the model is evaluated here.
         """
         z = self._require()
         nx = self.nx

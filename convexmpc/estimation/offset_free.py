@@ -282,8 +282,10 @@ class OffsetFreeMPC:
                 f = f + (dm if dm.ndim == 1 else dm[0])
             self.estimator.predict_linear(f, used.A)
         else:
-            # the controller's evaluation at (x_hat, u) where its step ended there (the SQP's last linearisation)
-            done = self.controller.evaluated_at(x_hat, u) if self.predictor is self.estimator.model else None
+            # the controller's evaluation at (x_hat, u) where its step ended there (the SQP's last linearisation);
+            # optional for a duck-typed controller
+            handed = getattr(self.controller, "evaluated_at", None)
+            done = handed(x_hat, u) if handed is not None else None
             if dm is None:
                 self.estimator.predict(u, done)
                 return

@@ -269,7 +269,7 @@ class OSQPBackend:
         """What OSQP would refuse in the data given (None: nothing)."""
         given = [v for v in (q, Px, Ax) if v is not None]
         # one check of all the values (the usual case: all finite), entry by entry only to name a bad one
-        if given and not is_finite(given[0] if len(given) == 1 else np.concatenate(given)):
+        if given and not is_finite(given[0] if len(given) == 1 else np.concatenate([np.ravel(v) for v in given])):
             for name, values in (("q", q), ("Px", Px), ("Ax", Ax)):
                 if values is not None:
                     problem = values_problem(name, values)
