@@ -38,6 +38,8 @@ from convexmpc.validation import as_trajectory, as_vector
 
 __all__ = ["MPCController", "Target"]
 
+_COUNT = np.count_nonzero
+
 FloatArray = NDArray[np.float64]
 
 #: ``(A, B, c, P)``: the dynamics and terminal weight a controller sets its QP up with.
@@ -406,9 +408,9 @@ class MPCController:
         if key != self._ref_key:
             if ur_in is not None and pr.identity_outputs and self._ref_box_finite and yr_in.shape == (pr.nx,):
                 xlo, xhi, ulo, uhi = self._ref_box
-                fast = ur_in.shape == (pr.nu,) and (
-                    (yr_in >= xlo).all() and (yr_in <= xhi).all() and (ur_in >= ulo).all() and (ur_in <= uhi).all()
-                )
+                nx, nu = pr.nx, pr.nu  # count_nonzero of the comparisons: cheaper than ndarray.all()
+                in_x = _COUNT(yr_in >= xlo) == nx and _COUNT(yr_in <= xhi) == nx
+                fast = ur_in.shape == (nu,) and in_x and _COUNT(ur_in >= ulo) == nu and _COUNT(ur_in <= uhi) == nu
             else:
                 fast = False
             if fast:  # the usual case (offset-free MPC's new target every step): two vectors inside the box
