@@ -200,10 +200,20 @@ def polish_active_set(
 
 def _equilibration(K: sp.csc_matrix) -> FloatArray:
     """``d`` with ``diag(d) K diag(d)`` of rows (and columns) whose largest entry is near 1 (symmetric Ruiz)."""
-    d = np.ones(K.shape[0])
-    M = abs(sp.csr_matrix(K))
+    n = K.shape[0]
+    d = np.ones(n)
+    M = abs(sp.csr_matrix(K))  # a new matrix: |K_ij| summed over duplicate entries, as the products of diags did
+    M.sum_duplicates()
+    data, cols = M.data, M.indices
+    counts = np.diff(M.indptr)
+    row_of = np.repeat(np.arange(n), counts)
+    filled = counts > 0
+    starts = M.indptr[:-1][filled]
     for _ in range(POLISH_SCALING_ITER):
-        rows = np.asarray((sp.diags(d) @ M @ sp.diags(d)).max(axis=1).todense()).ravel()
+        # the largest |d_i K_ij d_j| of every row, on the stored entries (a sparse row's implicit zeros do not raise it)
+        rows = np.zeros(n)
+        if data.size:
+            rows[filled] = np.maximum.reduceat(d[row_of] * data * d[cols], starts)
         rows[rows <= 0.0] = 1.0  # an empty row (none in the KKT matrix of an active set) keeps its scale
         d = d / np.sqrt(rows)
     return d
