@@ -634,3 +634,30 @@ def test_free_columns_are_the_minus_identity_of_the_setpoint_matrix() -> None:
     np.testing.assert_array_equal(J, np.hstack([(A - np.eye(4))[:, [2, 3]], B]))
     with pytest.raises(DimensionError, match="free_columns"):
         _ = Controlled.of(np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]), 4).free_columns
+
+
+class _WithoutHandOver:
+    """A controller that is NLMPC in every attribute but ``evaluated_at`` (a duck-typed controller)."""
+
+    def __init__(self, inner: NLMPC) -> None:
+        self._inner = inner
+
+    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+        if name == "evaluated_at":
+            raise AttributeError(name)
+        return getattr(self._inner, name)
+
+
+def test_a_controller_without_evaluated_at_is_wrapped_and_the_filter_evaluates_itself() -> None:
+    plant = BiasedPumps()
+    sched = paper_schedule(MODEL)
+    duck = OffsetFreeMPC(_WithoutHandOver(NLMPC(MODEL)), controlled=(0, 1))
+    plain = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
+    assert not hasattr(duck.controller, "evaluated_at")
+    x = np.array(PAPER_X0, dtype=float)
+    for k in range(20):
+        xr, _ = sched.at(k * plant.dt)
+        a, b = duck.step(x, xr), plain.step(x, xr)
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(duck.x_hat, plain.x_hat, rtol=0, atol=1e-12)
+        x = plant.step(x, a.u)
