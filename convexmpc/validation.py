@@ -23,6 +23,7 @@ __all__ = [
     "check_in_box",
     "check_positive_int",
     "check_psd",
+    "inside",
     "is_finite",
 ]
 
@@ -63,7 +64,13 @@ def is_finite(arr: ArrayLike) -> bool:
     return bool(_COUNT(_ISFINITE(a)) == a.size)
 
 
-_COUNT = np.count_nonzero  # of a boolean array: faster than a logical_and reduce
+def inside(arr: FloatArray, lower: FloatArray, upper: FloatArray) -> bool:
+    """True if ``lower <= arr <= upper`` entry by entry (a NaN is outside); ``arr``'s shape, the bounds broadcast."""
+    n = arr.size
+    return bool(_COUNT(arr >= lower) == n and _COUNT(arr <= upper) == n)
+
+
+_COUNT = np.count_nonzero  # of a boolean array: faster than a logical_and reduce or ndarray.all()
 _ISFINITE = np.isfinite
 #: Up to this many entries :func:`_all_finite` sums Python floats instead of calling numpy.
 _PYTHON_SUM_SIZE = 32

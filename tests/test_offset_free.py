@@ -583,24 +583,28 @@ def test_nlmpc_hands_its_last_linearisation_to_the_filter() -> None:
     assert other.evaluated_at(x, sol.u) is None
 
 
+def _same_closed_loop(a: OffsetFreeMPC, b: OffsetFreeMPC, steps: int) -> None:
+    """``a`` and ``b`` step the biased-pump plant in turn over the paper's schedule: the same inputs and estimates."""
+    plant, sched = BiasedPumps(), paper_schedule(MODEL)
+    x = np.array(PAPER_X0, dtype=float)
+    for k in range(steps):
+        xr, _ = sched.at(k * plant.dt)
+        sa, sb = a.step(x, xr), b.step(x, xr)
+        np.testing.assert_allclose(sa.u, sb.u, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(a.x_hat, b.x_hat, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.d_hat, b.d_hat, rtol=0, atol=1e-12)
+        x = plant.step(x, sa.u)
+
+
 def test_filter_time_update_from_the_controllers_evaluation_changes_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
     """OffsetFreeMPC over NLMPC: the estimate with the SQP's evaluation equals the filter's own evaluation."""
-    plant = BiasedPumps()
-    sched = paper_schedule(MODEL)
     shared = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
     own = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
     monkeypatch.setattr(own.controller, "evaluated_at", lambda x, u: None)  # the filter evaluates the model itself
     handed = []
     real = shared.controller.evaluated_at
     monkeypatch.setattr(shared.controller, "evaluated_at", lambda x, u: handed.append(real(x, u) is not None) or real(x, u))
-    x = np.array(PAPER_X0, dtype=float)
-    for k in range(60):
-        xr, _ = sched.at(k * plant.dt)
-        a, b = shared.step(x, xr), own.step(x, xr)
-        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-10)
-        np.testing.assert_allclose(shared.x_hat, own.x_hat, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(shared.d_hat, own.d_hat, rtol=0, atol=1e-12)
-        x = plant.step(x, a.u)
+    _same_closed_loop(shared, own, 60)
     assert sum(handed) >= 55, f"the SQP's evaluation was handed over on {sum(handed)} of 60 steps"
 
 
@@ -649,15 +653,7 @@ class _WithoutHandOver:
 
 
 def test_a_controller_without_evaluated_at_is_wrapped_and_the_filter_evaluates_itself() -> None:
-    plant = BiasedPumps()
-    sched = paper_schedule(MODEL)
     duck = OffsetFreeMPC(_WithoutHandOver(NLMPC(MODEL)), controlled=(0, 1))
     plain = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
     assert not hasattr(duck.controller, "evaluated_at")
-    x = np.array(PAPER_X0, dtype=float)
-    for k in range(20):
-        xr, _ = sched.at(k * plant.dt)
-        a, b = duck.step(x, xr), plain.step(x, xr)
-        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-10)
-        np.testing.assert_allclose(duck.x_hat, plain.x_hat, rtol=0, atol=1e-12)
-        x = plant.step(x, a.u)
+    _same_closed_loop(duck, plain, 20)

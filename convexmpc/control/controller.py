@@ -34,11 +34,9 @@ from convexmpc.errors import BoundsError, ConfigurationError, DimensionError, No
 from convexmpc.model.linearization import AffineModel, steady_input
 from convexmpc.model.protocol import Model
 from convexmpc.qp.result import QPResult
-from convexmpc.validation import as_trajectory, as_vector
+from convexmpc.validation import as_trajectory, as_vector, inside
 
 __all__ = ["MPCController", "Target"]
-
-_COUNT = np.count_nonzero
 
 FloatArray = NDArray[np.float64]
 
@@ -408,9 +406,7 @@ class MPCController:
         if key != self._ref_key:
             if ur_in is not None and pr.identity_outputs and self._ref_box_finite and yr_in.shape == (pr.nx,):
                 xlo, xhi, ulo, uhi = self._ref_box
-                nx, nu = pr.nx, pr.nu  # count_nonzero of the comparisons: cheaper than ndarray.all()
-                in_x = _COUNT(yr_in >= xlo) == nx and _COUNT(yr_in <= xhi) == nx
-                fast = ur_in.shape == (nu,) and in_x and _COUNT(ur_in >= ulo) == nu and _COUNT(ur_in <= uhi) == nu
+                fast = ur_in.shape == (pr.nu,) and inside(yr_in, xlo, xhi) and inside(ur_in, ulo, uhi)
             else:
                 fast = False
             if fast:  # the usual case (offset-free MPC's new target every step): two vectors inside the box

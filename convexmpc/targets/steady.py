@@ -22,6 +22,7 @@ from convexmpc.errors import DimensionError
 from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.qp.dense import solve_dense_qp
+from convexmpc.validation import inside
 
 __all__ = [
     "Controlled",
@@ -126,12 +127,7 @@ class Controlled:
 
 def within_bounds(model: Any, x: FloatArray, u: FloatArray) -> bool:
     """True if ``x`` and ``u`` are inside the model's state and input bounds."""
-    n, m = x.size, u.size
-    inside_x = _COUNT(x >= model.x_min) == n and _COUNT(x <= model.x_max) == n
-    return bool(inside_x and _COUNT(u >= model.u_min) == m and _COUNT(u <= model.u_max) == m)
-
-
-_COUNT = np.count_nonzero  # of a boolean array: faster than ndarray.all()
+    return inside(x, model.x_min, model.x_max) and inside(u, model.u_min, model.u_max)
 
 
 def box_of(bounds: Any) -> tuple[FloatArray, FloatArray]:
