@@ -21,6 +21,8 @@ TARGETS = {
     "test_nlmpc_step_osqp": 500.0,
     "test_nnmpc_step_osqp": 700.0,
     "test_lmpc_step_daqp": 25.0,  # issue #17 (quiet machine)
+    # issue #16: NN-MPC in its own closed loop on each plant, plain and offset-free
+    **{f"test_nnmpc_own_loop[{plant}-{loop}]": 600.0 for plant in ("rig", "paper") for loop in ("plain", "of")},
 }
 #: (ours, peer, minimum speed-up) pairs measured in the same run.
 RATIOS = [

@@ -1,6 +1,6 @@
 """The condensed QP and DAQP (``backend="daqp"``, issue #17) in the pytest-benchmark suite.
 
-Run: ``pytest benchmarks/test_bench_condensed.py --benchmark-only --benchmark-json=bench.json``
+Run: ``pytest -n 0 benchmarks/test_bench_condensed.py --benchmark-only --benchmark-json=bench.json``
 then ``python benchmarks/summarize.py bench.json``.  ``test_lmpc_step_daqp_vs_bare`` times
 our LMPC step on the condensed form with the bare DAQP loop on the same QP
 (``peer_table._daqp_bare``: ``(f, bounds) = K x + d0``, DAQP's solve) timed on the same

@@ -1,6 +1,6 @@
 """LMPC step: the sparse OSQP fast path against the same QP solved through CVXPY each step.
 
-Run: ``pytest benchmarks/test_bench_lmpc.py --benchmark-only --benchmark-json=bench.json``
+Run: ``pytest -n 0 benchmarks/test_bench_lmpc.py --benchmark-only --benchmark-json=bench.json``
 then ``python benchmarks/summarize.py bench.json``.
 """
 

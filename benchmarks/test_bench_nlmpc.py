@@ -1,6 +1,6 @@
 """LTV-MPC and NLMPC steps on the sparse OSQP path, against the same NMPC in CasADi + Ipopt.
 
-Run: ``pytest benchmarks/test_bench_nlmpc.py --benchmark-only --benchmark-json=bench.json``
+Run: ``pytest -n 0 benchmarks/test_bench_nlmpc.py --benchmark-only --benchmark-json=bench.json``
 then ``python benchmarks/summarize.py bench.json``.
 
 Every controller is stepped through the states of the recorded closed loop (see

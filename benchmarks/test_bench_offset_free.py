@@ -12,7 +12,7 @@ filter correction, steady-state target, the wrapped controller's step with the
 disturbance in its prediction, filter prediction.  Target (issue #9): at most 1.5 times the
 plain controller's median (``benchmarks/summarize.py`` checks it).
 
-Run: ``pytest benchmarks/test_bench_offset_free.py --benchmark-only --benchmark-json=of.json``
+Run: ``pytest -n 0 benchmarks/test_bench_offset_free.py --benchmark-only --benchmark-json=of.json``
 then ``python benchmarks/summarize.py of.json``.
 """
 
