@@ -6,7 +6,8 @@ code*: one worker process per checkout (``--a`` and ``--b``, each a directory ho
 closed-loop states in turn (the order alternating every step), each timing its own
 ``controller.step``.  The states are those of the controller's own closed loop on the plant over the
 paper's schedule, recorded once by checkout B.  Printed: the median step of each, the ratio
-of the medians, the median of the per-step ratios and the largest difference of the inputs.
+of the medians, the median of the per-step ratios, the largest difference of the inputs, and
+the mean, 99th percentile and largest step of each (the slow tail).
 
 Two processes on different cores of a shared machine can run at different speeds; on one
 core, stepped in turn, a change of the machine's speed moves both.
@@ -123,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.controller} on {args.plant}{' +OF' if args.offset_free else ''}, core {args.core}, {n} states: "
         f"A {1e6 * np.median(ta):.0f} us, B {1e6 * np.median(tb):.0f} us, B/A {np.median(tb) / np.median(ta):.3f}, "
         f"per-step B/A median {np.median(tb / ta):.3f}, max |u_A - u_B| {np.abs(a['u'] - b['u']).max():.1e}"
+    )
+    print(
+        f"  mean A {1e6 * ta.mean():.0f} us, B {1e6 * tb.mean():.0f} us (B/A {tb.mean() / ta.mean():.3f}); "
+        f"p99 A {1e3 * np.percentile(ta, 99):.2f} ms, B {1e3 * np.percentile(tb, 99):.2f} ms; "
+        f"max A {1e3 * ta.max():.1f} ms, B {1e3 * tb.max():.1f} ms"
     )
     return 0
 

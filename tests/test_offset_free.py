@@ -657,3 +657,41 @@ def test_a_controller_without_evaluated_at_is_wrapped_and_the_filter_evaluates_i
     plain = OffsetFreeMPC(NLMPC(MODEL), controlled=(0, 1))
     assert not hasattr(duck.controller, "evaluated_at")
     _same_closed_loop(duck, plain, 20)
+
+
+def test_setpoints_beyond_a_fold_of_the_networks_steady_states_get_the_closest_steady_state() -> None:
+    """The rig's network with the disturbance estimate of its offset-free loop near t = 6250 s.
+
+    No steady state meets (0.5, 0.75) m; the closest is where the steady-state map folds
+    (``C (I - A)^{-1} B`` singular), which the sequential linear-quadratic steps do not reach
+    (their answer jumps between two points).  The target is then SLSQP's: an exact steady
+    state in the bounds, as close as the reduced problem over the inputs solved by
+    Nelder-Mead (an independent oracle: the model's steady state of each input, by Newton).
+    """
+    from scipy.optimize import minimize
+
+    from convexmpc.study.registry import SETPOINT_LEVELS, prediction_model
+    from convexmpc.targets.setpoint import _closest_steady_state_slp
+    from convexmpc.targets.steady import box_of, steady_state_of
+
+    net = prediction_model("nnmpc", "rig")
+    C = Controlled.of(SETPOINT_LEVELS, 4)
+    r = np.array([0.5, 0.75])
+    d = np.array([-2.08992984e-04, -5.25527501e-04, 5.60531160e-04, -9.18755509e-05])
+    guess = (np.array([0.5, 0.75, 0.30531266, 1.20009743]), np.array([2.20105452, 1.36129702]))
+    lo, hi = box_of(net)
+    assert _closest_steady_state_slp(net, C, r, d, guess, lo, hi) is None  # the case the SLSQP stage is for
+    xs, us, exact = _steady_target(net, C, r, d, guess)
+    assert not exact
+    assert within_bounds(net, xs, us)
+    np.testing.assert_allclose(net.step(xs, us) + d, xs, rtol=0, atol=1e-10)  # a steady state, not nearly one
+
+    def distance(u: np.ndarray) -> float:
+        x = steady_state_of(net, np.clip(u, lo[4:], hi[4:]), xs, d)
+        return np.inf if x is None or not within_bounds(net, x, u) else 0.5 * float(((x[:2] - r) ** 2).sum())
+
+    j = 0.5 * float(((xs[:2] - r) ** 2).sum())
+    oracle = minimize(distance, us + 0.01, method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-18, "maxiter": 4000})
+    assert j > 1e-7  # not reachable: a real compromise
+    assert j <= oracle.fun * (1 + 1e-6) + 1e-15, (j, oracle.fun)
+    np.testing.assert_allclose(us, oracle.x, atol=2e-4)

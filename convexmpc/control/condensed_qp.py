@@ -97,7 +97,6 @@ class CondensedResult(QPResult):
             iterations=iterations,
             solve_time=solve_time,
             polished=status == "solved",
-            refined=False,
         )
 
     def _get(self, name: str) -> Any:

@@ -16,13 +16,14 @@ of what changed.  A controller writes the numbers of a step through its methods
 
 then :meth:`~SparseMPCQP.flush` sends what changed to OSQP (vectors first, then matrix
 values: one refactorisation), :meth:`~SparseMPCQP.warm_start` sets the start of the next
-solve, and :meth:`~SparseMPCQP.solve` solves (refined by Clarabel when OSQP gives no
-polished solution, see :class:`~convexmpc.qp.osqp_backend.OSQPSettings`).
+solve, and :meth:`~SparseMPCQP.solve` solves (refined by the exact path,
+:func:`~convexmpc.qp.refine.solve_exact`, when OSQP gives no polished solution, see
+:class:`~convexmpc.qp.osqp_backend.OSQPSettings`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -31,10 +32,11 @@ from scipy.linalg.lapack import dpotrf
 
 from convexmpc.control.problem import MPCProblem, References
 from convexmpc.qp.osqp_backend import OSQPBackend, OSQPSettings
-from convexmpc.qp.refine import polish_active_set, solve_clarabel
+from convexmpc.qp.refine import solve_exact
 from convexmpc.qp.result import QPResult
 from convexmpc.qp.scaling import Backend, ScaledBackend
 from convexmpc.qp.sparse import SparseLayout
+from convexmpc.validation import is_finite
 
 __all__ = ["Multipliers", "QPData", "SparseMPCQP"]
 
@@ -508,22 +510,10 @@ class SparseMPCQP:
         if res.solved and not self.settings.polishing:  # ADMM to eps asked for: accurate as requested
             return res
         data = self.data()
-        ref = solve_clarabel(data.P, data.q, data.A, data.l, data.u)
-        if ref.status == "solved" and np.isfinite(ref.x).all():
-            polished = polish_active_set(data.P, data.q, data.A, data.l, data.u, ref.x, ref.y)
-            xs, ys = polished if polished is not None else (ref.x, ref.y)
-            self._backend.warm_start(xs, ys)
-            obj = float(0.5 * xs @ ((data.P + sp.triu(data.P, 1).T) @ xs) + data.q @ xs)
-            return QPResult(
-                x=xs,
-                y=ys,
-                status="solved",
-                iterations=res.iterations + ref.iterations,
-                solve_time=res.solve_time + ref.solve_time,
-                objective=obj,
-                polished=polished is not None,
-                refined=True,
-            )
+        ref = solve_exact(data.P, data.q, data.A, data.l, data.u)
+        if ref.solved and ref.refined and is_finite(ref.x):
+            self._backend.warm_start(ref.x, ref.y)
+            return replace(ref, iterations=res.iterations + ref.iterations, solve_time=res.solve_time + ref.solve_time)
         # both failed: report OSQP's status (infeasible, ...) with the refinement's if more telling
         return res if res.status != "solved" else ref
 

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
+from convexmpc.qp.refine import DENSE_EXACT_VARIABLES
 from convexmpc.qp.result import QPResult
 from convexmpc.validation import check_positive_int, is_finite
 
@@ -35,7 +36,9 @@ __all__ = [
     "LARGE_QP_EPS",
     "LARGE_QP_REFINE_ITER",
     "LARGE_QP_VARIABLES",
+    "MAX_ITER",
     "SMALL_QP_EPS",
+    "SMALL_QP_MAX_ITER",
     "SMALL_QP_REFINE_ITER",
     "OSQPBackend",
     "OSQPSettings",
@@ -53,6 +56,11 @@ LARGE_QP_VARIABLES = 1000
 SMALL_QP_REFINE_ITER = 10
 #: The default refinement steps of a polished solution above :data:`LARGE_QP_VARIABLES` variables (OSQP's own default).
 LARGE_QP_REFINE_ITER = 3
+#: The default ADMM iteration limit.
+MAX_ITER = 4000
+#: The default ADMM iteration limit of a QP that the exact path solves densely (``refine`` on, at most
+#: :data:`~convexmpc.qp.refine.DENSE_EXACT_VARIABLES` variables).
+SMALL_QP_MAX_ITER = 1000
 
 
 @dataclass(frozen=True)
@@ -82,15 +90,26 @@ class OSQPSettings:
     for bit (``benchmarks/README.md``); on small QPs it saves nothing, so they keep 1e-6.  Given
     values are used at every size.
 
-    ``refine`` (not an OSQP setting) re-solves the QP with Clarabel when OSQP does not
-    end with a polished solution (iteration limit, numerical trouble, failed polishing),
-    so the plan is exact to ~1e-9 whatever ADMM did; OSQP is then warm-started from that
-    solution.  Set it False to measure OSQP alone.
+    ``refine`` (not an OSQP setting) solves the QP again by the exact path
+    (:func:`convexmpc.qp.refine.solve_exact`: DAQP on the dense matrices of a small QP,
+    else Clarabel and an active-set polish) when OSQP does not end with a polished
+    solution (iteration limit, numerical trouble, failed polishing), so the plan is exact
+    to ~1e-9 whatever ADMM did; OSQP is then warm-started from that solution.  Set it False
+    to measure OSQP alone.
+
+    ``max_iter`` left at None is :data:`MAX_ITER` (4,000), or :data:`SMALL_QP_MAX_ITER`
+    (1,000) with ``refine`` on for a QP the exact path solves densely (at most
+    :data:`~convexmpc.qp.refine.DENSE_EXACT_VARIABLES` variables): there DAQP's answer
+    costs about as much as 150 ADMM iterations, and an ADMM that has not converged in 1,000
+    from a warm start is one that stalls.  On NN-MPC's offset-free loop on the rig (2,400
+    steps, paired with 4,000) the largest step fell from 85 to 38 ms and the mean by 9 %,
+    the inputs within 3e-10 m³/h (``benchmarks/README.md``).  A given value holds at every
+    size.
     """
 
     eps_abs: float | None = None
     eps_rel: float | None = None
-    max_iter: int = 4000
+    max_iter: int | None = None
     polishing: bool = True
     polish_refine_iter: int | None = None
     adaptive_rho: bool = True
@@ -114,7 +133,9 @@ class OSQPSettings:
             refine = self.polish_refine_iter
             refine = check_positive_int("polish_refine_iter", refine, minimum=0, expected="None (by the QP's size) or ")
             object.__setattr__(self, "polish_refine_iter", refine)
-        object.__setattr__(self, "max_iter", check_positive_int("max_iter", self.max_iter))
+        if self.max_iter is not None:
+            cap = check_positive_int("max_iter", self.max_iter, expected="None (by the QP's size) or ")
+            object.__setattr__(self, "max_iter", cap)
         for name in ("check_termination", "scaling"):
             object.__setattr__(self, name, check_positive_int(name, getattr(self, name), minimum=0))
         if self.time_limit is not None and not self.time_limit > 0:
@@ -125,15 +146,17 @@ class OSQPSettings:
             )
 
     def for_size(self, n: int) -> OSQPSettings:
-        """These settings for a QP of ``n`` variables: tolerances and refinement steps left at None resolved (see the class)."""
+        """These settings for a QP of ``n`` variables: the fields left at None resolved (see the class)."""
         large = n > LARGE_QP_VARIABLES
         eps = LARGE_QP_EPS if large and self.polishing else SMALL_QP_EPS
         refine = LARGE_QP_REFINE_ITER if large else SMALL_QP_REFINE_ITER
+        cap = SMALL_QP_MAX_ITER if self.refine and n <= DENSE_EXACT_VARIABLES else MAX_ITER
         return replace(
             self,
             eps_abs=eps if self.eps_abs is None else self.eps_abs,
             eps_rel=eps if self.eps_rel is None else self.eps_rel,
             polish_refine_iter=refine if self.polish_refine_iter is None else self.polish_refine_iter,
+            max_iter=cap if self.max_iter is None else self.max_iter,
         )
 
     def to_osqp(self, n: int | None = None) -> dict[str, object]:

@@ -1,31 +1,56 @@
-"""Clarabel backend: an interior-point solve of an OSQP-form QP, for exact refinement.
+"""The exact path: a QP that OSQP did not finish, solved once more to its exact solution.
 
 The controllers use OSQP for speed.  When OSQP does not return a polished solution
 (iteration limit, numerical trouble, or a converged ADMM point whose polishing failed —
 for this weakly input-weighted problem that can leave 1e-4 in the inputs), the same QP is
-solved once more here, to tight tolerances, and that solution is used (and warm-starts
-OSQP on the next step).  In the paper's closed loop this never happens; it exists so
-that a controller's answer does not depend on ADMM's luck on a hard instance.
+solved again by :func:`solve_exact`, and that solution is used (and warm-starts OSQP on the
+next step):
+
+- a small QP (at most :data:`DENSE_EXACT_VARIABLES` variables) by DAQP's dual active-set
+  method on its dense matrices (:func:`solve_dense`), whose answer is kept only if it meets
+  the QP's optimality conditions (:func:`kkt_residuals`);
+- otherwise, or where DAQP's answer fails that check, by Clarabel's interior point to tight
+  tolerances (:func:`solve_clarabel`), then an active-set polish of its solution
+  (:func:`polish_active_set`).
+
+In the paper's closed loop this never happens; it exists so that a controller's answer does
+not depend on ADMM's luck on a hard instance.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
+from typing import Any
 
 import clarabel
+import daqp
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from convexmpc.qp.checks import INVALID_DATA, qp_data_problem
+from convexmpc.qp.daqp_backend import daqp_status
 from convexmpc.qp.result import QPResult
+from convexmpc.validation import is_finite
 
-__all__ = ["polish_active_set", "solve_clarabel"]
+__all__ = ["DENSE_EXACT_VARIABLES", "kkt_residuals", "polish_active_set", "solve_clarabel", "solve_dense", "solve_exact"]
 
 FloatArray = NDArray[np.float64]
 
 _INF = 1e19
+
+#: Largest QP (number of variables) :func:`solve_exact` gives to DAQP on dense matrices first.
+#: DAQP solves the MPC QPs of this size (54 variables, 98 rows: NN-MPC on the tank) in about
+#: 0.3 ms, where Clarabel and the polish take 5 ms; its dense factorisations grow as n^3.
+DENSE_EXACT_VARIABLES = 200
+
+#: Tolerance of :func:`kkt_residuals` for accepting DAQP's answer (relative to the data's scale).
+DENSE_KKT_TOL = 1e-9
+
+#: DAQP's constraint sense flag of an equality row (active and immutable).
+_DAQP_EQUALITY = 5
 
 #: Regularisation of the equilibrated polished KKT system (whose entries are at most about 1).
 POLISH_DELTA = 1e-10
@@ -196,6 +221,150 @@ def polish_active_set(
     if not (feas and signs):
         return None
     return xp, yp
+
+
+def kkt_residuals(
+    P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray, x: FloatArray, y: FloatArray
+) -> tuple[float, float, float]:
+    """How far ``(x, y)`` is from meeting the optimality conditions of the OSQP-form QP.
+
+    Returns
+    -------
+    primal, dual, complementarity
+        The largest bound violation of ``A x`` (``max(A x - u, l - A x, 0)``); the largest
+        entry of ``P x + q + A^T y`` (``P`` upper-triangular or full); the largest distance
+        of ``A x`` from the bound its multiplier says is active (``u`` where ``y > 0``, ``l``
+        where ``y < 0``).  All three are zero, to rounding, at the solution.
+    """
+    return _residuals(_symmetric(P), q, A, l, u, x, y)
+
+
+def _residuals(
+    full: Any, q: FloatArray, A: Any, l: FloatArray, u: FloatArray, x: FloatArray, y: FloatArray
+) -> tuple[float, float, float]:
+    """:func:`kkt_residuals` with the full symmetric cost ``full`` (sparse or dense, as ``A``)."""
+    r = A @ x
+    primal = float(max(0.0, np.max(r - u, initial=0.0), np.max(l - r, initial=0.0)))
+    dual = float(np.abs(full @ x + q + A.T @ y).max(initial=0.0))
+    gap = np.where(y > 0, u - r, np.where(y < 0, r - l, 0.0))
+    comp = float(np.abs(gap).max(initial=0.0))
+    return primal, dual, comp
+
+
+def solve_dense(
+    P: sp.csc_matrix,
+    q: FloatArray,
+    A: sp.csc_matrix,
+    l: FloatArray,
+    u: FloatArray,
+    *,
+    tol: float = DENSE_KKT_TOL,
+) -> QPResult:
+    r"""Solve ``min 1/2 z'Pz + q'z  s.t.  l <= A z <= u`` with DAQP on dense matrices, checked.
+
+    DAQP's dual active-set method returns the solution of the KKT system of its final
+    working set: exact to rounding, not to a tolerance (a singular ``P`` it regularises,
+    which the check below then judges).  Rows with ``l == u`` are held as equalities.
+    The answer is ``"solved"`` (and ``polished``) only if :func:`kkt_residuals` are within
+    ``tol`` times the data's scale (``max(1, |q|, |P|, |A|, finite |l|, |u|)``); an optimum
+    that fails the check is ``"solved inaccurate"``.
+
+    Returns
+    -------
+    QPResult
+        Primal ``x``, dual ``y`` in OSQP's sign convention; for invalid data (NaN, ``l > u``)
+        status ``"invalid data: ..."`` without calling DAQP.
+    """
+    t0 = time.perf_counter()
+    m, n = A.shape
+    nan = float("nan")
+    problem = qp_data_problem(sp.csc_matrix(P).data, np.asarray(q, dtype=np.float64), sp.csc_matrix(A).data, l, u)
+    if problem is not None:
+        return QPResult(np.full(n, nan), np.full(m, nan), f"{INVALID_DATA}: {problem}", 0, 0.0, nan)
+    upper = np.triu(P.toarray())
+    H = upper + np.triu(upper, 1).T
+    f = np.array(q, dtype=np.float64)
+    Ad = A.toarray()
+    lo = np.where(l <= -_INF, -np.inf, l)
+    hi = np.where(u >= _INF, np.inf, u)
+    sense = np.zeros(n + m, dtype=np.int32)
+    sense[n:][np.isclose(l, u, rtol=0.0, atol=1e-14) & np.isfinite(lo)] = _DAQP_EQUALITY
+    bu = np.ascontiguousarray(np.concatenate([np.full(n, np.inf), hi]))
+    bl = np.ascontiguousarray(np.concatenate([np.full(n, -np.inf), lo]))
+    x, _fval, flag, info = daqp.solve(H, f, Ad, bu, bl, sense)
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(info["lam"], dtype=np.float64)[n:].copy()
+    iterations = int(info["iterations"])
+    if int(flag) not in (1, 2) or not (is_finite(x) and is_finite(y)):
+        return QPResult(np.full(n, nan), np.full(m, nan), daqp_status(int(flag)), iterations, time.perf_counter() - t0, nan)
+    scale = max(
+        1.0,
+        float(np.abs(f).max(initial=0.0)),
+        float(np.abs(H).max(initial=0.0)),
+        float(np.abs(Ad).max(initial=0.0)),
+        float(np.abs(lo[np.isfinite(lo)]).max(initial=0.0)),
+        float(np.abs(hi[np.isfinite(hi)]).max(initial=0.0)),
+    )
+    exact = max(_residuals(H, f, Ad, l, u, x, y)) <= tol * scale
+    return QPResult(
+        x=x,
+        y=y,
+        status="solved" if exact else "solved inaccurate",
+        iterations=iterations,
+        solve_time=time.perf_counter() - t0,
+        objective=float(0.5 * x @ (H @ x) + f @ x),
+        polished=exact,
+    )
+
+
+def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray) -> QPResult:
+    """The exact solution of the OSQP-form QP (the module docstring's path).
+
+    DAQP on the dense matrices when the QP has at most :data:`DENSE_EXACT_VARIABLES`
+    variables and its answer passes its check (:func:`solve_dense`); otherwise Clarabel
+    (:func:`solve_clarabel`) and the active-set polish of its solution
+    (:func:`polish_active_set`).
+
+    Returns
+    -------
+    QPResult
+        ``refined_by`` names the solver whose answer it is (``"daqp"`` or ``"clarabel"``);
+        ``polished`` is True for an active-set-exact solution; ``iterations`` and
+        ``solve_time`` count every solver tried.  Where no solver succeeds, Clarabel's result
+        (its status says why: infeasible, invalid data, ...).
+    """
+    tried_iterations, tried_time = 0, 0.0
+    if A.shape[1] <= DENSE_EXACT_VARIABLES:
+        dense = solve_dense(P, q, A, l, u)
+        if dense.exact:
+            return replace(dense, refined_by="daqp")
+        if dense.status.startswith(INVALID_DATA):
+            return dense
+        tried_iterations, tried_time = dense.iterations, dense.solve_time
+    ref = solve_clarabel(P, q, A, l, u)
+    iterations, solve_time = tried_iterations + ref.iterations, tried_time + ref.solve_time
+    if ref.status != "solved" or not is_finite(ref.x):
+        return replace(ref, iterations=iterations, solve_time=solve_time)
+    t0 = time.perf_counter()
+    polished = polish_active_set(P, q, A, l, u, ref.x, ref.y)
+    xs, ys = polished if polished is not None else (ref.x, ref.y)
+    obj = float(0.5 * xs @ (_symmetric(P) @ xs) + q @ xs)
+    return QPResult(
+        x=xs,
+        y=ys,
+        status="solved",
+        iterations=iterations,
+        solve_time=solve_time + time.perf_counter() - t0,
+        objective=obj,
+        polished=polished is not None,
+        refined_by="clarabel",
+    )
+
+
+def _symmetric(P: sp.spmatrix) -> sp.csc_matrix:
+    """The full symmetric matrix of a cost given upper-triangular (OSQP's form) or full."""
+    upper = sp.triu(P, format="csc")
+    return sp.csc_matrix(upper + sp.triu(upper, 1).T)
 
 
 def _equilibration(K: sp.csc_matrix) -> FloatArray:

@@ -28,12 +28,19 @@ class QPResult:
     solve_time: float
     objective: float
     polished: bool = False
-    refined: bool = False
+    #: the solver of the exact path that gave this answer where OSQP did not finish
+    #: (``"daqp"`` or ``"clarabel"``, :func:`convexmpc.qp.refine.solve_exact`), else None
+    refined_by: str | None = None
+
+    @property
+    def refined(self) -> bool:
+        """True if the answer is the exact path's (:attr:`refined_by`), not the first solver's."""
+        return self.refined_by is not None
 
     @property
     def description(self) -> str:
-        """Status string, noting a Clarabel refinement."""
-        return f"{self.status} (refined by clarabel)" if self.refined else self.status
+        """Status string, noting a refinement and by which solver."""
+        return f"{self.status} (refined by {self.refined_by})" if self.refined_by is not None else self.status
 
     @property
     def exact(self) -> bool:

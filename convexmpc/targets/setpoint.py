@@ -205,7 +205,7 @@ def steady_target(
     tie: tuple[FloatArray, FloatArray] | None = None,
     memo: LastEvaluation | None = None,
 ) -> tuple[FloatArray, FloatArray, bool]:
-    """Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``C x_s = r``, within bounds.
+    r"""Target ``(x_s, u_s)`` with ``x_s = f(x_s, u_s) + d`` and ``C x_s = r``, within bounds.
 
     With as many controlled variables as inputs, Newton's method on the set-point equations
     (:func:`setpoint_system`: on the free states and the inputs when ``C`` selects states),
@@ -213,9 +213,19 @@ def steady_target(
     ``step_tol`` (the residual after it is then of the order of the step squared, so no
     further evaluation of ``f`` is spent to confirm it: from the previous step's target, one
     evaluation usually suffices).  If it fails, is not square, or the result leaves the
-    bounds, the steady state in the bounds with ``C x`` closest to the set-points is computed
-    by sequential quadratic programming (:func:`_closest_steady_state_slp`).  Only if that
-    fails, the bounded least-squares problem ``min 1e4 |f(x, u) + d - x|^2 + |C x - r|^2`` over
+    bounds, the steady state in the bounds with ``C x`` closest to the set-points,
+
+    .. math::
+
+        \min_{x, u}\; \tfrac12 (C x - r)^T W (C x - r) \quad\text{s.t.}\;
+        x = f(x, u) + d,\; x_{\min} \le x \le x_{\max},\; u_{\min} \le u \le u_{\max},
+
+    is computed by sequential linear-quadratic steps on the steady-state map
+    (:func:`_closest_steady_state_slp`), and where those do not settle, by SLSQP on
+    ``(x, u)`` (:func:`_closest_steady_state_nlp`): the case of set-points beyond a fold of
+    the model's steady-state map, whose closest steady state is where ``C (I - A)^{-1} B``
+    is singular and the linearised problem's answer jumps between iterates.  Only if both
+    fail, the bounded least-squares problem ``min 1e4 |f(x, u) + d - x|^2 + |C x - r|^2`` over
     the box gives a target that is nearly a steady state.  ``weight`` (``W`` of
     ``|C x - r|_W^2``) and ``tie`` are those of :func:`affine_setpoint_target`.  ``memo``
     (a :class:`LastEvaluation` kept by the caller) holds Newton's last evaluation, so a call
@@ -238,6 +248,8 @@ def steady_target(
         return x, u, True
     lo, hi = box_of(model)
     closest = _closest_steady_state_slp(model, controlled, r, dv, guess, lo, hi, weight=weight, tie=tie)
+    if closest is None:
+        closest = _closest_steady_state_nlp(model, controlled, r, dv, guess, lo, hi, weight=weight, tie=tie)
     if closest is not None:
         return closest[0], closest[1], meets(controlled.matrix @ closest[0], r)
     # bounded least squares: nearly steady, the set-points as close as the bounds allow
@@ -360,3 +372,90 @@ def _closest_steady_state_slp(
             z = np.clip(z, lo, hi)  # an active bound met to rounding
             return z[:nx], z[nx:]
     return None
+
+
+def _closest_steady_state_nlp(
+    model: Model,
+    controlled: Controlled,
+    r: FloatArray,
+    d: FloatArray,
+    start: tuple[FloatArray, FloatArray],
+    lo: FloatArray,
+    hi: FloatArray,
+    *,
+    weight: FloatArray | None = None,
+    tie: tuple[FloatArray, FloatArray] | None = None,
+    max_iter: int = 100,
+) -> tuple[FloatArray, FloatArray] | None:
+    r"""The steady state in the bounds with ``C x`` closest to ``r``, by SLSQP on ``(x, u)``.
+
+    The problem of :func:`steady_target`, with the model's own Jacobians for the equality
+    constraints ``f(x, u) + d - x = 0`` (one evaluation per point), from ``start`` clipped
+    into the bounds; ``tie = (u_t, R)`` adds :math:`\epsilon |u - u_t|_R^2` as
+    :func:`~convexmpc.targets.steady.closest_on_map` does.  SLSQP's answer is then made an
+    exact steady state of its input (:func:`steady_state_of`) and checked against the
+    bounds.  None if SLSQP does not converge, the model cannot be evaluated on the way, or
+    the result is not a steady state in the bounds.
+    """
+    nx = int(model.nx)
+    C = controlled.matrix
+    W = np.eye(controlled.size) if weight is None else np.asarray(weight, dtype=np.float64)
+    z0 = np.clip(np.concatenate([np.asarray(start[0], dtype=np.float64), np.asarray(start[1], dtype=np.float64)]), lo, hi)
+    eye = np.eye(nx)
+    if tie is not None:
+        u_t, R = np.asarray(tie[0], dtype=np.float64), np.asarray(tie[1], dtype=np.float64)
+        eps = 1e-9 * max(1.0, float(np.abs(W).max())) / max(float(np.abs(R).max()), 1e-300)
+    last: list[Any] = [b"", None]
+
+    def evaluate(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        key = z.tobytes()
+        if last[0] != key:
+            f, A, B = step_and_jacobians(model, z[:nx], z[nx:])
+            last[0], last[1] = key, (np.array(f, dtype=np.float64), np.array(A, dtype=np.float64), np.array(B))
+        return last[1]  # type: ignore[no-any-return]
+
+    def cost(z: FloatArray) -> float:
+        e = C @ z[:nx] - r
+        val = 0.5 * float(e @ W @ e)
+        if tie is not None:
+            du = z[nx:] - u_t
+            val += eps * float(du @ R @ du)
+        return val
+
+    def gradient(z: FloatArray) -> FloatArray:
+        g = np.zeros(z.size)
+        g[:nx] = C.T @ (W @ (C @ z[:nx] - r))
+        if tie is not None:
+            g[nx:] = 2.0 * eps * (R @ (z[nx:] - u_t))
+        return g
+
+    def defect(z: FloatArray) -> FloatArray:
+        return evaluate(z)[0] + d - z[:nx]
+
+    def defect_jacobian(z: FloatArray) -> FloatArray:
+        _, A, B = evaluate(z)
+        return np.hstack([A - eye, B])
+
+    try:
+        with np.errstate(all="ignore"):
+            sol = scipy.optimize.minimize(
+                cost,
+                z0,
+                jac=gradient,
+                bounds=scipy.optimize.Bounds(lo, hi),
+                constraints=[{"type": "eq", "fun": defect, "jac": defect_jacobian}],
+                method="SLSQP",
+                options={"ftol": 1e-16, "maxiter": max_iter},
+            )
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return None
+    if not sol.success or not is_finite(sol.x):
+        return None
+    u = np.clip(sol.x[nx:], lo[nx:], hi[nx:])
+    x = steady_state_of(model, u, sol.x[:nx], d)
+    if x is None:
+        return None
+    t = 1e-9 * (1.0 + np.abs(x))
+    if (x < lo[:nx] - t).any() or (x > hi[:nx] + t).any():
+        return None
+    return np.clip(x, lo[:nx], hi[:nx]), u
