@@ -100,7 +100,7 @@ class OSQPSettings:
     ``max_iter`` left at None is :data:`MAX_ITER` (4,000), or :data:`SMALL_QP_MAX_ITER`
     (1,000) with ``refine`` on for a QP the exact path solves densely (at most
     :data:`~convexmpc.qp.refine.DENSE_EXACT_VARIABLES` variables): there DAQP's answer
-    costs about as much as 150 ADMM iterations, and an ADMM that has not converged in 1,000
+    costs about as much as 200 ADMM iterations, and an ADMM that has not converged in 1,000
     from a warm start is one that stalls.  On NN-MPC's offset-free loop on the rig (2,400
     steps, paired with 4,000) the largest step fell from 85 to 38 ms and the mean by 9 %,
     the inputs within 3e-10 m³/h (``benchmarks/README.md``).  A given value holds at every

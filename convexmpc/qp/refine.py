@@ -42,8 +42,9 @@ FloatArray = NDArray[np.float64]
 _INF = 1e19
 
 #: Largest QP (number of variables) :func:`solve_exact` gives to DAQP on dense matrices first.
-#: DAQP solves the MPC QPs of this size (54 variables, 98 rows: NN-MPC on the tank) in about
-#: 0.3 ms, where Clarabel and the polish take 5 ms; its dense factorisations grow as n^3.
+#: The tank's MPC QP (54 variables, 98 rows) takes 0.6-0.8 ms this way, its checks included
+#: (DAQP itself 0.2-0.4 ms), where Clarabel and the polish take about 5 ms; dense factorisations
+#: grow as n^3.
 DENSE_EXACT_VARIABLES = 200
 
 #: Tolerance of :func:`kkt_residuals` for accepting DAQP's answer (relative to the data's scale).
