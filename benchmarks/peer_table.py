@@ -43,6 +43,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,7 @@ def _osqp_bare(plant: QuadrupleTank) -> Step:
     ctrl = LMPC(plant)
     qp = ctrl.qp
     data = qp.data()
-    s = ctrl.settings.for_size(ctrl.qp.layout.n)
+    s = replace(ctrl.settings, refine=False).for_size(ctrl.qp.layout.n)  # bare OSQP: no exact path, ADMM's full limit
     solver = osqp.OSQP()
     solver.setup(
         data.P, data.q, data.A, data.l, data.u,

@@ -45,6 +45,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -210,7 +211,7 @@ def _bare(kind: str) -> Callable[..., Any]:
             lo = np.concatenate([lo[keep], np.zeros(N)])
             hi = np.concatenate([hi[keep], np.full(N, np.inf)])
             A = A_new
-        st = ctrl.settings.for_size(P.shape[0])
+        st = replace(ctrl.settings, refine=False).for_size(P.shape[0])  # bare OSQP: no exact path, ADMM's full limit
         opts = st.to_osqp(P.shape[0])
         solver = osqp.OSQP()
         solver.setup(P, q, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30), **opts)

@@ -6,6 +6,8 @@ then ``python benchmarks/summarize.py bench.json``.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 from conftest import Recorded, run_cyclic
 
@@ -34,7 +36,7 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
     lin = ctrl.linear_model
     P = ctrl.terminal_weight
     ocp = CvxpyMPC(ctrl.problem)
-    s = ctrl.settings.for_size(ctrl.qp.layout.n)
+    s = replace(ctrl.settings, refine=False).for_size(ctrl.qp.layout.n)  # bare OSQP: no exact path, ADMM's full limit
     opts = {
         "eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "polish_refine_iter": s.polish_refine_iter,
         "max_iter": s.max_iter, "warm_start": True,

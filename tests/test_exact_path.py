@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from convexmpc import NLMPC, OSQPSettings
+from convexmpc import LMPC, NLMPC, OSQPSettings
 from convexmpc.qp.checks import INVALID_DATA
 from convexmpc.qp.osqp_backend import MAX_ITER, SMALL_QP_MAX_ITER
 from convexmpc.qp.refine import (
@@ -169,3 +169,69 @@ def test_a_controller_whose_admm_stops_at_once_gets_the_exact_plan() -> None:
         assert b.qp_status.endswith("(refined by daqp)")
         np.testing.assert_allclose(b.u, a.u, atol=1e-9)
         x = model.step(x, a.u)
+
+
+def test_a_nearly_active_row_is_met_to_the_exact_tolerance() -> None:
+    """The tank's LMPC QP with an inactive upper bound moved to 5e-7 below its value at the optimum.
+
+    DAQP's own default primal tolerance (1e-6) would accept the old point; the exact path's
+    answer must meet the moved bound to 1e-9 (relative to the row), whichever solver gave it.
+    """
+    model = QuadrupleTank()
+    ctrl = LMPC(model, 5)
+    xr, ur = model.steady_state(0.5, 0.75)
+    ctrl.step(np.array([0.6, 0.6, 0.6, 0.6]), xr, ur)
+    d = ctrl.qp.data()
+    x_ref, y_ref = _reference(d.P, d.q, d.A, d.l, d.u)
+    r = d.A @ x_ref
+    slack = np.where(np.isfinite(d.u) & (d.u < 1e19), d.u - r, -1.0)
+    free = np.flatnonzero((slack > 1e-3) & (np.abs(y_ref) < 1e-12) & ~np.isclose(d.l, d.u))
+    assert free.size
+    u = d.u.copy()
+    u[free[0]] = r[free[0]] - 5e-7
+    res = solve_exact(d.P, d.q, d.A, d.l, u)
+    assert res.exact
+    row = max(1.0, abs(u[free[0]]))
+    primal, _, comp = kkt_residuals(d.P, d.q, d.A, d.l, u, res.x, res.y)
+    assert primal <= 1e-9 * row and comp <= 1e-9 * row
+
+
+class _TiedSteadyStates:
+    """``x0+ = 0.5 x0 + 0.5 tanh(u0 + u1)``, ``x1+ = 0.5 x1 + 0.5 u1``: the steady ``x0`` depends on ``u0 + u1`` only."""
+
+    nx, nu, dt = 2, 2, 1.0
+    x_min, x_max = np.full(2, -5.0), np.full(2, 5.0)
+    u_min, u_max = np.full(2, -3.0), np.full(2, 3.0)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x, u = np.asarray(x), np.asarray(u)
+        return np.stack([0.5 * x[..., 0] + 0.5 * np.tanh(u[..., 0] + u[..., 1]), 0.5 * x[..., 1] + 0.5 * u[..., 1]], axis=-1)
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = 0.5 / np.cosh(np.asarray(u)[..., 0] + np.asarray(u)[..., 1]) ** 2
+        A = np.broadcast_to(np.diag([0.5, 0.5]), (*np.shape(x)[:-1], 2, 2)).copy()
+        B = np.zeros((*np.shape(x)[:-1], 2, 2))
+        B[..., 0, 0] = s
+        B[..., 0, 1] = s
+        B[..., 1, 1] = 0.5
+        return A, B
+
+
+def test_the_slsqp_stage_breaks_ties_toward_the_given_input() -> None:
+    """One controlled variable, two inputs: among the steady states with x0 = 0.5 the one nearest u_t."""
+    from convexmpc.targets.setpoint import _closest_steady_state_nlp
+    from convexmpc.targets.steady import Controlled, box_of
+
+    model = _TiedSteadyStates()
+    lo, hi = box_of(model)
+    u_t = np.array([0.5, 3.0])
+    got = _closest_steady_state_nlp(
+        model, Controlled.of([0], 2), np.array([0.5]), np.zeros(2), (np.zeros(2), np.zeros(2)), lo, hi, tie=(u_t, np.eye(2))
+    )
+    assert got is not None
+    x, u = got
+    c = np.arctanh(0.5)  # u0 + u1 of every steady state with x0 = 0.5
+    expected = u_t - 0.5 * (u_t.sum() - c)  # the projection of u_t on that line (inside the bounds)
+    np.testing.assert_allclose(u, expected, atol=1e-7)
+    np.testing.assert_allclose(x, [0.5, expected[1]], atol=1e-7)
+    np.testing.assert_allclose(model.step(x, u), x, atol=1e-10)

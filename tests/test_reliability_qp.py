@@ -177,11 +177,19 @@ def test_polishing_a_badly_scaled_mpc_qp(weight: float) -> None:
     np.testing.assert_allclose(x, ref.x, atol=1e-7 * (1 + np.abs(ref.x).max()))
 
 
-def test_lmpc_on_a_degenerate_problem_prints_nothing(capfd: pytest.CaptureFixture[str]) -> None:
-    # every feature of the problem description at once: OSQP stops at its iteration limit, Clarabel
-    # refines and the active-set polish of its solution meets redundant active rows
+@pytest.mark.parametrize("dense", [True, False])
+def test_lmpc_on_a_degenerate_problem_prints_nothing(
+    dense: bool, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # every feature of the problem description at once: OSQP stops at its iteration limit, the exact
+    # path solves the QP (DAQP on the dense matrices; with dense=False Clarabel, whose active-set
+    # polish then meets redundant active rows)
     from test_general_problem import CASES, _check_against_oracle, _make
 
+    import convexmpc.qp.refine as refine
+
+    if not dense:
+        monkeypatch.setattr(refine, "DENSE_EXACT_VARIABLES", 0)
     model, options, x0, yr, ur = CASES["everything"]
     ctrl = _make(LMPC, model, options)
     lin = ctrl.linear_model
@@ -189,6 +197,6 @@ def test_lmpc_on_a_degenerate_problem_prints_nothing(capfd: pytest.CaptureFixtur
     for _ in range(2):
         sol = ctrl.step(x, yr, ur)
         _check_against_oracle(ctrl, sol, x, lin.A, lin.B, lin.c)
-        assert ctrl._last.refined and ctrl._last.polished  # OSQP's limit, Clarabel, then the exact polish
+        assert ctrl._last.polished and ctrl._last.refined_by == ("daqp" if dense else "clarabel")
         x = model.step(x, sol.u)
     _quiet(capfd)

@@ -27,11 +27,11 @@ from numpy.typing import NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
-from convexmpc.qp.refine import DENSE_EXACT_VARIABLES
 from convexmpc.qp.result import QPResult
 from convexmpc.validation import check_positive_int, is_finite
 
 __all__ = [
+    "DENSE_EXACT_VARIABLES",
     "INVALID_DATA",
     "LARGE_QP_EPS",
     "LARGE_QP_REFINE_ITER",
@@ -56,10 +56,15 @@ LARGE_QP_VARIABLES = 1000
 SMALL_QP_REFINE_ITER = 10
 #: The default refinement steps of a polished solution above :data:`LARGE_QP_VARIABLES` variables (OSQP's own default).
 LARGE_QP_REFINE_ITER = 3
+#: Largest QP (number of variables) whose exact path (:func:`convexmpc.qp.refine.solve_exact`)
+#: tries DAQP on the dense matrices first.  The tank's MPC QP (54 variables, 98 rows) takes
+#: 0.6-0.8 ms this way, its checks included (DAQP itself 0.2-0.4 ms), where Clarabel and the
+#: polish take about 5 ms; dense factorisations grow as n^3.
+DENSE_EXACT_VARIABLES = 200
 #: The default ADMM iteration limit.
 MAX_ITER = 4000
 #: The default ADMM iteration limit of a QP that the exact path solves densely (``refine`` on, at most
-#: :data:`~convexmpc.qp.refine.DENSE_EXACT_VARIABLES` variables).
+#: :data:`DENSE_EXACT_VARIABLES` variables).
 SMALL_QP_MAX_ITER = 1000
 
 
@@ -99,7 +104,7 @@ class OSQPSettings:
 
     ``max_iter`` left at None is :data:`MAX_ITER` (4,000), or :data:`SMALL_QP_MAX_ITER`
     (1,000) with ``refine`` on for a QP the exact path solves densely (at most
-    :data:`~convexmpc.qp.refine.DENSE_EXACT_VARIABLES` variables): there DAQP's answer
+    :data:`DENSE_EXACT_VARIABLES` variables): there DAQP's answer
     costs about as much as 200 ADMM iterations, and an ADMM that has not converged in 1,000
     from a warm start is one that stalls.  On NN-MPC's offset-free loop on the rig (2,400
     steps, paired with 4,000) the largest step fell from 85 to 38 ms and the mean by 9 %,

@@ -31,7 +31,8 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from convexmpc.qp.checks import INVALID_DATA, qp_data_problem
-from convexmpc.qp.daqp_backend import daqp_status
+from convexmpc.qp.daqp_backend import DAQPSettings, daqp_status
+from convexmpc.qp.osqp_backend import DENSE_EXACT_VARIABLES
 from convexmpc.qp.result import QPResult
 from convexmpc.validation import is_finite
 
@@ -40,12 +41,6 @@ __all__ = ["DENSE_EXACT_VARIABLES", "kkt_residuals", "polish_active_set", "solve
 FloatArray = NDArray[np.float64]
 
 _INF = 1e19
-
-#: Largest QP (number of variables) :func:`solve_exact` gives to DAQP on dense matrices first.
-#: The tank's MPC QP (54 variables, 98 rows) takes 0.6-0.8 ms this way, its checks included
-#: (DAQP itself 0.2-0.4 ms), where Clarabel and the polish take about 5 ms; dense factorisations
-#: grow as n^3.
-DENSE_EXACT_VARIABLES = 200
 
 #: Tolerance of :func:`kkt_residuals` for accepting DAQP's answer (relative to the data's scale).
 DENSE_KKT_TOL = 1e-9
@@ -266,9 +261,12 @@ def solve_dense(
     DAQP's dual active-set method returns the solution of the KKT system of its final
     working set: exact to rounding, not to a tolerance (a singular ``P`` it regularises,
     which the check below then judges).  Rows with ``l == u`` are held as equalities.
-    The answer is ``"solved"`` (and ``polished``) only if :func:`kkt_residuals` are within
-    ``tol`` times the data's scale (``max(1, |q|, |P|, |A|, finite |l|, |u|)``); an optimum
-    that fails the check is ``"solved inaccurate"``.
+    The answer is ``"solved"`` (and ``polished``) only if it meets the QP's optimality
+    conditions to ``tol``: every row within its bounds and at the bound its multiplier holds
+    active to ``tol max(1, |A_i z|, |l_i|, |u_i|)``, and ``P z + q + A^T y`` below
+    ``tol max(1, |q|, |P z|, |A^T y|)``.  DAQP runs with the primal and dual tolerances of
+    :class:`~convexmpc.qp.daqp_backend.DAQPSettings` (1e-9, 1e-12).  An optimum that fails the
+    check is ``"solved inaccurate"``.
 
     Returns
     -------
@@ -282,31 +280,24 @@ def solve_dense(
     problem = qp_data_problem(sp.csc_matrix(P).data, np.asarray(q, dtype=np.float64), sp.csc_matrix(A).data, l, u)
     if problem is not None:
         return QPResult(np.full(n, nan), np.full(m, nan), f"{INVALID_DATA}: {problem}", 0, 0.0, nan)
-    upper = np.triu(P.toarray())
-    H = upper + np.triu(upper, 1).T
+    upper = np.triu(P.toarray()).astype(np.float64, copy=False)
+    H = np.ascontiguousarray(upper + np.triu(upper, 1).T)
     f = np.array(q, dtype=np.float64)
-    Ad = A.toarray()
+    Ad = np.ascontiguousarray(A.toarray(), dtype=np.float64)
     lo = np.where(l <= -_INF, -np.inf, l)
     hi = np.where(u >= _INF, np.inf, u)
-    sense = np.zeros(n + m, dtype=np.int32)
+    sense = np.zeros(n + m, dtype=np.intc)
     sense[n:][np.isclose(l, u, rtol=0.0, atol=1e-14) & np.isfinite(lo)] = _DAQP_EQUALITY
     bu = np.ascontiguousarray(np.concatenate([np.full(n, np.inf), hi]))
     bl = np.ascontiguousarray(np.concatenate([np.full(n, -np.inf), lo]))
-    x, _fval, flag, info = daqp.solve(H, f, Ad, bu, bl, sense)
+    own = DAQPSettings()  # DAQP's default primal tolerance (1e-6) would leave rows violated by that much
+    x, _fval, flag, info = daqp.solve(H, f, Ad, bu, bl, sense, primal_tol=own.primal_tol, dual_tol=own.dual_tol)
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(info["lam"], dtype=np.float64)[n:].copy()
     iterations = int(info["iterations"])
     if int(flag) not in (1, 2) or not (is_finite(x) and is_finite(y)):
         return QPResult(np.full(n, nan), np.full(m, nan), daqp_status(int(flag)), iterations, time.perf_counter() - t0, nan)
-    scale = max(
-        1.0,
-        float(np.abs(f).max(initial=0.0)),
-        float(np.abs(H).max(initial=0.0)),
-        float(np.abs(Ad).max(initial=0.0)),
-        float(np.abs(lo[np.isfinite(lo)]).max(initial=0.0)),
-        float(np.abs(hi[np.isfinite(hi)]).max(initial=0.0)),
-    )
-    exact = max(_residuals(H, f, Ad, l, u, x, y)) <= tol * scale
+    exact = _meets_kkt(H, f, Ad, lo, hi, x, y, tol)
     return QPResult(
         x=x,
         y=y,
@@ -316,6 +307,30 @@ def solve_dense(
         objective=float(0.5 * x @ (H @ x) + f @ x),
         polished=exact,
     )
+
+
+def _meets_kkt(
+    H: FloatArray, f: FloatArray, A: FloatArray, lo: FloatArray, hi: FloatArray, x: FloatArray, y: FloatArray, tol: float
+) -> bool:
+    """True if ``(x, y)`` meets the QP's optimality conditions to ``tol``, each relative to its own quantities.
+
+    A row's violation and its distance from the bound its multiplier holds active are measured
+    against ``max(1, |A_i x|, |l_i|, |u_i|)`` (its finite bounds); the stationarity residual
+    ``H x + f + A^T y`` against ``max(1, |f|, |H x|, |A^T y|)``.
+    """
+    r = A @ x
+    row = np.maximum(1.0, np.abs(r))
+    row = np.maximum(row, np.where(np.isfinite(lo), np.abs(lo), 0.0))
+    row = np.maximum(row, np.where(np.isfinite(hi), np.abs(hi), 0.0))
+    bound = tol * row
+    if np.count_nonzero(r - hi > bound) or np.count_nonzero(lo - r > bound):
+        return False
+    gap = np.where(y > 0, hi - r, np.where(y < 0, r - lo, 0.0))
+    if np.count_nonzero(np.abs(gap) > bound):
+        return False
+    Hx, Aty = H @ x, A.T @ y
+    scale = max(1.0, float(np.abs(f).max(initial=0.0)), float(np.abs(Hx).max(initial=0.0)), float(np.abs(Aty).max(initial=0.0)))
+    return bool(np.abs(Hx + f + Aty).max(initial=0.0) <= tol * scale)
 
 
 def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray) -> QPResult:
@@ -330,11 +345,13 @@ def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray
     -------
     QPResult
         ``refined_by`` names the solver whose answer it is (``"daqp"`` or ``"clarabel"``);
-        ``polished`` is True for an active-set-exact solution; ``iterations`` and
+        ``polished`` is True for an active-set-exact solution (where neither is exact,
+        the answer of the two nearer the optimality conditions, :func:`kkt_residuals`); ``iterations`` and
         ``solve_time`` count every solver tried.  Where no solver succeeds, Clarabel's result
         (its status says why: infeasible, invalid data, ...).
     """
     tried_iterations, tried_time = 0, 0.0
+    dense: QPResult | None = None
     if A.shape[1] <= DENSE_EXACT_VARIABLES:
         dense = solve_dense(P, q, A, l, u)
         if dense.exact:
@@ -349,6 +366,10 @@ def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray
     t0 = time.perf_counter()
     polished = polish_active_set(P, q, A, l, u, ref.x, ref.y)
     xs, ys = polished if polished is not None else (ref.x, ref.y)
+    by = "clarabel"
+    if polished is None and dense is not None and dense.acceptable:  # neither is exact: the one nearer optimality
+        if max(kkt_residuals(P, q, A, l, u, dense.x, dense.y)) < max(kkt_residuals(P, q, A, l, u, xs, ys)):
+            xs, ys, by = dense.x, dense.y, "daqp"
     obj = float(0.5 * xs @ (_symmetric(P) @ xs) + q @ xs)
     return QPResult(
         x=xs,
@@ -358,7 +379,7 @@ def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray
         solve_time=solve_time + time.perf_counter() - t0,
         objective=obj,
         polished=polished is not None,
-        refined_by="clarabel",
+        refined_by=by,
     )
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
+from convexmpc.errors import ConvexMPCError, NotFiniteError
 from convexmpc.linalg import solve
 from convexmpc.model.protocol import Model, step_and_jacobians
 from convexmpc.targets.steady import Controlled, box_of, closest_steady_state, steady_state_of, within_bounds
@@ -387,24 +388,25 @@ def _closest_steady_state_nlp(
     tie: tuple[FloatArray, FloatArray] | None = None,
     max_iter: int = 100,
 ) -> tuple[FloatArray, FloatArray] | None:
-    r"""The steady state in the bounds with ``C x`` closest to ``r``, by SLSQP on ``(x, u)``.
+    """The steady state in the bounds with ``C x`` closest to ``r``, by SLSQP on ``(x, u)``.
 
     The problem of :func:`steady_target`, with the model's own Jacobians for the equality
     constraints ``f(x, u) + d - x = 0`` (one evaluation per point), from ``start`` clipped
-    into the bounds; ``tie = (u_t, R)`` adds :math:`\epsilon |u - u_t|_R^2` as
-    :func:`~convexmpc.targets.steady.closest_on_map` does.  SLSQP's answer is then made an
-    exact steady state of its input (:func:`steady_state_of`) and checked against the
-    bounds.  None if SLSQP does not converge, the model cannot be evaluated on the way, or
-    the result is not a steady state in the bounds.
+    into the bounds.  SLSQP's answer is then made an exact steady state of its input
+    (:func:`steady_state_of`) and checked against the bounds.  Where the distance does not
+    fix the input (fewer controlled variables than inputs), ``tie = (u_t, R)`` then picks
+    among the equally close steady states: one step of
+    :func:`~convexmpc.targets.steady.closest_steady_state` with that tie, linearised at
+    SLSQP's answer, taken where it lands on a steady state in the bounds no farther from the
+    set-points.  None if SLSQP does not converge, the model is not finite on its way, or the
+    result is not a steady state in the bounds.
     """
     nx = int(model.nx)
     C = controlled.matrix
     W = np.eye(controlled.size) if weight is None else np.asarray(weight, dtype=np.float64)
+    W = 0.5 * (W + W.T)
     z0 = np.clip(np.concatenate([np.asarray(start[0], dtype=np.float64), np.asarray(start[1], dtype=np.float64)]), lo, hi)
     eye = np.eye(nx)
-    if tie is not None:
-        u_t, R = np.asarray(tie[0], dtype=np.float64), np.asarray(tie[1], dtype=np.float64)
-        eps = 1e-9 * max(1.0, float(np.abs(W).max())) / max(float(np.abs(R).max()), 1e-300)
     last: list[Any] = [b"", None]
 
     def evaluate(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -414,19 +416,13 @@ def _closest_steady_state_nlp(
             last[0], last[1] = key, (np.array(f, dtype=np.float64), np.array(A, dtype=np.float64), np.array(B))
         return last[1]  # type: ignore[no-any-return]
 
-    def cost(z: FloatArray) -> float:
-        e = C @ z[:nx] - r
-        val = 0.5 * float(e @ W @ e)
-        if tie is not None:
-            du = z[nx:] - u_t
-            val += eps * float(du @ R @ du)
-        return val
+    def distance(x: FloatArray) -> float:
+        e = C @ x - r
+        return 0.5 * float(e @ W @ e)
 
     def gradient(z: FloatArray) -> FloatArray:
         g = np.zeros(z.size)
         g[:nx] = C.T @ (W @ (C @ z[:nx] - r))
-        if tie is not None:
-            g[nx:] = 2.0 * eps * (R @ (z[nx:] - u_t))
         return g
 
     def defect(z: FloatArray) -> FloatArray:
@@ -439,7 +435,7 @@ def _closest_steady_state_nlp(
     try:
         with np.errstate(all="ignore"):
             sol = scipy.optimize.minimize(
-                cost,
+                lambda z: distance(z[:nx]),
                 z0,
                 jac=gradient,
                 bounds=scipy.optimize.Bounds(lo, hi),
@@ -447,15 +443,37 @@ def _closest_steady_state_nlp(
                 method="SLSQP",
                 options={"ftol": 1e-16, "maxiter": max_iter},
             )
+    except NotFiniteError:  # an iterate where the model is not finite: this stage has failed
+        return None
+    except ConvexMPCError:
+        raise
     except (ValueError, ArithmeticError, np.linalg.LinAlgError):
         return None
     if not sol.success or not is_finite(sol.x):
         return None
-    u = np.clip(sol.x[nx:], lo[nx:], hi[nx:])
-    x = steady_state_of(model, u, sol.x[:nx], d)
+    found = _steady_in_bounds(model, sol.x[nx:], sol.x[:nx], d, lo, hi)
+    if found is None or tie is None:
+        return found
+    x, u = found
+    f, A, B = step_and_jacobians(model, x, u)
+    got = closest_steady_state(A, B, f - A @ x - B @ u + d, C, W, r, lo, hi, tie=tie)
+    if got is not None:
+        tied = _steady_in_bounds(model, got[1], got[0], d, lo, hi)
+        if tied is not None and distance(tied[0]) <= distance(x) + 1e-12 * (1.0 + distance(x)):
+            return tied
+    return found
+
+
+def _steady_in_bounds(
+    model: Model, u: FloatArray, x0: FloatArray, d: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray] | None:
+    """The exact steady state of the input ``u`` (clipped into its bounds; Newton from ``x0``) if it is in the bounds to 1e-9."""
+    nx = x0.size
+    uc = np.clip(u, lo[nx:], hi[nx:])
+    x = steady_state_of(model, uc, x0, d)
     if x is None:
         return None
     t = 1e-9 * (1.0 + np.abs(x))
     if (x < lo[:nx] - t).any() or (x > hi[:nx] + t).any():
         return None
-    return np.clip(x, lo[:nx], hi[:nx]), u
+    return np.clip(x, lo[:nx], hi[:nx]), uc
