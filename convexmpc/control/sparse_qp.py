@@ -36,7 +36,6 @@ from convexmpc.qp.refine import solve_exact
 from convexmpc.qp.result import QPResult
 from convexmpc.qp.scaling import Backend, ScaledBackend
 from convexmpc.qp.sparse import SparseLayout
-from convexmpc.validation import is_finite
 
 __all__ = ["Multipliers", "QPData", "SparseMPCQP"]
 
@@ -511,7 +510,7 @@ class SparseMPCQP:
             return res
         data = self.data()
         ref = solve_exact(data.P, data.q, data.A, data.l, data.u)
-        if ref.solved and ref.refined and is_finite(ref.x):
+        if ref.refined:  # solved, with a finite solution
             self._backend.warm_start(ref.x, ref.y)
             return replace(ref, iterations=res.iterations + ref.iterations, solve_time=res.solve_time + ref.solve_time)
         # both failed: report OSQP's status (infeasible, ...) with the refinement's if more telling

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
-from typing import Any
 
 import clarabel
 import daqp
@@ -232,16 +231,9 @@ def kkt_residuals(
         of ``A x`` from the bound its multiplier says is active (``u`` where ``y > 0``, ``l``
         where ``y < 0``).  All three are zero, to rounding, at the solution.
     """
-    return _residuals(_symmetric(P), q, A, l, u, x, y)
-
-
-def _residuals(
-    full: Any, q: FloatArray, A: Any, l: FloatArray, u: FloatArray, x: FloatArray, y: FloatArray
-) -> tuple[float, float, float]:
-    """:func:`kkt_residuals` with the full symmetric cost ``full`` (sparse or dense, as ``A``)."""
     r = A @ x
     primal = float(max(0.0, np.max(r - u, initial=0.0), np.max(l - r, initial=0.0)))
-    dual = float(np.abs(full @ x + q + A.T @ y).max(initial=0.0))
+    dual = float(np.abs(_symmetric(P) @ x + q + A.T @ y).max(initial=0.0))
     gap = np.where(y > 0, u - r, np.where(y < 0, r - l, 0.0))
     comp = float(np.abs(gap).max(initial=0.0))
     return primal, dual, comp
@@ -345,6 +337,7 @@ def solve_exact(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray
     -------
     QPResult
         ``refined_by`` names the solver whose answer it is (``"daqp"`` or ``"clarabel"``);
+        set only on a ``"solved"`` result with a finite solution;
         ``polished`` is True for an active-set-exact solution (where neither is exact,
         the answer of the two nearer the optimality conditions, :func:`kkt_residuals`); ``iterations`` and
         ``solve_time`` count every solver tried.  Where no solver succeeds, Clarabel's result

@@ -407,14 +407,10 @@ def _closest_steady_state_nlp(
     W = 0.5 * (W + W.T)
     z0 = np.clip(np.concatenate([np.asarray(start[0], dtype=np.float64), np.asarray(start[1], dtype=np.float64)]), lo, hi)
     eye = np.eye(nx)
-    last: list[Any] = [b"", None]
+    memo = LastEvaluation()  # SLSQP asks for the defect and its Jacobian at the same point
 
     def evaluate(z: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        key = z.tobytes()
-        if last[0] != key:
-            f, A, B = step_and_jacobians(model, z[:nx], z[nx:])
-            last[0], last[1] = key, (np.array(f, dtype=np.float64), np.array(A, dtype=np.float64), np.array(B))
-        return last[1]  # type: ignore[no-any-return]
+        return memo.evaluate(model, z[:nx], z[nx:])
 
     def distance(x: FloatArray) -> float:
         e = C @ x - r
