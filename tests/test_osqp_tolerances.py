@@ -1,4 +1,4 @@
-"""OSQP's default tolerances by the size of the QP (``OSQPSettings`` with ``eps_abs``/``eps_rel`` left at None).
+"""OSQP's default tolerances and refinement steps (``OSQPSettings`` fields left at None), and when a polished solution is exact.
 
 Oracles: the CVXPY formulation solved by Clarabel at tight tolerances, and the same
 controller with the tolerances given explicitly.
@@ -15,11 +15,13 @@ from convexmpc import LMPC
 from convexmpc.control.cvxpy_formulation import CvxpyMPC
 from convexmpc.errors import ConfigurationError
 from convexmpc.qp.osqp_backend import (
-    LARGE_QP_EPS,
     LARGE_QP_REFINE_ITER,
     LARGE_QP_VARIABLES,
-    SMALL_QP_EPS,
+    POLISH_TOL,
+    POLISHED_EPS,
     SMALL_QP_REFINE_ITER,
+    UNPOLISHED_EPS,
+    OSQPBackend,
     OSQPSettings,
 )
 from plants import QuadrupleTank
@@ -33,15 +35,16 @@ def _random_stable(nx: int, seed: int) -> tuple[LinearSystem, np.ndarray]:
     return LinearSystem(A, B), rng.uniform(-4.0, 4.0, nx)
 
 
-def test_the_default_tolerances_follow_the_size() -> None:
-    small, large = OSQPSettings().for_size(LARGE_QP_VARIABLES), OSQPSettings().for_size(LARGE_QP_VARIABLES + 1)
-    assert (small.eps_abs, small.eps_rel) == (SMALL_QP_EPS, SMALL_QP_EPS)
-    assert (large.eps_abs, large.eps_rel) == (LARGE_QP_EPS, LARGE_QP_EPS)
-    given = OSQPSettings(eps_abs=1e-7).for_size(10**6)  # a given value holds at every size
-    assert (given.eps_abs, given.eps_rel) == (1e-7, LARGE_QP_EPS)
-    assert OSQPSettings(polishing=False).for_size(10**6).eps_abs == SMALL_QP_EPS  # no polishing: ADMM's answer is the plan
-    assert OSQPSettings().to_osqp()["eps_abs"] == SMALL_QP_EPS
-    assert OSQPSettings().to_osqp(5000)["eps_rel"] == LARGE_QP_EPS
+def test_the_default_tolerances_follow_polishing() -> None:
+    for n in (10, LARGE_QP_VARIABLES, LARGE_QP_VARIABLES + 1):
+        polished = OSQPSettings().for_size(n)
+        assert (polished.eps_abs, polished.eps_rel) == (POLISHED_EPS, POLISHED_EPS) == (1e-4, 1e-4)
+        plain = OSQPSettings(polishing=False).for_size(n)  # no polishing: ADMM's answer is the plan
+        assert (plain.eps_abs, plain.eps_rel) == (UNPOLISHED_EPS, UNPOLISHED_EPS) == (1e-6, 1e-6)
+    given = OSQPSettings(eps_abs=1e-7).for_size(10)  # a given value holds at every size
+    assert (given.eps_abs, given.eps_rel) == (1e-7, POLISHED_EPS)
+    assert OSQPSettings().to_osqp()["eps_abs"] == POLISHED_EPS
+    assert OSQPSettings(polishing=False).to_osqp(5000)["eps_rel"] == UNPOLISHED_EPS
 
 
 def test_the_default_refinement_steps_follow_the_size() -> None:
@@ -99,18 +102,89 @@ def test_a_bad_tolerance_is_refused(value: object) -> None:
         OSQPSettings(eps_abs=value)  # type: ignore[arg-type]
 
 
-def test_the_tank_keeps_the_tight_tolerances() -> None:
-    ctrl = LMPC(QuadrupleTank())
-    assert ctrl.qp.layout.n <= LARGE_QP_VARIABLES
-    assert ctrl.qp._backend.settings.eps_abs == SMALL_QP_EPS
+def test_the_tanks_plans_are_those_of_the_tight_tolerance() -> None:
+    """The tank's LMPC through a set-point change: the plans at 1e-4 are those at 1e-6 and the oracle's, in fewer iterations."""
+    model = QuadrupleTank()
+    ctrl = LMPC(model)
+    assert ctrl.qp._backend.settings.eps_abs == POLISHED_EPS
+    tight = LMPC(model, settings=OSQPSettings(eps_abs=UNPOLISHED_EPS, eps_rel=UNPOLISHED_EPS))
+    ocp = CvxpyMPC(ctrl.problem)
+    xr, ur = model.steady_state(0.6, 0.7)
+    x, _ = model.steady_state(0.4, 0.45)
+    loose_iterations = tight_iterations = 0
+    for _ in range(6):
+        sol, ref = ctrl.step(x, xr, ur), tight.step(x, xr, ur)
+        oracle = cvxpy_oracle(ocp, ctrl, x, xr, ur)
+        assert oracle is not None
+        assert sol.qp_status.startswith("solved")
+        assert np.abs(sol.U - oracle.U).max() <= 1e-7
+        assert np.abs(sol.U - ref.U).max() <= 1e-9
+        loose_iterations += sol.iterations
+        tight_iterations += ref.iterations
+        x = model.step(x, sol.u)
+    assert loose_iterations < tight_iterations
+
+
+def test_a_polish_on_the_wrong_active_set_is_not_taken_as_exact() -> None:
+    """ADMM stopped at 1e-4 on a cold-started tank QP: OSQP's polish (accepted by OSQP) is 0.054 off; the exact path corrects it.
+
+    The QP is the LMPC of the tank linearised where LTV-MPC was on the 14th step of a run
+    through three set-points (found by the LTV-MPC update test).  OSQP reports the polish
+    successful with a dual residual of 7.9e-4 against |q| of about 1e3.
+    """
+    from test_sqp import PAPER_X0
+
+    from convexmpc import LTVMPC
+
+    model = QuadrupleTank()
+    ltv = LTVMPC(model, relinearize="state")
+    refs = [model.steady_state(0.65, 0.65), model.steady_state(0.3, 0.3), model.steady_state(0.9, 0.75)]
+    x = np.array(PAPER_X0)
+    for j in range(14):
+        xr, ur = refs[j // 6]
+        sol = ltv.step(x, xr, ur)
+        if j < 13:
+            x = model.step(x, sol.u)
+    lm = ltv.linear_model
+    loose = LMPC(model, P=ltv.terminal_weight, x_lin=lm.x_lin, u_lin=lm.u_lin, settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4))
+    ocp = CvxpyMPC(loose.problem)
+    got = loose.step(x, xr, ur)
+    info = loose.qp._backend._solver.info
+    assert int(info.status_polish) == 1 and info.dual_res > 100 * POLISH_TOL * max(1.0, np.abs(loose.qp.data().q).max())
+    assert got.qp_status == "solved (refined by daqp)"
+    oracle = cvxpy_oracle(ocp, loose, x, xr, ur)
+    assert oracle is not None
+    assert np.abs(got.U - oracle.U).max() <= 1e-7
+    bare = LMPC(
+        model,
+        P=ltv.terminal_weight,
+        x_lin=lm.x_lin,
+        u_lin=lm.u_lin,
+        settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4, refine=False),
+    ).step(x, xr, ur)
+    assert np.abs(bare.U - oracle.U).max() > 1e-2  # what OSQP alone returns
+
+
+def test_the_polish_check_scales_with_the_data() -> None:
+    """An exact polished solution of a QP with large numbers passes the check; its residuals are large only in absolute terms."""
+    import scipy.sparse as sp
+
+    n = 6
+    P = sp.csc_matrix(np.diag(np.full(n, 1e6)))
+    q = np.full(n, -3e9)  # optimum z = 3e3 without the bound
+    A = sp.csc_matrix(np.eye(n))
+    backend = OSQPBackend(P, q, A, np.full(n, -1e4), np.full(n, 1e3))
+    res = backend.solve()
+    assert res.exact
+    np.testing.assert_allclose(res.x, 1e3, rtol=1e-12)
 
 
 def test_a_large_qp_is_solved_exactly_with_the_looser_default() -> None:
     model, x0 = _random_stable(10, seed=3)
     ctrl = LMPC(model, 50)
     assert ctrl.qp.layout.n > LARGE_QP_VARIABLES  # 510 states, 250 inputs, 500 slacks
-    assert ctrl.qp._backend.settings.eps_abs == LARGE_QP_EPS
-    tight = LMPC(model, 50, settings=OSQPSettings(eps_abs=SMALL_QP_EPS, eps_rel=SMALL_QP_EPS))
+    assert ctrl.qp._backend.settings.eps_abs == POLISHED_EPS
+    tight = LMPC(model, 50, settings=OSQPSettings(eps_abs=UNPOLISHED_EPS, eps_rel=UNPOLISHED_EPS))
     ocp = CvxpyMPC(ctrl.problem)
     xr, ur = np.zeros(model.nx), np.zeros(model.nu)
     x = x0

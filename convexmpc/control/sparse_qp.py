@@ -155,6 +155,7 @@ class SparseMPCQP:
         self._cost_const_stages = 0.0
         self._pending_start: tuple[FloatArray, FloatArray] | None = None
         self._damped = False
+        self._damped_data: tuple[FloatArray, FloatArray] | None = None  # (Px, q) in the solver while damped
         self._q_dirty = True  # q to be sent
         self._q_refs_dirty = True  # the references' part of q to be written first
         self._qN_dirty = True
@@ -467,14 +468,17 @@ class SparseMPCQP:
         """
         Px = self._P_sent().copy()
         Px[self._diag_pos] += weight
-        self._backend.update(Px=Px, q=self._q_sent() - weight * z_bar)
+        q = self._q_sent() - weight * z_bar
+        self._backend.update(Px=Px, q=q)
         self._damped = True
+        self._damped_data = (Px, q)
 
     def undamp(self) -> None:
         """Remove the proximal term of :meth:`damp` (nothing if there is none)."""
         if self._damped:
             self._backend.update(Px=self._P_sent(), q=self._q_sent())
             self._damped = False
+            self._damped_data = None
 
     @property
     def damped(self) -> bool:
@@ -508,7 +512,7 @@ class SparseMPCQP:
             return res
         if res.solved and not self.settings.polishing:  # ADMM to eps asked for: accurate as requested
             return res
-        data = self.data()
+        data = self._solver_data()
         ref = solve_exact(data.P, data.q, data.A, data.l, data.u)
         if ref.refined:  # solved, with a finite solution
             self._backend.warm_start(ref.x, ref.y)
@@ -529,6 +533,15 @@ class SparseMPCQP:
         A = self.layout.A_pattern.copy()
         A.data = self._Ax.copy()
         return QPData(P=P, q=self._q_sent().copy(), A=A, l=self._l.copy(), u=self._u.copy())
+
+    def _solver_data(self) -> QPData:
+        """The QP in the solver: :meth:`data`, with the proximal term of :meth:`damp` while it is there."""
+        data = self.data()
+        if self._damped_data is None:
+            return data
+        P = data.P.copy()
+        P.data = self._damped_data[0].copy()
+        return replace(data, P=P, q=self._damped_data[1].copy())
 
     def split(self, z: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Views ``X`` (N+1, nx) and ``U`` (N, nu) of a primal vector."""

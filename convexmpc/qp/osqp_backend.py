@@ -33,24 +33,33 @@ from convexmpc.validation import check_positive_int, is_finite
 __all__ = [
     "DENSE_EXACT_VARIABLES",
     "INVALID_DATA",
-    "LARGE_QP_EPS",
     "LARGE_QP_REFINE_ITER",
     "LARGE_QP_VARIABLES",
     "MAX_ITER",
-    "SMALL_QP_EPS",
+    "POLISHED_EPS",
+    "POLISH_TOL",
     "SMALL_QP_MAX_ITER",
     "SMALL_QP_REFINE_ITER",
+    "UNPOLISHED_EPS",
     "OSQPBackend",
     "OSQPSettings",
 ]
 
 FloatArray = NDArray[np.float64]
 
-#: The default ``eps_abs`` and ``eps_rel`` of a QP with at most :data:`LARGE_QP_VARIABLES` variables.
-SMALL_QP_EPS = 1e-6
-#: The default ``eps_abs`` and ``eps_rel`` of a larger QP solved with polishing (which recovers the exact solution).
-LARGE_QP_EPS = 1e-4
-#: Above this many variables a QP gets the tolerances :data:`LARGE_QP_EPS` and :data:`LARGE_QP_REFINE_ITER` by default.
+_MAX, _ABS = np.maximum.reduce, np.abs
+
+
+def _linf(a: FloatArray) -> float:
+    """``max |a|`` (0 for an empty array)."""
+    return float(_MAX(_ABS(a), axis=None, initial=0.0))
+
+
+#: The default ``eps_abs`` and ``eps_rel`` of a QP solved with polishing (which recovers the exact solution).
+POLISHED_EPS = 1e-4
+#: The default ``eps_abs`` and ``eps_rel`` without polishing (ADMM's answer is then the plan).
+UNPOLISHED_EPS = 1e-6
+#: Above this many variables a QP gets :data:`LARGE_QP_REFINE_ITER` refinement steps by default.
 LARGE_QP_VARIABLES = 1000
 #: The default refinement steps of a polished solution, up to :data:`LARGE_QP_VARIABLES` variables.
 SMALL_QP_REFINE_ITER = 10
@@ -63,6 +72,10 @@ LARGE_QP_REFINE_ITER = 3
 DENSE_EXACT_VARIABLES = 200
 #: The default ADMM iteration limit.
 MAX_ITER = 4000
+#: A solution OSQP reports polished counts as exact (:attr:`QPResult.polished`) only if its primal and
+#: dual residuals are at most this, relative to the QP's magnitudes (:meth:`OSQPBackend._polish_exact`);
+#: exact polished solutions leave 1e-16..1e-12.
+POLISH_TOL = 1e-9
 #: The default ADMM iteration limit of a QP that the exact path solves densely (``refine`` on, at most
 #: :data:`DENSE_EXACT_VARIABLES` variables).
 SMALL_QP_MAX_ITER = 1000
@@ -85,15 +98,17 @@ class OSQPSettings:
     6e-15) in 13-26 % less time per step (``benchmarks/README.md``).  A given value holds at
     every size.
 
-    ``eps_abs`` and ``eps_rel`` left at None take their value from the size of the QP
-    (:meth:`for_size`): :data:`SMALL_QP_EPS` (1e-6) up to :data:`LARGE_QP_VARIABLES`
-    (1,000) variables, :data:`LARGE_QP_EPS` (1e-4) above when ``polishing`` is on (without
-    it, 1e-6 at every size).  Polishing makes the plan exact either way (it solves the KKT
-    system of the active set ADMM found; when that fails, ``refine`` does); the looser
-    tolerance saves ADMM iterations where they are expensive: 14-27 % of the step at 1,500
-    variables, 7-19 % at 3,800 (nx = 50, N = 50, three runs) with the same closed loop bit
-    for bit (``benchmarks/README.md``); on small QPs it saves nothing, so they keep 1e-6.  Given
-    values are used at every size.
+    ``eps_abs`` and ``eps_rel`` left at None are :data:`POLISHED_EPS` (1e-4) when
+    ``polishing`` is on and :data:`UNPOLISHED_EPS` (1e-6) without it (:meth:`for_size`).
+    Polishing solves the KKT system of the active set ADMM found, so ADMM only has to
+    identify the active set.  A polished solution counts as exact only if its residuals
+    are at most :data:`POLISH_TOL` (1e-9) relative to the QP's magnitudes; otherwise (OSQP
+    also accepts a polish on a wrongly identified active set when it improves on ADMM's
+    residuals) and when polishing fails, ``refine`` solves the QP by the exact path.  The
+    looser tolerance saves ADMM iterations at every size (``benchmarks/README.md``: the
+    median step over the paper's schedule on the fine plant, paired against 1e-6); without
+    polishing ADMM's answer is the plan, so it keeps 1e-6.  Given values are used at every
+    size.
 
     ``refine`` (not an OSQP setting) solves the QP again by the exact path
     (:func:`convexmpc.qp.refine.solve_exact`: DAQP on the dense matrices of a small QP,
@@ -153,7 +168,7 @@ class OSQPSettings:
     def for_size(self, n: int) -> OSQPSettings:
         """These settings for a QP of ``n`` variables: the fields left at None resolved (see the class)."""
         large = n > LARGE_QP_VARIABLES
-        eps = LARGE_QP_EPS if large and self.polishing else SMALL_QP_EPS
+        eps = POLISHED_EPS if self.polishing else UNPOLISHED_EPS
         refine = LARGE_QP_REFINE_ITER if large else SMALL_QP_REFINE_ITER
         cap = SMALL_QP_MAX_ITER if self.refine and n <= DENSE_EXACT_VARIABLES else MAX_ITER
         return replace(
@@ -230,6 +245,7 @@ class OSQPBackend:
         self.n = int(self._wrapper.n)
         self.m = int(self._wrapper.m)
         self._l_sent, self._u_sent = l, u
+        self._q_sent: FloatArray = np.asarray(q, dtype=np.float64)  # the scale of the dual residual (_polish_exact)
         # data refused by update() and not yet in OSQP (name -> array), and why
         self._held: dict[str, FloatArray] = {}
         self._invalid: str | None = None
@@ -278,6 +294,8 @@ class OSQPBackend:
         if q is not None or l is not None or u is not None:
             if self._solver.update_data_vec(q=q, l=l, u=u) != 0:  # pragma: no cover - checked above
                 self._invalid = "OSQP refused the vectors q, l, u"
+            if q is not None:
+                self._q_sent = q
             if l is not None:
                 self._l_sent = l
             if u is not None:
@@ -333,12 +351,31 @@ class OSQPBackend:
         self._solver.solve()
         info = self._solver.info
         sol = self._solver.solution
+        x = np.array(sol.x)
+        polished = int(info.status_polish) == 1
+        if polished and not (info.prim_res <= POLISH_TOL and info.dual_res <= POLISH_TOL):
+            polished = self._polish_exact(float(info.prim_res), float(info.dual_res), x)
         return QPResult(
-            x=np.array(sol.x),
+            x=x,
             y=np.array(sol.y),
             status=str(info.status),
             iterations=int(info.iter),
             solve_time=float(info.solve_time + info.polish_time),
             objective=float(info.obj_val),
-            polished=int(info.status_polish) == 1,
+            polished=polished,
         )
+
+    def _polish_exact(self, prim_res: float, dual_res: float, x: FloatArray) -> bool:
+        """Whether a solution OSQP reports polished meets the KKT conditions to :data:`POLISH_TOL`, relative.
+
+        OSQP accepts a polished solution whose residuals are below ADMM's; where ADMM stopped
+        at a loose tolerance on a wrongly identified active set, that solution can be far
+        from the optimum.  The primal residual ``|Az - proj(Az)|`` is measured against the
+        largest of 1, ``|x|`` and the finite bounds, the dual ``|Px + q + A'y|`` against the
+        largest of 1 and ``|q|`` (the last ``q`` sent).
+        """
+        lu = np.concatenate([self._l_sent, self._u_sent])
+        finite = lu[np.abs(lu) < self._infty]
+        prim_scale = max(1.0, float(np.abs(x).max(initial=0.0)), float(np.abs(finite).max(initial=0.0)))
+        dual_scale = max(1.0, _linf(self._q_sent))
+        return prim_res <= POLISH_TOL * prim_scale and dual_res <= POLISH_TOL * dual_scale
