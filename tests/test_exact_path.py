@@ -236,36 +236,3 @@ def test_the_slsqp_stage_breaks_ties_toward_the_given_input() -> None:
     np.testing.assert_allclose(u, expected, atol=1e-7)
     np.testing.assert_allclose(x, [0.5, expected[1]], atol=1e-7)
     np.testing.assert_allclose(model.step(x, u), x, atol=1e-10)
-
-
-def test_the_exact_path_solves_the_damped_qp_in_the_solver() -> None:
-    """A QP with the SQP's proximal term that OSQP does not finish: the exact path solves the damped QP, not the undamped data.
-
-    Oracle: the damped QP ``1/2 z'(P + w I)z + (q - w z_bar)'z`` solved by CVXPY (Clarabel).
-    """
-    cp = pytest.importorskip("cvxpy")
-    model = QuadrupleTank()
-    ctrl = LMPC(model, 5, settings=OSQPSettings(max_iter=1, eps_abs=1e-7, eps_rel=1e-7))
-    xr, ur = model.steady_state(0.5, 0.75)
-    ctrl.step(np.array([0.6, 0.6, 0.6, 0.6]), xr, ur)
-    qp = ctrl.qp
-    d = qp.data()
-    weight = 50.0
-    z_bar = np.linspace(0.0, 1.0, d.q.size)
-    qp.damp(weight, z_bar)
-    res = qp.solve()
-    assert res.refined
-    P = d.P.toarray()
-    P = P + np.triu(P, 1).T + weight * np.eye(P.shape[0])
-    z = cp.Variable(d.q.size)
-    finite_l, finite_u = d.l > -1e19, d.u < 1e19
-    A = d.A.toarray()
-    cons = [A[finite_l] @ z >= d.l[finite_l], A[finite_u] @ z <= d.u[finite_u]]
-    cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(P)) + (d.q - weight * z_bar) @ z), cons).solve(
-        solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12
-    )
-    np.testing.assert_allclose(res.x, z.value, atol=1e-7)
-    undamped = solve_exact(d.P, d.q, d.A, d.l, d.u)
-    assert np.abs(undamped.x - z.value).max() > 1e-3  # the undamped QP has another answer
-    qp.undamp()
-    assert qp.solve().refined

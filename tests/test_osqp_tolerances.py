@@ -17,11 +17,9 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.qp.osqp_backend import (
     LARGE_QP_REFINE_ITER,
     LARGE_QP_VARIABLES,
-    POLISH_TOL,
     POLISHED_EPS,
     SMALL_QP_REFINE_ITER,
     UNPOLISHED_EPS,
-    OSQPBackend,
     OSQPSettings,
 )
 from plants import QuadrupleTank
@@ -123,60 +121,6 @@ def test_the_tanks_plans_are_those_of_the_tight_tolerance() -> None:
         tight_iterations += ref.iterations
         x = model.step(x, sol.u)
     assert loose_iterations < tight_iterations
-
-
-def test_a_polish_on_the_wrong_active_set_is_not_taken_as_exact() -> None:
-    """ADMM stopped at 1e-4 on a cold-started tank QP: OSQP's polish (accepted by OSQP) is 0.054 off; the exact path corrects it.
-
-    The QP is the LMPC of the tank linearised where LTV-MPC was on the 14th step of a run
-    through three set-points (found by the LTV-MPC update test).  OSQP reports the polish
-    successful with a dual residual of 7.9e-4 against |q| of about 1e3.
-    """
-    from test_sqp import PAPER_X0
-
-    from convexmpc import LTVMPC
-
-    model = QuadrupleTank()
-    ltv = LTVMPC(model, relinearize="state")
-    refs = [model.steady_state(0.65, 0.65), model.steady_state(0.3, 0.3), model.steady_state(0.9, 0.75)]
-    x = np.array(PAPER_X0)
-    for j in range(14):
-        xr, ur = refs[j // 6]
-        sol = ltv.step(x, xr, ur)
-        if j < 13:
-            x = model.step(x, sol.u)
-    lm = ltv.linear_model
-    loose = LMPC(model, P=ltv.terminal_weight, x_lin=lm.x_lin, u_lin=lm.u_lin, settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4))
-    ocp = CvxpyMPC(loose.problem)
-    got = loose.step(x, xr, ur)
-    info = loose.qp._backend._solver.info
-    assert int(info.status_polish) == 1 and info.dual_res > 100 * POLISH_TOL * max(1.0, np.abs(loose.qp.data().q).max())
-    assert got.qp_status == "solved (refined by daqp)"
-    oracle = cvxpy_oracle(ocp, loose, x, xr, ur)
-    assert oracle is not None
-    assert np.abs(got.U - oracle.U).max() <= 1e-7
-    bare = LMPC(
-        model,
-        P=ltv.terminal_weight,
-        x_lin=lm.x_lin,
-        u_lin=lm.u_lin,
-        settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4, refine=False),
-    ).step(x, xr, ur)
-    assert np.abs(bare.U - oracle.U).max() > 1e-2  # what OSQP alone returns
-
-
-def test_the_polish_check_scales_with_the_data() -> None:
-    """An exact polished solution of a QP with large numbers passes the check; its residuals are large only in absolute terms."""
-    import scipy.sparse as sp
-
-    n = 6
-    P = sp.csc_matrix(np.diag(np.full(n, 1e6)))
-    q = np.full(n, -3e9)  # optimum z = 3e3 without the bound
-    A = sp.csc_matrix(np.eye(n))
-    backend = OSQPBackend(P, q, A, np.full(n, -1e4), np.full(n, 1e3))
-    res = backend.solve()
-    assert res.exact
-    np.testing.assert_allclose(res.x, 1e3, rtol=1e-12)
 
 
 def test_a_large_qp_is_solved_exactly_with_the_looser_default() -> None:

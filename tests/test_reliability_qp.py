@@ -15,12 +15,15 @@ import re
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from test_lmpc import cvxpy_oracle
 
-from convexmpc import LMPC, NLMPC, SolveStatus
+from convexmpc import LMPC, LTVMPC, NLMPC, OSQPSettings, SolveStatus
+from convexmpc.control.cvxpy_formulation import CvxpyMPC
 from convexmpc.errors import BoundsError, NotFiniteError
 from convexmpc.qp.checks import INVALID_DATA
-from convexmpc.qp.osqp_backend import OSQPBackend
-from convexmpc.qp.refine import polish_active_set, solve_clarabel
+from convexmpc.qp.osqp_backend import POLISH_TOL, OSQPBackend
+from convexmpc.qp.refine import polish_active_set, solve_clarabel, solve_exact
+from convexmpc.study.benchmark import PAPER_X0
 from plants import QuadrupleTank
 
 
@@ -200,3 +203,86 @@ def test_lmpc_on_a_degenerate_problem_prints_nothing(
         assert ctrl._last.polished and ctrl._last.refined_by == ("daqp" if dense else "clarabel")
         x = model.step(x, sol.u)
     _quiet(capfd)
+
+
+def test_a_polish_on_the_wrong_active_set_is_not_taken_as_exact() -> None:
+    """ADMM stopped at 1e-4 on a cold-started tank QP: OSQP's polish (accepted by OSQP) is 0.054 off; the exact path corrects it.
+
+    The QP is the LMPC of the tank linearised where LTV-MPC was on the 14th step of a run
+    through three set-points (found by the LTV-MPC update test).  OSQP reports the polish
+    successful with a dual residual of 7.9e-4 against |q| of about 1e3.
+    """
+    model = QuadrupleTank()
+    ltv = LTVMPC(model, relinearize="state")
+    refs = [model.steady_state(0.65, 0.65), model.steady_state(0.3, 0.3), model.steady_state(0.9, 0.75)]
+    x = np.array(PAPER_X0)
+    for j in range(14):
+        xr, ur = refs[j // 6]
+        sol = ltv.step(x, xr, ur)
+        if j < 13:
+            x = model.step(x, sol.u)
+    lm = ltv.linear_model
+    loose = LMPC(model, P=ltv.terminal_weight, x_lin=lm.x_lin, u_lin=lm.u_lin, settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4))
+    ocp = CvxpyMPC(loose.problem)
+    got = loose.step(x, xr, ur)
+    info = loose.qp._backend._solver.info
+    assert int(info.status_polish) == 1 and info.dual_res > 100 * POLISH_TOL * max(1.0, np.abs(loose.qp.data().q).max())
+    assert got.qp_status == "solved (refined by daqp)"
+    oracle = cvxpy_oracle(ocp, loose, x, xr, ur)
+    assert oracle is not None
+    assert np.abs(got.U - oracle.U).max() <= 1e-7
+    bare = LMPC(
+        model,
+        P=ltv.terminal_weight,
+        x_lin=lm.x_lin,
+        u_lin=lm.u_lin,
+        settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4, refine=False),
+    ).step(x, xr, ur)
+    assert np.abs(bare.U - oracle.U).max() > 1e-2  # what OSQP alone returns
+
+
+def test_the_polish_check_scales_with_the_data() -> None:
+    """An exact polished solution of a QP with large numbers passes the check; its residuals are large only in absolute terms."""
+    import scipy.sparse as sp
+
+    n = 6
+    P = sp.csc_matrix(np.diag(np.full(n, 1e6)))
+    q = np.full(n, -3e9)  # optimum z = 3e3 without the bound
+    A = sp.csc_matrix(np.eye(n))
+    backend = OSQPBackend(P, q, A, np.full(n, -1e4), np.full(n, 1e3))
+    res = backend.solve()
+    assert res.exact
+    np.testing.assert_allclose(res.x, 1e3, rtol=1e-12)
+
+
+def test_the_exact_path_solves_the_damped_qp_in_the_solver() -> None:
+    """A QP with the SQP's proximal term that OSQP does not finish: the exact path solves the damped QP, not the undamped data.
+
+    Oracle: the damped QP ``1/2 z'(P + w I)z + (q - w z_bar)'z`` solved by CVXPY (Clarabel).
+    """
+    cp = pytest.importorskip("cvxpy")
+    model = QuadrupleTank()
+    ctrl = LMPC(model, 5, settings=OSQPSettings(max_iter=1, eps_abs=1e-7, eps_rel=1e-7))
+    xr, ur = model.steady_state(0.5, 0.75)
+    ctrl.step(np.array([0.6, 0.6, 0.6, 0.6]), xr, ur)
+    qp = ctrl.qp
+    d = qp.data()
+    weight = 50.0
+    z_bar = np.linspace(0.0, 1.0, d.q.size)
+    qp.damp(weight, z_bar)
+    res = qp.solve()
+    assert res.refined
+    P = d.P.toarray()
+    P = P + np.triu(P, 1).T + weight * np.eye(P.shape[0])
+    z = cp.Variable(d.q.size)
+    finite_l, finite_u = d.l > -1e19, d.u < 1e19
+    A = d.A.toarray()
+    cons = [A[finite_l] @ z >= d.l[finite_l], A[finite_u] @ z <= d.u[finite_u]]
+    cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(P)) + (d.q - weight * z_bar) @ z), cons).solve(
+        solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12
+    )
+    np.testing.assert_allclose(res.x, z.value, atol=1e-7)
+    undamped = solve_exact(d.P, d.q, d.A, d.l, d.u)
+    assert np.abs(undamped.x - z.value).max() > 1e-3  # the undamped QP has another answer
+    qp.undamp()
+    assert qp.solve().refined
