@@ -110,7 +110,8 @@ def _osqp_bare(plant: QuadrupleTank) -> Step:
     ctrl = LMPC(plant)
     qp = ctrl.qp
     data = qp.data()
-    s = replace(ctrl.settings, refine=False).for_size(ctrl.qp.layout.n)  # bare OSQP: no exact path, ADMM's full limit
+    ours = ctrl.settings.for_size(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
+    s = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(ctrl.qp.layout.n)
     solver = osqp.OSQP()
     solver.setup(
         data.P, data.q, data.A, data.l, data.u,

@@ -9,8 +9,8 @@ in its own closed loop, stepped in turn (interleaved: a change of machine speed 
 - ``osqp``: our LMPC, sparse QP and OSQP (default settings, soft state bounds);
 - ``osqp-nopolish``: the same without OSQP's polishing (ADMM to eps 1e-6); the settings
   study of item 6 adds ``osqp-hard`` (hard state bounds: half the variables),
-  ``osqp-eps4`` (eps 1e-4, polished), ``osqp-eps6`` (eps 1e-6 at every size: the default
-  below 1,000 QP variables) and ``osqp-lean`` (all three) and ``osqp-refine10`` (10 refinement steps of the polished
+  ``osqp-eps4`` (eps 1e-4, polished: the default), ``osqp-eps6`` (eps 1e-6 at every size) and
+  ``osqp-lean`` (all three) and ``osqp-refine10`` (10 refinement steps of the polished
   solution at every size: the default below 1,000 variables, 3 above), ``osqp-norho``
   (``adaptive_rho=False``), ``bare-pair`` and ``bare-stage`` (the leanest OSQP loop on our QP and
   on its variant with one slack per stage, :func:`_bare`) with ``--contenders``;
@@ -211,7 +211,8 @@ def _bare(kind: str) -> Callable[..., Any]:
             lo = np.concatenate([lo[keep], np.zeros(N)])
             hi = np.concatenate([hi[keep], np.full(N, np.inf)])
             A = A_new
-        st = replace(ctrl.settings, refine=False).for_size(P.shape[0])  # bare OSQP: no exact path, ADMM's full limit
+        ours = ctrl.settings.for_size(P.shape[0])  # bare OSQP: our tolerances, no exact path, ADMM's full limit
+        st = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(P.shape[0])
         opts = st.to_osqp(P.shape[0])
         solver = osqp.OSQP()
         solver.setup(P, q, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30), **opts)
@@ -237,7 +238,7 @@ CONTENDERS: dict[str, Callable[..., Any]] = {
     "osqp-hard": _ours(soft=None),
     "osqp-nopolish": _ours(settings=OSQPSettings(polishing=False)),
     "osqp-eps4": _ours(settings=OSQPSettings(eps_abs=1e-4, eps_rel=1e-4)),
-    "osqp-eps6": _ours(settings=OSQPSettings(eps_abs=1e-6, eps_rel=1e-6)),  # the default below 1,000 variables
+    "osqp-eps6": _ours(settings=OSQPSettings(eps_abs=1e-6, eps_rel=1e-6)),  # the tolerance without polishing
     "osqp-refine10": _ours(settings=OSQPSettings(polish_refine_iter=10)),  # the default below 1,000 variables
     "osqp-norho": _ours(settings=OSQPSettings(adaptive_rho=False)),
     "bare-pair": _bare("pair"),

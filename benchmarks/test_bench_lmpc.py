@@ -36,7 +36,8 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
     lin = ctrl.linear_model
     P = ctrl.terminal_weight
     ocp = CvxpyMPC(ctrl.problem)
-    s = replace(ctrl.settings, refine=False).for_size(ctrl.qp.layout.n)  # bare OSQP: no exact path, ADMM's full limit
+    ours = ctrl.settings.for_size(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
+    s = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(ctrl.qp.layout.n)
     opts = {
         "eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "polish_refine_iter": s.polish_refine_iter,
         "max_iter": s.max_iter, "warm_start": True,

@@ -39,6 +39,8 @@ def test_the_default_tolerances_follow_polishing() -> None:
         assert (polished.eps_abs, polished.eps_rel) == (POLISHED_EPS, POLISHED_EPS) == (1e-4, 1e-4)
         plain = OSQPSettings(polishing=False).for_size(n)  # no polishing: ADMM's answer is the plan
         assert (plain.eps_abs, plain.eps_rel) == (UNPOLISHED_EPS, UNPOLISHED_EPS) == (1e-6, 1e-6)
+        bare = OSQPSettings(refine=False).for_size(n)  # no exact path behind a polish on a wrong active set
+        assert (bare.eps_abs, bare.eps_rel) == (UNPOLISHED_EPS, UNPOLISHED_EPS)
     given = OSQPSettings(eps_abs=1e-7).for_size(10)  # a given value holds at every size
     assert (given.eps_abs, given.eps_rel) == (1e-7, POLISHED_EPS)
     assert OSQPSettings().to_osqp()["eps_abs"] == POLISHED_EPS

@@ -242,17 +242,64 @@ def test_a_polish_on_the_wrong_active_set_is_not_taken_as_exact() -> None:
 
 
 def test_the_polish_check_scales_with_the_data() -> None:
-    """An exact polished solution of a QP with large numbers passes the check; its residuals are large only in absolute terms."""
-    import scipy.sparse as sp
+    """The check is relative to |q| for the dual residual (and |A||x| for the primal one).
 
+    A QP whose bound is active against a large ``q``: exact, its dual residual large only in
+    absolute terms, so it passes through the relative branch.  A QP whose ``Px`` is large next
+    to a ``q`` of 1 (regulation with a hard bound): the polish is exact too, but its dual
+    residual is large next to ``|q|``, so it is not taken as exact (a controller re-solves it
+    by the exact path): the check errs on the side of the exact path.
+    """
     n = 6
-    P = sp.csc_matrix(np.diag(np.full(n, 1e6)))
-    q = np.full(n, -3e9)  # optimum z = 3e3 without the bound
-    A = sp.csc_matrix(np.eye(n))
-    backend = OSQPBackend(P, q, A, np.full(n, -1e4), np.full(n, 1e3))
-    res = backend.solve()
+    large_q = OSQPBackend(
+        sp.csc_matrix(np.diag(np.full(n, 1e6))), np.full(n, -3e9), sp.csc_matrix(np.eye(n)), np.full(n, -1e4), np.full(n, 1e3)
+    )
+    res = large_q.solve()
+    info = large_q._solver.info
+    assert int(info.status_polish) == 1 and info.dual_res > POLISH_TOL  # the relative branch ran
     assert res.exact
     np.testing.assert_allclose(res.x, 1e3, rtol=1e-12)
+    rng = np.random.default_rng(2)
+    M = rng.standard_normal((n, n))
+    P = 1e8 * (M @ M.T + np.eye(n))
+    large_p = OSQPBackend(sp.csc_matrix(np.triu(P)), np.ones(n), sp.csc_matrix(np.eye(n)), np.full(n, 100.0), np.full(n, 1e20))
+    res = large_p.solve()
+    info = large_p._solver.info
+    assert int(info.status_polish) == 1 and info.dual_res > POLISH_TOL
+    assert not res.exact
+    np.testing.assert_allclose(res.x, 100.0, rtol=1e-10)  # exact all the same: the exact path costs a solve, not accuracy
+
+
+def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path() -> None:
+    """The CSTR of example 9 (T tracked alone, N = 20): OSQP's polished solutions keep a dual residual of about 2e-3.
+
+    Oracle: the same closed loop with ADMM at 1e-10.  With the polish check the loop at the
+    default tolerance equals it to 1e-7 in the jacket temperature; taking OSQP's polishes as
+    exact, it departed by 0.06 K (at 1e-6) and 0.11 K (at 1e-4).
+    """
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "09_outputs_and_targets.py"
+    source = example.read_text().split("ctrl = NLMPC")[0]
+    namespace: dict[str, object] = {}
+    exec(compile(source, str(example), "exec"), namespace)  # the reactor model only, not the example's loop
+    reactor = namespace["reactor"]
+
+    def loop(settings: OSQPSettings | None) -> tuple[np.ndarray, int]:
+        ctrl = NLMPC(reactor, horizon=20, outputs=[[0.0, 1.0]], Q=[[1.0]], R=[[0.01]], settings=settings)
+        x = np.array([0.877, 324.5])
+        inputs, refined = [], 0
+        for _ in range(40):
+            sol = ctrl.step(x, [330.0])
+            refined += "refined" in sol.qp_status
+            inputs.append(sol.u[0])
+            x = reactor.step(x, sol.u)  # type: ignore[attr-defined]
+        return np.array(inputs), refined
+
+    oracle, _ = loop(OSQPSettings(eps_abs=1e-10, eps_rel=1e-10))
+    default, refined = loop(None)
+    assert refined > 0
+    np.testing.assert_allclose(default, oracle, atol=1e-7)
 
 
 def test_the_exact_path_solves_the_damped_qp_in_the_solver() -> None:
@@ -285,4 +332,6 @@ def test_the_exact_path_solves_the_damped_qp_in_the_solver() -> None:
     undamped = solve_exact(d.P, d.q, d.A, d.l, d.u)
     assert np.abs(undamped.x - z.value).max() > 1e-3  # the undamped QP has another answer
     qp.undamp()
-    assert qp.solve().refined
+    again = qp.solve()
+    assert again.refined
+    np.testing.assert_allclose(again.x, undamped.x, atol=1e-9)  # the undamped QP once the term is removed

@@ -330,6 +330,9 @@ class SparseMPCQP:
                 Px=self._P_sent() if self._Px_dirty else None,
                 Ax=self._Ax if self._Ax_dirty else None,
             )
+            if self._damped and (self._q_dirty or self._Px_dirty):  # the undamped values replaced the damped ones
+                self._damped = False
+                self._damped_data = None
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False
 
     def _write_vectors(self) -> None:

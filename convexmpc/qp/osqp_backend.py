@@ -55,9 +55,9 @@ def _linf(a: FloatArray) -> float:
     return float(_MAX(_ABS(a), axis=None, initial=0.0))
 
 
-#: The default ``eps_abs`` and ``eps_rel`` of a QP solved with polishing (which recovers the exact solution).
+#: The default ``eps_abs`` and ``eps_rel`` with polishing (which recovers the exact solution) and the exact path behind it.
 POLISHED_EPS = 1e-4
-#: The default ``eps_abs`` and ``eps_rel`` without polishing (ADMM's answer is then the plan).
+#: The default ``eps_abs`` and ``eps_rel`` without polishing (ADMM's answer is then the plan) or without the exact path.
 UNPOLISHED_EPS = 1e-6
 #: Above this many variables a QP gets :data:`LARGE_QP_REFINE_ITER` refinement steps by default.
 LARGE_QP_VARIABLES = 1000
@@ -99,16 +99,17 @@ class OSQPSettings:
     every size.
 
     ``eps_abs`` and ``eps_rel`` left at None are :data:`POLISHED_EPS` (1e-4) when
-    ``polishing`` is on and :data:`UNPOLISHED_EPS` (1e-6) without it (:meth:`for_size`).
-    Polishing solves the KKT system of the active set ADMM found, so ADMM only has to
-    identify the active set.  A polished solution counts as exact only if its residuals
-    are at most :data:`POLISH_TOL` (1e-9) relative to the QP's magnitudes; otherwise (OSQP
-    also accepts a polish on a wrongly identified active set when it improves on ADMM's
-    residuals) and when polishing fails, ``refine`` solves the QP by the exact path.  The
-    looser tolerance saves ADMM iterations at every size (``benchmarks/README.md``: the
-    median step over the paper's schedule on the fine plant, paired against 1e-6); without
-    polishing ADMM's answer is the plan, so it keeps 1e-6.  Given values are used at every
-    size.
+    ``polishing`` and ``refine`` are on, and :data:`UNPOLISHED_EPS` (1e-6) otherwise
+    (:meth:`for_size`).  Polishing solves the KKT system of the active set ADMM found, so
+    ADMM only has to identify the active set.  A polished solution counts as exact only if
+    its residuals are at most :data:`POLISH_TOL` (1e-9) relative to the QP's magnitudes;
+    otherwise (OSQP also accepts a polish on a wrongly identified active set when it
+    improves on ADMM's residuals) and when polishing fails, ``refine`` solves the QP by the
+    exact path.  The looser tolerance saves ADMM iterations at every size
+    (``benchmarks/README.md``: the median step over the paper's schedule on the fine plant,
+    paired against 1e-6).  Without polishing ADMM's answer is the plan, and without
+    ``refine`` nothing would correct a polish on a wrong active set, so both keep 1e-6.
+    Given values are used at every size.
 
     ``refine`` (not an OSQP setting) solves the QP again by the exact path
     (:func:`convexmpc.qp.refine.solve_exact`: DAQP on the dense matrices of a small QP,
@@ -168,7 +169,7 @@ class OSQPSettings:
     def for_size(self, n: int) -> OSQPSettings:
         """These settings for a QP of ``n`` variables: the fields left at None resolved (see the class)."""
         large = n > LARGE_QP_VARIABLES
-        eps = POLISHED_EPS if self.polishing else UNPOLISHED_EPS
+        eps = POLISHED_EPS if self.polishing and self.refine else UNPOLISHED_EPS
         refine = LARGE_QP_REFINE_ITER if large else SMALL_QP_REFINE_ITER
         cap = SMALL_QP_MAX_ITER if self.refine and n <= DENSE_EXACT_VARIABLES else MAX_ITER
         return replace(
@@ -245,7 +246,10 @@ class OSQPBackend:
         self.n = int(self._wrapper.n)
         self.m = int(self._wrapper.m)
         self._l_sent, self._u_sent = l, u
-        self._q_sent: FloatArray = np.asarray(q, dtype=np.float64)  # the scale of the dual residual (_polish_exact)
+        # the vector and the matrix values last sent (the arrays given, not copies): the magnitudes
+        # of the polish check (_polish_exact)
+        self._q_sent: FloatArray = np.asarray(q, dtype=np.float64)
+        self._Ax_sent: FloatArray = sp.csc_matrix(A).data
         # data refused by update() and not yet in OSQP (name -> array), and why
         self._held: dict[str, FloatArray] = {}
         self._invalid: str | None = None
@@ -303,6 +307,8 @@ class OSQPBackend:
         if Px is not None or Ax is not None:
             if self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None) != 0:
                 self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
+            if Ax is not None:
+                self._Ax_sent = Ax
 
     def _check(
         self,
@@ -352,12 +358,13 @@ class OSQPBackend:
         info = self._solver.info
         sol = self._solver.solution
         x = np.array(sol.x)
+        y = np.array(sol.y)
         polished = int(info.status_polish) == 1
         if polished and not (info.prim_res <= POLISH_TOL and info.dual_res <= POLISH_TOL):
             polished = self._polish_exact(float(info.prim_res), float(info.dual_res), x)
         return QPResult(
             x=x,
-            y=np.array(sol.y),
+            y=y,
             status=str(info.status),
             iterations=int(info.iter),
             solve_time=float(info.solve_time + info.polish_time),
@@ -369,13 +376,20 @@ class OSQPBackend:
         """Whether a solution OSQP reports polished meets the KKT conditions to :data:`POLISH_TOL`, relative.
 
         OSQP accepts a polished solution whose residuals are below ADMM's; where ADMM stopped
-        at a loose tolerance on a wrongly identified active set, that solution can be far
-        from the optimum.  The primal residual ``|Az - proj(Az)|`` is measured against the
-        largest of 1, ``|x|`` and the finite bounds, the dual ``|Px + q + A'y|`` against the
-        largest of 1 and ``|q|`` (the last ``q`` sent).
+        at a loose tolerance on a wrongly identified active set, or where the refinement of
+        the regularised polished system did not converge (an ill-conditioned QP), that
+        solution can be far from the optimum.  OSQP's residuals after the polish are those
+        of its projected solution: the primal ``|Ax - z|`` with ``z`` the projection of ``Ax``
+        (a multiplier of the wrong sign is moved to the bound it belongs to, so it shows here
+        too) and the dual ``|Px + q + A'y|``.  The primal residual is measured against
+        ``max(1, |A| |x|)`` (``|A|`` the largest entry of the matrix last sent), the dual
+        against ``max(1, |q|)``.  The dual scale leaves out ``|Px|`` and ``|A'y|`` on purpose:
+        on the CSTR of ``examples/09_outputs_and_targets.py`` OSQP's polished solutions keep a
+        dual residual of 2e-3 against terms of about 1e5, and with them the closed loop
+        departs from the exact plans' by 0.1 K in the jacket temperature.  A polish that is
+        exact but whose ``Px`` is large next to ``q`` goes to the exact path too, which costs
+        its solve, not accuracy.
         """
-        lu = np.concatenate([self._l_sent, self._u_sent])
-        finite = lu[np.abs(lu) < self._infty]
-        prim_scale = max(1.0, float(np.abs(x).max(initial=0.0)), float(np.abs(finite).max(initial=0.0)))
+        prim_scale = max(1.0, _linf(self._Ax_sent) * _linf(x))
         dual_scale = max(1.0, _linf(self._q_sent))
         return prim_res <= POLISH_TOL * prim_scale and dual_res <= POLISH_TOL * dual_scale
