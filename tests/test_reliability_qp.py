@@ -11,6 +11,7 @@ until valid data arrive.  ``capfd`` sees what C code writes to the file descript
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -270,14 +271,30 @@ def test_the_polish_check_scales_with_the_data() -> None:
     np.testing.assert_allclose(res.x, 100.0, rtol=1e-10)  # exact all the same: the exact path costs a solve, not accuracy
 
 
-def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path() -> None:
+def test_the_polish_checks_primal_scale_is_the_rows_not_the_bounds() -> None:
+    """``_polish_exact`` on chosen residuals: a big-M bound does not widen the primal tolerance; |A| |x| does."""
+    n = 4
+    A = sp.csc_matrix(np.eye(n))
+    backend = OSQPBackend(sp.csc_matrix(np.eye(n)), np.ones(n), A, np.full(n, -1e10), np.full(n, 1e10))
+    x = np.full(n, 2.0)
+    assert not backend._polish_exact(1e-6, 0.0, x)  # 1e-6 against max(1, |A| |x|) = 2, not against the 1e10 bound
+    assert backend._polish_exact(1e-9, 0.0, x)
+    big = OSQPBackend(sp.csc_matrix(np.eye(n)), np.ones(n), sp.csc_matrix(1e4 * np.eye(n)), np.full(n, -1e10), np.full(n, 1e10))
+    assert big._polish_exact(1e-6, 0.0, np.full(n, 300.0))  # |A| |x| = 3e6: a residual of 1e-6 is 3e-13 relative
+    assert not big._polish_exact(1e-6, 1e-6, np.full(n, 300.0))  # the dual against max(1, |q|) = 1
+
+
+def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """The CSTR of example 9 (T tracked alone, N = 20): OSQP's polished solutions keep a dual residual of about 2e-3.
 
-    Oracle: the same closed loop with ADMM at 1e-10.  With the polish check the loop at the
-    default tolerance equals it to 1e-7 in the jacket temperature; taking OSQP's polishes as
-    exact, it departed by 0.06 K (at 1e-6) and 0.11 K (at 1e-4).
+    Oracle: the same closed loop on the condensed QP solved by DAQP (``backend="daqp"``, no
+    OSQP).  The QP is flat (plans whose objectives agree to 4e-8 differ by up to 7e-5 in the
+    input), so the loops are compared to 1e-4 K.  Taking OSQP's polishes as exact, the loop
+    departs by more than 0.05 K in the jacket temperature.
     """
     from pathlib import Path
+
+    import convexmpc.qp.osqp_backend as osqp_backend
 
     example = Path(__file__).resolve().parents[1] / "examples" / "09_outputs_and_targets.py"
     source = example.read_text().split("ctrl = NLMPC")[0]
@@ -285,8 +302,8 @@ def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path() -> No
     exec(compile(source, str(example), "exec"), namespace)  # the reactor model only, not the example's loop
     reactor = namespace["reactor"]
 
-    def loop(settings: OSQPSettings | None) -> tuple[np.ndarray, int]:
-        ctrl = NLMPC(reactor, horizon=20, outputs=[[0.0, 1.0]], Q=[[1.0]], R=[[0.01]], settings=settings)
+    def loop(**options: object) -> tuple[np.ndarray, int]:
+        ctrl = NLMPC(reactor, horizon=20, outputs=[[0.0, 1.0]], Q=[[1.0]], R=[[0.01]], **options)  # type: ignore[arg-type]
         x = np.array([0.877, 324.5])
         inputs, refined = [], 0
         for _ in range(40):
@@ -296,10 +313,32 @@ def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path() -> No
             x = reactor.step(x, sol.u)  # type: ignore[attr-defined]
         return np.array(inputs), refined
 
-    oracle, _ = loop(OSQPSettings(eps_abs=1e-10, eps_rel=1e-10))
-    default, refined = loop(None)
+    oracle, _ = loop(backend="daqp")
+    default, refined = loop()
     assert refined > 0
-    np.testing.assert_allclose(default, oracle, atol=1e-7)
+    np.testing.assert_allclose(default, oracle, atol=1e-4)
+    monkeypatch.setattr(osqp_backend.OSQPBackend, "_polish_exact", lambda self, prim, dual, x: True)
+    unchecked, _ = loop()
+    assert np.abs(unchecked - oracle).max() > 5e-2
+
+
+def test_a_flush_while_damped_sends_the_undamped_p_and_q_together() -> None:
+    """Damped, then new references (only ``q`` changes), flush, undamp: the solver holds the undamped QP."""
+    model = QuadrupleTank()
+    ctrl = LMPC(model, 5)
+    xr, ur = model.steady_state(0.5, 0.75)
+    ctrl.step(np.array([0.6, 0.6, 0.6, 0.6]), xr, ur)
+    qp = ctrl.qp
+    qp.damp(50.0, np.linspace(0.0, 1.0, qp.layout.n))
+    refs = qp.references
+    x2, u2 = model.steady_state(0.7, 0.6)
+    qp.set_references(replace(refs, y=np.tile(x2, (refs.y.shape[0], 1)), u=np.tile(u2, (refs.u.shape[0], 1))))
+    qp.flush()
+    qp.undamp()
+    res = qp.solve()
+    d = qp.data()
+    exact = solve_exact(d.P, d.q, d.A, d.l, d.u)
+    np.testing.assert_allclose(res.x, exact.x, atol=1e-7)
 
 
 def test_the_exact_path_solves_the_damped_qp_in_the_solver() -> None:

@@ -322,6 +322,8 @@ class SparseMPCQP:
         """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
         self._write_vectors()
         lu = self._lu_dirty
+        if self._damped and (self._q_dirty or self._Px_dirty):  # the damped P and q are replaced together
+            self._q_dirty = self._Px_dirty = True
         if self._q_dirty or lu or self._Px_dirty or self._Ax_dirty:
             self._backend.update(
                 q=self._q_sent() if self._q_dirty else None,

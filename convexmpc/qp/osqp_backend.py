@@ -307,7 +307,7 @@ class OSQPBackend:
         if Px is not None or Ax is not None:
             if self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None) != 0:
                 self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
-            if Ax is not None:
+            elif Ax is not None:
                 self._Ax_sent = Ax
 
     def _check(
