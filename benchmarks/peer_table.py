@@ -43,7 +43,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -110,8 +109,7 @@ def _osqp_bare(plant: QuadrupleTank) -> Step:
     ctrl = LMPC(plant)
     qp = ctrl.qp
     data = qp.data()
-    ours = ctrl.settings.for_size(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
-    s = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(ctrl.qp.layout.n)
+    s = ctrl.settings.alone(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
     solver = osqp.OSQP()
     solver.setup(
         data.P, data.q, data.A, data.l, data.u,

@@ -45,7 +45,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -211,8 +210,7 @@ def _bare(kind: str) -> Callable[..., Any]:
             lo = np.concatenate([lo[keep], np.zeros(N)])
             hi = np.concatenate([hi[keep], np.full(N, np.inf)])
             A = A_new
-        ours = ctrl.settings.for_size(P.shape[0])  # bare OSQP: our tolerances, no exact path, ADMM's full limit
-        st = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(P.shape[0])
+        st = ctrl.settings.alone(P.shape[0])  # bare OSQP: our tolerances, no exact path, ADMM's full limit
         opts = st.to_osqp(P.shape[0])
         solver = osqp.OSQP()
         solver.setup(P, q, A, np.maximum(lo, -1e30), np.minimum(hi, 1e30), **opts)

@@ -6,8 +6,6 @@ then ``python benchmarks/summarize.py bench.json``.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import pytest
 from conftest import Recorded, run_cyclic
 
@@ -36,8 +34,7 @@ def test_lmpc_step_cvxpy_osqp(benchmark, plant: QuadrupleTank, recorded: Recorde
     lin = ctrl.linear_model
     P = ctrl.terminal_weight
     ocp = CvxpyMPC(ctrl.problem)
-    ours = ctrl.settings.for_size(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
-    s = replace(ctrl.settings, refine=False, eps_abs=ours.eps_abs, eps_rel=ours.eps_rel).for_size(ctrl.qp.layout.n)
+    s = ctrl.settings.alone(ctrl.qp.layout.n)  # bare OSQP: our tolerances, no exact path, ADMM's full limit
     opts = {
         "eps_abs": s.eps_abs, "eps_rel": s.eps_rel, "polishing": s.polishing, "polish_refine_iter": s.polish_refine_iter,
         "max_iter": s.max_iter, "warm_start": True,

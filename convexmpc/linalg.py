@@ -15,7 +15,7 @@ from scipy.linalg.lapack import dgesv
 
 from convexmpc.errors import DimensionError
 
-__all__ = ["solve"]
+__all__ = ["max_abs", "solve"]
 
 FloatArray = NDArray[np.float64]
 
@@ -45,3 +45,15 @@ def solve(a: ArrayLike, b: ArrayLike) -> FloatArray:
     if info < 0:  # pragma: no cover - an argument LAPACK refuses (shapes are checked by the wrapper)
         raise ValueError(f"dgesv: argument {-info} is invalid")
     return np.asarray(x, dtype=np.float64)
+
+
+def max_abs(a: FloatArray) -> float:
+    """``max |a|`` over every entry (0 for an empty array).
+
+    By the ufunc's reduce: ``ndarray.max`` adds a Python wrapper that costs more than the
+    reduction on the few numbers of an MPC step.
+    """
+    return float(_MAX(_ABS(a), axis=None, initial=0.0))
+
+
+_MAX, _ABS = np.maximum.reduce, np.abs

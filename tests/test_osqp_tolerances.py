@@ -17,6 +17,7 @@ from convexmpc.errors import ConfigurationError
 from convexmpc.qp.osqp_backend import (
     LARGE_QP_REFINE_ITER,
     LARGE_QP_VARIABLES,
+    MAX_ITER,
     POLISHED_EPS,
     SMALL_QP_REFINE_ITER,
     UNPOLISHED_EPS,
@@ -45,6 +46,17 @@ def test_the_default_tolerances_follow_polishing() -> None:
     assert (given.eps_abs, given.eps_rel) == (1e-7, POLISHED_EPS)
     assert OSQPSettings().to_osqp()["eps_abs"] == POLISHED_EPS
     assert OSQPSettings(polishing=False).to_osqp(5000)["eps_rel"] == UNPOLISHED_EPS
+
+
+def test_osqp_alone_keeps_the_tolerances_of_the_exact_path() -> None:
+    """``alone``: what a bare-OSQP comparison runs: our tolerances, no exact path, ADMM's full limit."""
+    for n in (54, LARGE_QP_VARIABLES + 1):
+        bare = OSQPSettings().alone(n)
+        assert (bare.eps_abs, bare.eps_rel, bare.refine, bare.max_iter) == (POLISHED_EPS, POLISHED_EPS, False, MAX_ITER)
+        assert bare.polish_refine_iter == OSQPSettings().for_size(n).polish_refine_iter
+    assert OSQPSettings(polishing=False).alone(54).eps_abs == UNPOLISHED_EPS
+    assert OSQPSettings(eps_rel=1e-5, max_iter=300).alone(54).eps_rel == 1e-5
+    assert OSQPSettings(max_iter=300).alone(54).max_iter == 300
 
 
 def test_the_default_refinement_steps_follow_the_size() -> None:

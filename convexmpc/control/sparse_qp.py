@@ -322,7 +322,8 @@ class SparseMPCQP:
         """Send the changed numbers to OSQP (vectors, then matrix values: one refactorisation)."""
         self._write_vectors()
         lu = self._lu_dirty
-        if self._damped and (self._q_dirty or self._Px_dirty):  # the damped P and q are replaced together
+        undamps = self._damped and (self._q_dirty or self._Px_dirty)  # the undamped P and q replace the damped ones
+        if undamps:  # together
             self._q_dirty = self._Px_dirty = True
         if self._q_dirty or lu or self._Px_dirty or self._Ax_dirty:
             self._backend.update(
@@ -332,7 +333,7 @@ class SparseMPCQP:
                 Px=self._P_sent() if self._Px_dirty else None,
                 Ax=self._Ax if self._Ax_dirty else None,
             )
-            if self._damped and (self._q_dirty or self._Px_dirty):  # the undamped values replaced the damped ones
+            if undamps:
                 self._damped = False
                 self._damped_data = None
         self._q_dirty = self._qN_dirty = self._lu_dirty = self._Px_dirty = self._Ax_dirty = False

@@ -74,6 +74,7 @@ from numpy.typing import NDArray
 from convexmpc.control.problem import CostEvaluation
 from convexmpc.control.solution import SolveStatus
 from convexmpc.errors import ConfigurationError
+from convexmpc.linalg import max_abs
 from convexmpc.qp.result import QPResult
 from convexmpc.validation import check_positive_int
 
@@ -317,17 +318,12 @@ def _offsets(lin: Linearization, X: FloatArray, U: FloatArray, d: FloatArray) ->
     return fk - d - (A @ X[:-1, :, None])[:, :, 0] - (B @ U[:, :, None])[:, :, 0]  # matmul: einsum costs more here
 
 
-def _linf(a: FloatArray) -> float:
-    """``max |a|`` (0 for an empty array), by the ufunc's reduce: ``ndarray.max`` adds a Python wrapper."""
-    return float(_MAX(_ABS(a), axis=None, initial=0.0))
-
-
 def _l1(a: FloatArray) -> float:
     """``sum |a|``."""
     return float(_ADD(_ABS(a), axis=None))
 
 
-_MAX, _ADD, _ABS = np.maximum.reduce, np.add.reduce, np.abs
+_ADD, _ABS = np.add.reduce, np.abs
 
 
 def _flat(X: FloatArray, U: FloatArray, S: FloatArray) -> FloatArray:
@@ -352,8 +348,8 @@ def _kkt_residual(
     if curv is not None:
         rx = rx - curv[:, :nx]
         ru = ru - curv[:, nx:]
-    stat = max(_linf(rx[1:]), _linf(ru))
-    return stat, _linf(X[1:] - fn)
+    stat = max(max_abs(rx[1:]), max_abs(ru))
+    return stat, max_abs(X[1:] - fn)
 
 
 class _Acceptance(Protocol):
@@ -694,8 +690,8 @@ class _Iterations:
             merit.remember(point, pred_new, y_point)
             lin = lin_new
             if not (tested and alpha == 1.0 and soc_res is None):  # else: the full step's defect, tested above
-                defect = _linf(point.X[1:] - pred_new)
-            step_norm = max(_linf(done_step.X), _linf(done_step.U))
+                defect = max_abs(point.X[1:] - pred_new)
+            step_norm = max(max_abs(done_step.X), max_abs(done_step.U))
             if step_norm < s.tol_step and defect < s.tol_defect:
                 status = SolveStatus.SOLVED if accepted.solved else SolveStatus.SOLVED_INACCURATE
                 converged = True
@@ -741,7 +737,7 @@ class _Iterations:
         if not s.line_search:  # the full step, unevaluated: at() evaluates the new iterate when asked
             merit.here = merit.here_defect = None
             return full, 1.0, lin_full, lin_full[0], None
-        merit.mu = max(merit.mu, 1.5 * _linf(y) + 1e-6)
+        merit.mu = max(merit.mu, 1.5 * max_abs(y) + 1e-6)
         if not merit.history:
             merit.remember(at, lin[0], None)
         J0, D0 = merit.at(at, lin[0])

@@ -26,6 +26,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, SolverError
+from convexmpc.linalg import max_abs
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
 from convexmpc.validation import check_positive_int, is_finite
@@ -46,14 +47,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-
-_MAX, _ABS = np.maximum.reduce, np.abs
-
-
-def _linf(a: FloatArray) -> float:
-    """``max |a|`` (0 for an empty array)."""
-    return float(_MAX(_ABS(a), axis=None, initial=0.0))
-
 
 #: The default ``eps_abs`` and ``eps_rel`` with polishing (which recovers the exact solution) and the exact path behind it.
 POLISHED_EPS = 1e-4
@@ -179,6 +172,17 @@ class OSQPSettings:
             polish_refine_iter=refine if self.polish_refine_iter is None else self.polish_refine_iter,
             max_iter=cap if self.max_iter is None else self.max_iter,
         )
+
+    def alone(self, n: int) -> OSQPSettings:
+        """These settings for OSQP without the exact path, on a QP of ``n`` variables, at the accuracy they give with it.
+
+        What a comparison with OSQP alone runs: the tolerances these settings resolve to with
+        their ``refine``, then ``refine`` off, and the iteration limit of a QP without an exact
+        path (:data:`MAX_ITER` unless ``max_iter`` is given).  ``refine=False`` alone would
+        also tighten the tolerances to :data:`UNPOLISHED_EPS` (see the class).
+        """
+        resolved = self.for_size(n)
+        return replace(self, refine=False, eps_abs=resolved.eps_abs, eps_rel=resolved.eps_rel).for_size(n)
 
     def to_osqp(self, n: int | None = None) -> dict[str, object]:
         """Keyword arguments for ``osqp.OSQP.setup`` of a QP of ``n`` variables (None: a small one)."""
@@ -390,6 +394,6 @@ class OSQPBackend:
         exact but whose ``Px`` is large next to ``q`` goes to the exact path too, which costs
         its solve, not accuracy.
         """
-        prim_scale = max(1.0, _linf(self._Ax_sent) * _linf(x))
-        dual_scale = max(1.0, _linf(self._q_sent))
+        prim_scale = max(1.0, max_abs(self._Ax_sent) * max_abs(x))
+        dual_scale = max(1.0, max_abs(self._q_sent))
         return prim_res <= POLISH_TOL * prim_scale and dual_res <= POLISH_TOL * dual_scale

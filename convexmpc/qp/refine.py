@@ -136,8 +136,7 @@ def solve_clarabel(
     status = status_map.get(str(sol.status).split(".")[-1], "numerical error")
     obj = float("nan")
     if status == "solved":
-        full = Pu + sp.triu(Pu, 1).T
-        obj = float(0.5 * x @ (full @ x) + q @ x)
+        obj = float(0.5 * x @ (_symmetric(P) @ x) + q @ x)
     return QPResult(
         x=x,
         y=y,
@@ -177,7 +176,7 @@ def polish_active_set(
     and it solves ``K`` (to 1e-9), i.e. if it is the QP's solution; else None.
     """
     n = P.shape[0]
-    full = sp.csc_matrix(P + sp.triu(P, 1).T)
+    full = _symmetric(P)
     Ad = sp.csr_matrix(A)
     r = Ad @ x
     scale = max(1.0, float(np.abs(y).max(initial=0.0)))
@@ -272,8 +271,7 @@ def solve_dense(
     problem = qp_data_problem(sp.csc_matrix(P).data, np.asarray(q, dtype=np.float64), sp.csc_matrix(A).data, l, u)
     if problem is not None:
         return QPResult(np.full(n, nan), np.full(m, nan), f"{INVALID_DATA}: {problem}", 0, 0.0, nan)
-    upper = np.triu(P.toarray()).astype(np.float64, copy=False)
-    H = np.ascontiguousarray(upper + np.triu(upper, 1).T)
+    H = np.ascontiguousarray(_symmetric(P).toarray(), dtype=np.float64)
     f = np.array(q, dtype=np.float64)
     Ad = np.ascontiguousarray(A.toarray(), dtype=np.float64)
     lo = np.where(l <= -_INF, -np.inf, l)
