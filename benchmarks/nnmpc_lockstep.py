@@ -1,4 +1,4 @@
-"""NN-MPC (or NLMPC) of two checkouts of convexmpc, stepped in lockstep through the same states (paired A/B of code versions).
+"""A controller (NN-MPC, NLMPC, LMPC, LTV-MPC) of two checkouts, stepped in lockstep through the same states (paired A/B).
 
 ``nnmpc_ab.py`` pairs two settings in one process; this script pairs two *versions of the
 code*: one worker process per checkout (``--a`` and ``--b``, each a directory holding
@@ -35,7 +35,7 @@ _WORKER = r"""
 import sys, time, warnings
 import numpy as np
 from threadpoolctl import threadpool_limits
-from convexmpc import NLMPC, NNMPC, ConvergenceWarning, OffsetFreeMPC, simulate
+from convexmpc import LMPC, LTVMPC, NLMPC, NNMPC, ConvergenceWarning, OffsetFreeMPC, simulate
 from convexmpc.study.benchmark import PAPER_X0, paper_schedule
 from convexmpc.study.registry import SETPOINT_LEVELS, make_plant, prediction_model
 from plants import QuadrupleTank
@@ -46,7 +46,7 @@ warnings.simplefilter("ignore", ConvergenceWarning)
 threadpool_limits(1, "blas")
 
 def make():
-    ctrl = NNMPC(model) if kind == "nnmpc" else NLMPC(model)
+    ctrl = {"nnmpc": NNMPC, "nlmpc": NLMPC, "lmpc": LMPC, "ltv": LTVMPC}[kind](model, 5)
     return OffsetFreeMPC(ctrl, controlled=SETPOINT_LEVELS) if offset_free else ctrl
 
 if out == "record":
@@ -81,7 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--b", type=Path, required=True, help="checkout B (the change)")
     parser.add_argument("--plant", default="rig", help="plant key of the compare registry (default: rig)")
     parser.add_argument("--offset-free", action="store_true", help="wrap the controller in OffsetFreeMPC (the levels controlled)")
-    parser.add_argument("--controller", choices=("nnmpc", "nlmpc"), default="nnmpc", help="NN-MPC (default) or NLMPC")
+    parser.add_argument(
+        "--controller",
+        choices=("nnmpc", "nlmpc", "lmpc", "ltv"),
+        default="nnmpc",
+        help="NN-MPC (default), NLMPC, LMPC or LTV-MPC (horizon 5)",
+    )
     parser.add_argument("--core", type=int, default=0, help="the core both workers run on (default 0)")
     args = parser.parse_args(argv)
     trees = {"A": args.a.resolve(), "B": args.b.resolve()}

@@ -569,9 +569,12 @@ def test_nlmpc_hands_its_last_linearisation_to_the_filter() -> None:
     assert lmpc.evaluated_at(x, sol.u) is None  # LMPC's model is not evaluated at the state
     nl.reset()
     assert nl.evaluated_at(x, sol.u) is None
-    far = np.array(PAPER_X0, dtype=float)  # from here the first input is clipped onto its bound: another point
+    far = np.array(PAPER_X0, dtype=float)  # from here the first input is on its upper bound
     sol = nl.step(far, xr, ur)
-    assert nl._first_stage is not None and not np.array_equal(nl._first_stage[1], sol.u)
+    stage = nl._first_stage
+    assert stage is not None and sol.u[0] == MODEL.u_max[0]
+    # a plan ending a rounding error beyond the bound: the input applied is the clipped one, another point
+    nl._first_stage = (stage[0], stage[1] + np.array([1e-12, 0.0]), stage[2], stage[3])
     assert nl.evaluated_at(far, sol.u) is None
 
     class OtherPredictor(NLMPC):  # predicts with another model than the one it linearises

@@ -185,8 +185,8 @@ def test_polishing_a_badly_scaled_mpc_qp(weight: float) -> None:
 def test_lmpc_on_a_degenerate_problem_prints_nothing(
     dense: bool, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # every feature of the problem description at once: OSQP stops at its iteration limit, the exact
-    # path solves the QP (DAQP on the dense matrices; with dense=False Clarabel, whose active-set
+    # every feature of the problem description at once: OSQP stops at an iteration limit of 100, the
+    # exact path solves the QP (DAQP on the dense matrices; with dense=False Clarabel, whose active-set
     # polish then meets redundant active rows)
     from test_general_problem import CASES, _check_against_oracle, _make
 
@@ -195,7 +195,8 @@ def test_lmpc_on_a_degenerate_problem_prints_nothing(
     if not dense:
         monkeypatch.setattr(refine, "DENSE_EXACT_VARIABLES", 0)
     model, options, x0, yr, ur = CASES["everything"]
-    ctrl = _make(LMPC, model, options)
+    assert "settings" not in options
+    ctrl = _make(LMPC, model, {**options, "settings": OSQPSettings(max_iter=100)})
     lin = ctrl.linear_model
     x = np.array(x0)
     for _ in range(2):
@@ -285,7 +286,7 @@ def test_the_polish_checks_primal_scale_is_the_rows_not_the_bounds() -> None:
 
 
 def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The CSTR of example 9 (T tracked alone, N = 20): OSQP's polished solutions keep a dual residual of about 2e-3.
+    """The CSTR of example 9 (T tracked alone, N = 20): OSQP's polishes, equilibrated at every update, keep 2e-3 dual residuals.
 
     Oracle: the same closed loop on the condensed QP solved by DAQP (``backend="daqp"``, no
     OSQP).  The QP is flat (plans whose objectives agree to 4e-8 differ by up to 7e-5 in the
@@ -314,11 +315,14 @@ def test_an_inexact_polish_of_an_ill_conditioned_qp_takes_the_exact_path(monkeyp
         return np.array(inputs), refined
 
     oracle, _ = loop(backend="daqp")
-    default, refined = loop()
+    rescaled = OSQPSettings(keep_equilibration=False)  # OSQP's equilibration of every update: its polishes are inexact here
+    checked, refined = loop(settings=rescaled)
     assert refined > 0
+    np.testing.assert_allclose(checked, oracle, atol=1e-4)
+    default, _ = loop()  # the kept equilibration: exact polishes, the same loop
     np.testing.assert_allclose(default, oracle, atol=1e-4)
     monkeypatch.setattr(osqp_backend.OSQPBackend, "_polish_exact", lambda self, prim, dual, x: True)
-    unchecked, _ = loop()
+    unchecked, _ = loop(settings=rescaled)
     assert np.abs(unchecked - oracle).max() > 5e-2
 
 

@@ -72,8 +72,8 @@ class MPCOptions(TypedDict, total=False):
         method, exact and fastest for short horizons and few states; ``"auto"`` picks one by
         the rule of :func:`choose_backend` (the condensed form only for LMPC's fixed dynamics).
     x_setup : array_like or None
-        The state ``(nx,)`` at which the QP is set up (its linearisation fixes OSQP's data
-        scaling; LMPC's model is this linearisation).  Default: the model's
+        The state ``(nx,)`` at which the QP is set up (LMPC's model is this linearisation,
+        and it fixes OSQP's equilibration of LMPC's QP).  Default: the model's
         ``nominal_state``; without one, the SQP controllers set up at the first measured
         state and the others at the middle of the finite state bounds.
     scaling : VariableScaling, "auto" or None

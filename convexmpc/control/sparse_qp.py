@@ -102,9 +102,10 @@ class SparseMPCQP:
 
     Notes
     -----
-    OSQP scales the problem data once, at setup, so the dynamics given here decide the
-    scaling of every later solve; a controller sets up with a linearisation at a
-    representative point.
+    The OSQP backend equilibrates the data (OSQP's Ruiz scaling): a QP whose matrices never
+    change keeps the equilibration of these setup data; one whose dynamics are written every
+    step keeps the equilibration of its first update while the data stay within a factor 10
+    of it (``OSQPSettings.keep_equilibration``).
     """
 
     def __init__(

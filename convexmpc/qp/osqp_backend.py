@@ -29,10 +29,12 @@ from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, So
 from convexmpc.linalg import max_abs
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
+from convexmpc.qp.scaling import Equilibration, entries, equilibrate
 from convexmpc.validation import check_positive_int, is_finite
 
 __all__ = [
     "DENSE_EXACT_VARIABLES",
+    "EQUILIBRATION_DRIFT",
     "INVALID_DATA",
     "LARGE_QP_REFINE_ITER",
     "LARGE_QP_VARIABLES",
@@ -47,6 +49,15 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+
+
+_MAX, _ABS = np.maximum.reduce, np.abs  # ufunc reduce: ndarray.max adds a Python wrapper
+
+
+def _size(v: float) -> float:
+    """A size as the equilibration limits it: below 1e-4 it counts as 1."""
+    return 1.0 if v < 1e-4 else v
+
 
 #: The default ``eps_abs`` and ``eps_rel`` with polishing (which recovers the exact solution) and the exact path behind it.
 POLISHED_EPS = 1e-4
@@ -69,6 +80,9 @@ MAX_ITER = 4000
 #: dual residuals are at most this, relative to the QP's magnitudes (:meth:`OSQPBackend._polish_exact`);
 #: exact polished solutions leave 1e-16..1e-12.
 POLISH_TOL = 1e-9
+#: An :class:`OSQPBackend` gives up its kept equilibration (for OSQP's own, recomputed at every update) when the
+#: equilibrated cost or constraint matrix has grown or shrunk by more than this factor (:meth:`OSQPBackend._fits`).
+EQUILIBRATION_DRIFT = 10.0
 #: The default ADMM iteration limit of a QP that the exact path solves densely (``refine`` on, at most
 #: :data:`DENSE_EXACT_VARIABLES` variables).
 SMALL_QP_MAX_ITER = 1000
@@ -111,6 +125,18 @@ class OSQPSettings:
     to ~1e-9 whatever ADMM did; OSQP is then warm-started from that solution.  Set it False
     to measure OSQP alone.
 
+    ``keep_equilibration`` (not an OSQP setting): OSQP recomputes its Ruiz equilibration
+    (``scaling`` iterations) in every update of the matrix values, which for a controller
+    that relinearises every step was 17 of the 21 µs of an update of the tank's QP.  With it
+    on, :class:`OSQPBackend` computes OSQP's equilibration of the data of the first matrix
+    update itself, gives OSQP the equilibrated data with its own scaling off, and keeps that
+    equilibration for later updates while the equilibrated cost and constraint matrices stay
+    within a factor :data:`EQUILIBRATION_DRIFT` (10) of their size then; data that outgrow it
+    go back to OSQP's own equilibration of every update.  A QP whose matrices never change
+    (LMPC) is OSQP's alone either way.  OSQP's tolerances then apply to the equilibrated QP's
+    residuals (as they do with its ``scaled_termination``); the polish check bounds the
+    residuals of the QP given.  False: OSQP's own equilibration at every update.
+
     ``max_iter`` left at None is :data:`MAX_ITER` (4,000), or :data:`SMALL_QP_MAX_ITER`
     (1,000) with ``refine`` on for a QP the exact path solves densely (at most
     :data:`DENSE_EXACT_VARIABLES` variables): there DAQP's answer
@@ -134,6 +160,7 @@ class OSQPSettings:
     alpha: float = 1.6
     time_limit: float | None = None
     refine: bool = True
+    keep_equilibration: bool = True
 
     def __post_init__(self) -> None:
         """Check the fields; an error names the field and what it expects."""
@@ -154,6 +181,10 @@ class OSQPSettings:
             object.__setattr__(self, name, check_positive_int(name, getattr(self, name), minimum=0))
         if self.time_limit is not None and not self.time_limit > 0:
             raise ConfigurationError(f"time_limit: expected None or a positive number of seconds, got {self.time_limit!r}")
+        for name in ("polishing", "adaptive_rho", "refine", "keep_equilibration"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigurationError(f"{name}: expected True or False, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         if not (self.rho > 0 and self.sigma > 0 and 0 < self.alpha < 2):
             raise ConfigurationError(
                 f"rho, sigma, alpha: expected rho > 0, sigma > 0, 0 < alpha < 2, got {self.rho}, {self.sigma}, {self.alpha}"
@@ -188,6 +219,7 @@ class OSQPSettings:
         """Keyword arguments for ``osqp.OSQP.setup`` of a QP of ``n`` variables (None: a small one)."""
         out: dict[str, object] = asdict(self.for_size(0 if n is None else n))
         del out["refine"]
+        del out["keep_equilibration"]
         if self.time_limit is None:
             del out["time_limit"]
         out["verbose"] = False
@@ -241,11 +273,19 @@ class OSQPBackend:
             if np.isnan(l).any() or np.isnan(u).any():
                 raise NotFiniteError(f"l, u: OSQP needs bounds that are not NaN; {problem}")
             raise BoundsError(f"l, u: OSQP needs l <= u; {problem}")
+        P = sp.csc_matrix(P)
+        A = sp.csc_matrix(A)
         try:
             self._wrapper.setup(P, q, A, l, u, **self.settings.to_osqp())
         except Exception as exc:  # osqp raises ValueError/OSQPException on bad data
             raise SolverError(f"OSQP setup failed: {exc}. Check that P is PSD and the data are finite.") from exc
         self._solver = self._wrapper._solver
+        #: the equilibration kept from the first matrix update on (see _equilibrate); None: OSQP's own
+        self._eq: Equilibration | None = None
+        keep = self.settings.scaling > 0 and self.settings.keep_equilibration
+        self._patterns = (P.copy(), A.copy()) if keep else None
+        self._Px_sent: FloatArray = P.data
+        self._start: tuple[FloatArray, FloatArray] | None = None  # what the next solve starts from, if known (unscaled)
         self._infty = infty
         self.n = int(self._wrapper.n)
         self.m = int(self._wrapper.m)
@@ -257,6 +297,100 @@ class OSQPBackend:
         # data refused by update() and not yet in OSQP (name -> array), and why
         self._held: dict[str, FloatArray] = {}
         self._invalid: str | None = None
+
+    def _equilibrate(self, q: FloatArray, l: FloatArray, u: FloatArray, Px: FloatArray, Ax: FloatArray) -> bool:
+        """Equilibrate the QP with these data, set OSQP up again on the equilibrated data, and keep the equilibration.
+
+        OSQP recomputes its Ruiz equilibration whenever the matrix values change
+        (``update_data_mat`` unscales, rescales and refactors); for a controller that sends
+        new dynamics every step that was 17 of the 21 µs of an update of the tank's QP.  So at
+        the first matrix update OSQP's equilibration of the data at hand
+        (:func:`convexmpc.qp.scaling.equilibrate`, ``settings.scaling`` iterations) is computed
+        here, OSQP is set up again with the equilibrated data and its own scaling off, started
+        from where it would have started, and later updates are equilibrated with the same
+        factors while the equilibrated matrices and cost stay within a factor
+        :data:`EQUILIBRATION_DRIFT` of their size now (:meth:`_fits`); data that outgrow it are
+        handed back to OSQP's own equilibration of every update, for good
+        (:meth:`_own_scaling`).  A QP whose matrices never change (LMPC) keeps OSQP's own
+        scaling throughout.  OSQP's tolerances
+        apply to the equilibrated QP's residuals, as they do to its own scaled ones with
+        ``scaled_termination``.  Returns False if OSQP refused the data (then nothing changed).
+        """
+        assert self._patterns is not None  # set whenever settings.scaling > 0, the only case that calls this
+        P = self._patterns[0].copy()
+        P.data = np.array(Px, dtype=np.float64)
+        A = self._patterns[1].copy()
+        A.data = np.array(Ax, dtype=np.float64)
+        eq = equilibrate(P, q, A, self.settings.scaling)
+        pr, pc = entries(P)
+        ar, ac = entries(A)
+        pf = eq.c * eq.D[pr] * eq.D[pc]  # factors of the stored entries of P and A, and of q
+        af = eq.E[ar] * eq.D[ac]
+        P.data *= pf
+        A.data *= af
+        qs = eq.c * eq.D * q
+        wrapper = osqp.OSQP()
+        kw = self.settings.to_osqp()
+        kw["scaling"] = 0
+        try:
+            wrapper.setup(P, qs, A, eq.E * l, eq.E * u, **kw)
+        except Exception:  # OSQP raises on a KKT matrix that is not quasi-definite (P not PSD)
+            return False
+        self._wrapper, self._solver, self._eq = wrapper, wrapper._solver, eq
+        self._pf, self._af, self._qf, self._e = pf, af, eq.c * eq.D, eq.E
+        self._d, self._d_inv = eq.D, 1.0 / eq.D
+        self._yf, self._yf_inv = eq.E / eq.c, eq.c / eq.E  # y = E y~ / c
+        # bounds on the residuals of the QP given from those of the equilibrated one (the polish check)
+        self._prim_f = float(np.max(1.0 / eq.E, initial=1.0))
+        self._dual_f = float(np.max(self._d_inv, initial=1.0)) / eq.c
+        # the sizes the equilibrated matrices may take before the equilibration is given up (_fits)
+        size_P, size_A = _size(max_abs(P.data)), _size(max_abs(A.data))
+        drift = EQUILIBRATION_DRIFT
+        self._band_P = (size_P / drift, size_P * drift)
+        self._band_A = (size_A / drift, size_A * drift)
+        if self._start is not None:
+            self._solver.warm_start(self._start[0] * self._d_inv, self._start[1] * self._yf_inv)
+        return True
+
+    def _own_scaling(self, q: FloatArray, l: FloatArray, u: FloatArray, Px: FloatArray, Ax: FloatArray) -> bool:
+        """Set OSQP up again on these data with its own scaling, for good (data that outgrew the kept equilibration).
+
+        A QP whose matrices change by orders of magnitude from step to step (an SQP far from
+        its solution, a terminal weight near instability) is left to OSQP's equilibration of
+        every update, as without a kept one.  Returns False if OSQP refused the data.
+        """
+        assert self._patterns is not None  # set whenever settings.scaling > 0, the only case that calls this
+        P = self._patterns[0].copy()
+        P.data = np.array(Px, dtype=np.float64)
+        A = self._patterns[1].copy()
+        A.data = np.array(Ax, dtype=np.float64)
+        wrapper = osqp.OSQP()
+        try:
+            wrapper.setup(P, q, A, l, u, **self.settings.to_osqp())
+        except Exception:  # OSQP raises on a KKT matrix that is not quasi-definite (P not PSD)
+            return False
+        self._wrapper, self._solver, self._eq, self._patterns = wrapper, wrapper._solver, None, None
+        if self._start is not None:
+            self._solver.warm_start(self._start[0], self._start[1])
+        return True
+
+    def _fits(self, Pxs: FloatArray | None, Axs: FloatArray | None) -> bool:
+        """Whether the kept equilibration still suits these equilibrated matrix values (within :data:`EQUILIBRATION_DRIFT`).
+
+        The largest entry of the equilibrated cost matrix and that of the constraint matrix
+        (sizes below 1e-4 counting as 1, as in the equilibration) are compared with their
+        values when the equilibration was computed.  The linear cost ``q`` is not: its size
+        moves the absolute part of the dual tolerance, not the conditioning of the KKT system.
+        """
+        if Pxs is not None:
+            size = _MAX(_ABS(Pxs), axis=None, initial=0.0)
+            if not self._band_P[0] <= (1.0 if size < 1e-4 else size) <= self._band_P[1]:
+                return False
+        if Axs is not None:
+            size = _MAX(_ABS(Axs), axis=None, initial=0.0)
+            if not self._band_A[0] <= (1.0 if size < 1e-4 else size) <= self._band_A[1]:
+                return False
+        return True
 
     @property
     def invalid(self) -> str | None:
@@ -279,7 +413,8 @@ class OSQPBackend:
         would print an error and keep its old data.  They are held instead, :attr:`invalid`
         says what is wrong, and :meth:`solve` returns the status :data:`INVALID_DATA`
         without calling OSQP, until an update makes the data valid; then everything held
-        is sent.
+        is sent.  Matrix values OSQP refuses (a KKT matrix that is not quasi-definite: ``P``
+        not PSD) are held the same way and offered again with the next update.
         """
         if l is not None:
             l = np.maximum(l, -self._infty)
@@ -299,20 +434,80 @@ class OSQPBackend:
             self._invalid = problem
             return
         self._held, self._invalid = {}, None
+        if self._patterns is not None and (self._eq is not None or Px is not None or Ax is not None):
+            self._update_equilibrated(q, l, u, Px, Ax)
+            return
         if q is not None or l is not None or u is not None:
             if self._solver.update_data_vec(q=q, l=l, u=u) != 0:  # pragma: no cover - checked above
                 self._invalid = "OSQP refused the vectors q, l, u"
-            if q is not None:
-                self._q_sent = q
-            if l is not None:
-                self._l_sent = l
-            if u is not None:
-                self._u_sent = u
+            self._sent(q, l, u, None, None)
         if Px is not None or Ax is not None:
             if self._solver.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None) != 0:
-                self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
-            elif Ax is not None:
-                self._Ax_sent = Ax
+                self._refused(None, None, None, Px, Ax)
+            else:
+                self._sent(None, None, None, Px, Ax)
+
+    def _update_equilibrated(
+        self, q: FloatArray | None, l: FloatArray | None, u: FloatArray | None, Px: FloatArray | None, Ax: FloatArray | None
+    ) -> None:
+        """:meth:`update` with the kept equilibration (switched to, or left for OSQP's own when it does not fit)."""
+        # any shape, as OSQP reads it
+        q = None if q is None else (q if q.ndim == 1 else q.ravel())
+        l = None if l is None else (l if l.ndim == 1 else l.ravel())
+        u = None if u is None else (u if u.ndim == 1 else u.ravel())
+        Px = None if Px is None else (Px if Px.ndim == 1 else Px.ravel())
+        Ax = None if Ax is None else (Ax if Ax.ndim == 1 else Ax.ravel())
+        if self._eq is not None:
+            Pxs = None if Px is None else Px * self._pf
+            Axs = None if Ax is None else Ax * self._af
+            if self._fits(Pxs, Axs):
+                solver, e = self._solver, self._e
+                if q is not None or l is not None or u is not None:
+                    solver.update_data_vec(
+                        q=None if q is None else q * self._qf, l=None if l is None else l * e, u=None if u is None else u * e
+                    )
+                if (Pxs is not None or Axs is not None) and solver.update_data_mat(P_x=Pxs, P_i=None, A_x=Axs, A_i=None) != 0:
+                    self._sent(q, l, u, None, None)
+                    self._refused(None, None, None, Px, Ax)
+                    return
+                self._sent(q, l, u, Px, Ax)
+                return
+        data = (
+            self._q_sent if q is None else q,
+            self._l_sent if l is None else l,
+            self._u_sent if u is None else u,
+            self._Px_sent if Px is None else Px,
+            self._Ax_sent if Ax is None else Ax,
+        )
+        # the first matrix update: keep an equilibration; data that outgrew it: OSQP's own from now on
+        taken = self._equilibrate(*data) if self._eq is None else self._own_scaling(*data)
+        if taken:
+            self._sent(q, l, u, Px, Ax)
+        else:
+            self._refused(q, l, u, Px, Ax)
+
+    def _refused(
+        self, q: FloatArray | None, l: FloatArray | None, u: FloatArray | None, Px: FloatArray | None, Ax: FloatArray | None
+    ) -> None:
+        """OSQP refused the matrix values: hold the data not sent (resent, merged, with the next update) and say why."""
+        given = {"q": q, "l": l, "u": u, "Px": Px, "Ax": Ax}
+        self._held = {k: v for k, v in given.items() if v is not None}
+        self._invalid = "OSQP refused the matrix values (KKT matrix not quasi-definite: P not PSD?)"
+
+    def _sent(
+        self, q: FloatArray | None, l: FloatArray | None, u: FloatArray | None, Px: FloatArray | None, Ax: FloatArray | None
+    ) -> None:
+        """Record the data now in the solver (unscaled; the arrays given, not copies)."""
+        if q is not None:
+            self._q_sent = q
+        if l is not None:
+            self._l_sent = l
+        if u is not None:
+            self._u_sent = u
+        if Px is not None:
+            self._Px_sent = Px
+        if Ax is not None:
+            self._Ax_sent = Ax
 
     def _check(
         self,
@@ -337,11 +532,20 @@ class OSQPBackend:
 
     def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
         """Start the next solve from primal ``x`` and dual ``y``."""
+        if self._start is not None or (x is not None and y is not None):
+            self._start = (
+                self._start[0] if x is None else np.array(x, dtype=np.float64),  # type: ignore[index]
+                self._start[1] if y is None else np.array(y, dtype=np.float64),  # type: ignore[index]
+            )
+        if self._eq is not None:
+            x = None if x is None else x * self._d_inv
+            y = None if y is None else y * self._yf_inv
         self._solver.warm_start(x, y)
 
     def cold_start(self) -> None:
         """Start the next solve from zero (forget the previous solution)."""
-        self._solver.warm_start(np.zeros(self.n), np.zeros(self.m))
+        self._start = (np.zeros(self.n), np.zeros(self.m))
+        self._solver.warm_start(self._start[0], self._start[1])
 
     def solve(self) -> QPResult:
         """Solve and return a :class:`QPResult` (copies of the solution vectors).
@@ -361,18 +565,26 @@ class OSQPBackend:
         self._solver.solve()
         info = self._solver.info
         sol = self._solver.solution
-        x = np.array(sol.x)
-        y = np.array(sol.y)
+        prim_res, dual_res, obj = info.prim_res, info.dual_res, info.obj_val
+        if self._eq is None:
+            x = np.array(sol.x)
+            y = np.array(sol.y)
+        else:  # back from the equilibrated QP; its residuals bound those of the QP given
+            x = sol.x * self._d
+            y = sol.y * self._yf
+            prim_res, dual_res, obj = prim_res * self._prim_f, dual_res * self._dual_f, obj / self._eq.c
+        if self._patterns is not None:
+            self._start = (x, y)  # where OSQP starts next, for a new equilibration (_equilibrate)
         polished = int(info.status_polish) == 1
-        if polished and not (info.prim_res <= POLISH_TOL and info.dual_res <= POLISH_TOL):
-            polished = self._polish_exact(float(info.prim_res), float(info.dual_res), x)
+        if polished and not (prim_res <= POLISH_TOL and dual_res <= POLISH_TOL):
+            polished = self._polish_exact(float(prim_res), float(dual_res), x)
         return QPResult(
             x=x,
             y=y,
             status=str(info.status),
             iterations=int(info.iter),
             solve_time=float(info.solve_time + info.polish_time),
-            objective=float(info.obj_val),
+            objective=float(obj),
             polished=polished,
         )
 

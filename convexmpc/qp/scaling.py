@@ -18,7 +18,7 @@ so a variable of order 10^4 next to one of order 1 no longer decides them alone.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from convexmpc.qp.result import QPResult
 
-__all__ = ["Backend", "ScaledBackend", "row_scale"]
+__all__ = ["Backend", "Equilibration", "ScaledBackend", "entries", "equilibrate", "row_scale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -68,7 +68,7 @@ class Backend(Protocol):
         ...
 
 
-def _entries(M: sp.csc_matrix) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+def entries(M: sp.csc_matrix) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Row and column index of each stored entry of a CSC matrix, in data order."""
     cols = np.repeat(np.arange(M.shape[1]), np.diff(M.indptr))
     return np.asarray(M.indices, dtype=np.intp), cols
@@ -82,10 +82,86 @@ def _scale_bounds(e: FloatArray, v: FloatArray) -> FloatArray:
 
 def row_scale(A: sp.csc_matrix, d: FloatArray) -> FloatArray:
     """``E``: one over each row's largest entry of ``A D`` (1 for an empty row)."""
-    rows, cols = _entries(A)
+    rows, cols = entries(A)
     big = np.zeros(A.shape[0])
     np.maximum.at(big, rows, np.abs(A.data) * d[cols])
     return np.where(big > 0, 1.0 / np.where(big > 0, big, 1.0), 1.0)
+
+
+#: In the equilibration a norm below the first counts as 1 and one above the second as the second
+#: (OSQP's ``OSQP_MIN_SCALING`` and ``OSQP_MAX_SCALING``).
+_MIN_NORM, _MAX_NORM = 1e-4, 1e4
+
+
+def _limited(v: FloatArray) -> FloatArray:
+    """Norms as the equilibration uses them: below :data:`_MIN_NORM` 1 (an empty or tiny column is left alone), capped above."""
+    return np.minimum(np.where(v < _MIN_NORM, 1.0, v), _MAX_NORM)
+
+
+def _limited_scalar(v: float) -> float:
+    return _MAX_NORM if v > _MAX_NORM else (1.0 if v < _MIN_NORM else v)
+
+
+@dataclass(frozen=True)
+class Equilibration:
+    r"""Diagonal equilibration ``(D, E, c)`` of a QP: the QP solved is ``c D P D``, ``c D q``, ``E A D``, ``E l``, ``E u``.
+
+    Its solution maps back as ``x = D x~`` and the multipliers as ``y = E y~ / c``.
+    """
+
+    D: FloatArray
+    E: FloatArray
+    c: float
+
+
+def _col_norms(n: int, Pd: FloatArray, pc: NDArray[np.intp]) -> FloatArray:
+    """Largest magnitude in each column of the stored upper triangle of ``P`` (its entries ``Pd`` in columns ``pc``).
+
+    Only the stored triangle, as OSQP 1.x's ``csc_col_norm_inf`` reads it in its equilibration.
+    """
+    out = np.zeros(n)
+    np.maximum.at(out, pc, np.abs(Pd))
+    return out
+
+
+def equilibrate(P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, iterations: int) -> Equilibration:
+    r"""The modified Ruiz equilibration OSQP computes in its setup (``scaling`` iterations), computed here.
+
+    Each iteration scales the variables and the rows by one over the square root of the
+    largest magnitude in each column of the KKT matrix ``[[P, A'], [A, 0]]`` (norms below
+    1e-4 taken as 1, above 1e4 as 1e4), then the cost by one over
+    ``max(mean column norm of P, |q|)`` (limited the same way), as OSQP's ``scale_data``; the
+    column norms of ``P`` are those of its stored upper triangle, as OSQP 1.x reads them.
+    ``P`` is the upper triangle (CSC), ``A`` CSC.  With the equilibrated data and OSQP's own
+    ``scaling`` off, OSQP solves the QP it would have solved at setup; unlike OSQP's, this
+    equilibration does not change when the matrices are updated later (OSQP recomputes its
+    own in every ``update_data_mat``, about 17 of the 21 µs of an update of the tank's QP).
+    """
+    n, m = int(P.shape[0]), int(A.shape[0])
+    pr, pc = entries(P)
+    ar, ac = entries(A)
+    Pd = np.array(P.data, dtype=np.float64)
+    Ad = np.array(A.data, dtype=np.float64)
+    qd = np.array(q, dtype=np.float64)
+    D, E, c = np.ones(n), np.ones(m), 1.0
+    for _ in range(iterations):
+        dn = _col_norms(n, Pd, pc)
+        np.maximum.at(dn, ac, np.abs(Ad))
+        en = np.zeros(m)
+        np.maximum.at(en, ar, np.abs(Ad))
+        dt = 1.0 / np.sqrt(_limited(dn))
+        et = 1.0 / np.sqrt(_limited(en))
+        Pd *= dt[pr] * dt[pc]
+        Ad *= et[ar] * dt[ac]
+        qd *= dt
+        D *= dt
+        E *= et
+        cost = float(np.mean(_col_norms(n, Pd, pc))) if n else 0.0
+        ct = 1.0 / _limited_scalar(max(cost, _limited_scalar(float(np.abs(qd).max(initial=0.0)))))
+        Pd *= ct
+        qd *= ct
+        c *= ct
+    return Equilibration(D, E, c)
 
 
 class ScaledBackend:
@@ -116,8 +192,8 @@ class ScaledBackend:
     ) -> None:
         self.d = np.asarray(d, dtype=np.float64)
         self.e = row_scale(A, self.d) if e is None else np.asarray(e, dtype=np.float64)
-        pr, pc = _entries(P)
-        ar, ac = _entries(A)
+        pr, pc = entries(P)
+        ar, ac = entries(A)
         self._pf = self.d[pr] * self.d[pc]
         self._af = self.e[ar] * self.d[ac]
         Ps = P.copy()
