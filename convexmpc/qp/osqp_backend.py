@@ -6,14 +6,18 @@ all info fields per solve) that costs more than the solve of a small MPC QP; the
 used here are the same ones it calls (``update_data_vec``, ``update_data_mat``,
 ``warm_start``, ``solve``).
 
-Data are checked before they reach OSQP, so its C code never prints ("ERROR in
-osqp_update_data_vec: Problem data validation", "KKT matrix is not quasidefinite"):
-:class:`OSQPBackend` refuses non-finite setup data with :class:`~convexmpc.errors.NotFiniteError`
-naming the array, and :meth:`OSQPBackend.update` keeps data OSQP would refuse (NaN or
-infinity in ``q`` or the matrix values, NaN in a bound, a lower bound above the upper one)
-out of the solver: the next :meth:`OSQPBackend.solve` returns the status
-:data:`INVALID_DATA` (not acceptable, so a controller takes its documented fallback)
-until valid data arrive.
+Data are checked before they reach OSQP, so its C code does not print for them ("ERROR in
+osqp_update_data_vec: Problem data validation"): :class:`OSQPBackend` refuses non-finite
+setup data with :class:`~convexmpc.errors.NotFiniteError` naming the array, and
+:meth:`OSQPBackend.update` keeps data OSQP would refuse (NaN or infinity in ``q`` or the
+matrix values, NaN in a bound, a lower bound above the upper one) out of the solver: the
+next :meth:`OSQPBackend.solve` returns the status :data:`INVALID_DATA` (not acceptable, so a
+controller takes its documented fallback) until valid data arrive.  A cost matrix that is
+not PSD is found only by OSQP's factorisation, which prints its own error line ("KKT matrix
+is not quasidefinite"); those values are held the same way.
+
+A QP whose matrix values are updated keeps OSQP's equilibration of its first update
+(:attr:`OSQPSettings.keep_equilibration`), where OSQP would compute it again at every update.
 """
 
 from __future__ import annotations
