@@ -256,3 +256,53 @@ def test_an_exact_flag_on_the_kept_equilibration_is_honest(spread: float) -> Non
         assert accepted == 5
     else:
         assert refused >= 2
+
+
+def _small_qp():
+    P = sp.csc_matrix(np.diag([1.0, 10.0, 100.0]))
+    A = sp.csc_matrix(np.vstack([np.diag([1.0, 2.0, 3.0]), np.ones((1, 3))]))
+    return P, -10.0 * np.ones(3), A, np.array([-1.0, -2.0, -3.0, -1e30]), np.array([0.1, 0.2, 0.3, 0.5])
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_columns_lists_and_a_full_cost_matrix_are_read_as_osqp_reads_them(keep: bool) -> None:
+    """Column-shaped vectors (kept from before the switch too), lists, and a full symmetric P: the same QP."""
+    P, q, A, lo, hi = _small_qp()
+    settings = OSQPSettings(keep_equilibration=keep)
+    ref = OSQPBackend(P, q, A, lo, hi, settings).solve()
+    b = OSQPBackend(P, q[:, None], A, lo, hi, settings)
+    b.update(l=lo[:, None], u=hi[:, None])
+    b.update(Ax=A.data.copy())  # the switch rebuilds the QP from the vectors kept
+    res = b.solve()
+    np.testing.assert_allclose(res.x, ref.x, atol=1e-9)
+    b.warm_start(res.x[:, None], res.y[:, None])
+    b.update(q=list(q), Px=list(P.data))
+    assert b.solve().iterations == 10  # a column warm start is the start given
+    Pfull = sp.csc_matrix(np.diag([1.0, 10.0, 100.0]) + np.diag([0.5, 0.5], 1) + np.diag([0.5, 0.5], -1))
+    full = OSQPBackend(Pfull, q, A, lo, hi, settings)
+    upper = sp.triu(Pfull, format="csc")
+    full.update(Px=upper.data * 2.0, Ax=A.data.copy())
+    expected = OSQPBackend(sp.csc_matrix(upper * 2.0), q, A, lo, hi, settings).solve()
+    np.testing.assert_allclose(full.solve().x, expected.x, atol=1e-9)
+
+
+def test_no_start_is_kept_from_an_infeasible_solve() -> None:
+    """After a primal infeasible solve the switch starts OSQP from zero, not from the diverged iterates."""
+    P = sp.eye(3, format="csc")
+    A = sp.csc_matrix(np.vstack([np.eye(3), np.ones((1, 3))]))
+    lo, hi = np.array([0.0, 0.0, 0.0, 5.0]), np.array([1.0, 1.0, 1.0, 6.0])
+    b = OSQPBackend(P, np.ones(3), A, lo, hi)
+    assert b.solve().status == "primal infeasible"
+    lo2, hi2 = np.array([0.0, 0.0, 0.0, 1.0]), np.array([1.0, 1.0, 1.0, 2.0])
+    b.update(l=lo2, u=hi2, Ax=A.data.copy())
+    res = b.solve()
+    oracle = solve_clarabel(P, np.ones(3), A, lo2, hi2)
+    assert res.status == "solved" and res.polished
+    np.testing.assert_allclose(res.x, oracle.x, atol=1e-8)
+
+
+def test_the_statuses_with_an_iterate_are_osqps() -> None:
+    from convexmpc.qp.osqp_backend import _HAS_ITERATE
+
+    names = ("OSQP_SOLVED", "OSQP_SOLVED_INACCURATE", "OSQP_MAX_ITER_REACHED", "OSQP_TIME_LIMIT_REACHED")
+    assert _HAS_ITERATE == {int(getattr(osqp.SolverStatus, name)) for name in names}

@@ -56,6 +56,16 @@ FloatArray = NDArray[np.float64]
 
 
 _MAX, _ABS = np.maximum.reduce, np.abs  # ufunc reduce: ndarray.max adds a Python wrapper
+#: OSQP's statuses whose iterate is a start worth keeping: solved, solved inaccurate, iteration or time limit
+#: (the values of OSQP's ``OSQP_SOLVED``, ``OSQP_SOLVED_INACCURATE``, ``OSQP_MAX_ITER_REACHED``, ``OSQP_TIME_LIMIT_REACHED``)
+_HAS_ITERATE = frozenset((1, 2, 7, 8))
+
+
+def _vector(v: object) -> FloatArray:
+    """A flat float array of ``v`` (already one: itself)."""
+    if type(v) is np.ndarray and v.ndim == 1 and v.dtype == np.float64:
+        return v
+    return np.ravel(np.asarray(v, dtype=np.float64))
 
 
 def _size(v: float) -> float:
@@ -266,9 +276,10 @@ class OSQPBackend:
         self.settings = (settings or OSQPSettings()).for_size(int(P.shape[0]))
         self._wrapper = osqp.OSQP()
         infty = float(self._wrapper.constant("OSQP_INFTY"))
-        l = np.maximum(np.asarray(l, dtype=np.float64), -infty)
-        u = np.minimum(np.asarray(u, dtype=np.float64), infty)
-        for name, values in (("P", sp.csc_matrix(P).data), ("q", np.asarray(q, dtype=np.float64)), ("A", sp.csc_matrix(A).data)):
+        l = np.maximum(_vector(l), -infty)
+        u = np.minimum(_vector(u), infty)
+        q = _vector(q)
+        for name, values in (("P", sp.csc_matrix(P).data), ("q", q), ("A", sp.csc_matrix(A).data)):
             problem = values_problem(name, values)
             if problem is not None:
                 raise NotFiniteError(f"{name}: OSQP needs finite data; {problem}")
@@ -278,6 +289,9 @@ class OSQPBackend:
                 raise NotFiniteError(f"l, u: OSQP needs bounds that are not NaN; {problem}")
             raise BoundsError(f"l, u: OSQP needs l <= u; {problem}")
         P = sp.csc_matrix(P)
+        rows, cols = entries(P)
+        if (rows > cols).any():  # the upper triangle, as OSQP reads it (the values of update(Px=...) are its entries)
+            P = sp.triu(P, format="csc")
         A = sp.csc_matrix(A)
         try:
             self._wrapper.setup(P, q, A, l, u, **self.settings.to_osqp())
@@ -420,10 +434,14 @@ class OSQPBackend:
         is sent.  Matrix values OSQP refuses (a KKT matrix that is not quasi-definite: ``P``
         not PSD) are held the same way and offered again with the next update.
         """
+        # flat float arrays of any shape or sequence, as OSQP reads them
+        q = None if q is None else _vector(q)
+        Px = None if Px is None else _vector(Px)
+        Ax = None if Ax is None else _vector(Ax)
         if l is not None:
-            l = np.maximum(l, -self._infty)
+            l = np.maximum(_vector(l), -self._infty)
         if u is not None:
-            u = np.minimum(u, self._infty)
+            u = np.minimum(_vector(u), self._infty)
         if self._held:  # earlier refused data: still to be sent, unless replaced now
             held = self._held
             q = held.get("q") if q is None else q
@@ -455,12 +473,6 @@ class OSQPBackend:
         self, q: FloatArray | None, l: FloatArray | None, u: FloatArray | None, Px: FloatArray | None, Ax: FloatArray | None
     ) -> None:
         """:meth:`update` with the kept equilibration (switched to, or left for OSQP's own when it does not fit)."""
-        # any shape, as OSQP reads it
-        q = None if q is None else (q if q.ndim == 1 else q.ravel())
-        l = None if l is None else (l if l.ndim == 1 else l.ravel())
-        u = None if u is None else (u if u.ndim == 1 else u.ravel())
-        Px = None if Px is None else (Px if Px.ndim == 1 else Px.ravel())
-        Ax = None if Ax is None else (Ax if Ax.ndim == 1 else Ax.ravel())
         if self._eq is not None:
             Pxs = None if Px is None else Px * self._pf
             Axs = None if Ax is None else Ax * self._af
@@ -536,10 +548,12 @@ class OSQPBackend:
 
     def warm_start(self, x: FloatArray | None = None, y: FloatArray | None = None) -> None:
         """Start the next solve from primal ``x`` and dual ``y``."""
+        x = None if x is None else _vector(x)
+        y = None if y is None else _vector(y)
         if self._start is not None or (x is not None and y is not None):
             self._start = (
-                self._start[0] if x is None else np.array(x, dtype=np.float64),  # type: ignore[index]
-                self._start[1] if y is None else np.array(y, dtype=np.float64),  # type: ignore[index]
+                self._start[0] if x is None else x.copy(),  # type: ignore[index]
+                self._start[1] if y is None else y.copy(),  # type: ignore[index]
             )
         if self._eq is not None:
             x = None if x is None else x * self._d_inv
@@ -578,7 +592,8 @@ class OSQPBackend:
             y = sol.y * self._yf
             prim_res, dual_res, obj = prim_res * self._prim_f, dual_res * self._dual_f, obj / self._eq.c
         if self._patterns is not None:
-            self._start = (x, y)  # where OSQP starts next, for a new equilibration (_equilibrate)
+            # where OSQP starts next, for a new equilibration (_equilibrate); nothing from a solve without a solution
+            self._start = (x, y) if int(info.status_val) in _HAS_ITERATE else None
         polished = int(info.status_polish) == 1
         if polished and not (prim_res <= POLISH_TOL and dual_res <= POLISH_TOL):
             polished = self._polish_exact(float(prim_res), float(dual_res), x)
