@@ -33,7 +33,7 @@ from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, So
 from convexmpc.linalg import max_abs
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
-from convexmpc.qp.scaling import Equilibration, entries, equilibrate
+from convexmpc.qp.scaling import Equilibration, entries, entry_factors, equilibrate
 from convexmpc.validation import check_positive_int, is_finite
 
 __all__ = [
@@ -55,7 +55,6 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-_MAX, _ABS = np.maximum.reduce, np.abs  # ufunc reduce: ndarray.max adds a Python wrapper
 #: OSQP's statuses whose iterate is a start worth keeping: solved, solved inaccurate, iteration or time limit
 #: (the values of OSQP's ``OSQP_SOLVED``, ``OSQP_SOLVED_INACCURATE``, ``OSQP_MAX_ITER_REACHED``, ``OSQP_TIME_LIMIT_REACHED``)
 _HAS_ITERATE = frozenset((1, 2, 7, 8))
@@ -310,8 +309,8 @@ class OSQPBackend:
         self._l_sent, self._u_sent = l, u
         # the vector and the matrix values last sent (the arrays given, not copies): the magnitudes
         # of the polish check (_polish_exact)
-        self._q_sent: FloatArray = np.asarray(q, dtype=np.float64)
-        self._Ax_sent: FloatArray = sp.csc_matrix(A).data
+        self._q_sent: FloatArray = q
+        self._Ax_sent: FloatArray = A.data
         # data refused by update() and not yet in OSQP (name -> array), and why
         self._held: dict[str, FloatArray] = {}
         self._invalid: str | None = None
@@ -334,29 +333,18 @@ class OSQPBackend:
         apply to the equilibrated QP's residuals, as they do to its own scaled ones with
         ``scaled_termination``.  Returns False if OSQP refused the data (then nothing changed).
         """
-        assert self._patterns is not None  # set whenever settings.scaling > 0, the only case that calls this
-        P = self._patterns[0].copy()
-        P.data = np.array(Px, dtype=np.float64)
-        A = self._patterns[1].copy()
-        A.data = np.array(Ax, dtype=np.float64)
+        P, A = self._matrices(Px, Ax)
         eq = equilibrate(P, q, A, self.settings.scaling)
-        pr, pc = entries(P)
-        ar, ac = entries(A)
-        pf = eq.c * eq.D[pr] * eq.D[pc]  # factors of the stored entries of P and A, and of q
-        af = eq.E[ar] * eq.D[ac]
+        pf, af = entry_factors(P, A, eq.D, eq.E, eq.c)
         P.data *= pf
         A.data *= af
         qs = eq.c * eq.D * q
-        wrapper = osqp.OSQP()
-        kw = self.settings.to_osqp()
-        kw["scaling"] = 0
-        try:
-            wrapper.setup(P, qs, A, eq.E * l, eq.E * u, **kw)
-        except Exception:  # OSQP raises on a KKT matrix that is not quasi-definite (P not PSD)
+        wrapper = self._set_up(P, qs, A, eq.E * l, eq.E * u, scaling=0)
+        if wrapper is None:
             return False
         self._wrapper, self._solver, self._eq = wrapper, wrapper._solver, eq
-        self._pf, self._af, self._qf, self._e = pf, af, eq.c * eq.D, eq.E
-        self._d, self._d_inv = eq.D, 1.0 / eq.D
+        self._pf, self._af, self._qf = pf, af, eq.c * eq.D
+        self._d_inv = 1.0 / eq.D
         self._yf, self._yf_inv = eq.E / eq.c, eq.c / eq.E  # y = E y~ / c
         # bounds on the residuals of the QP given from those of the equilibrated one (the polish check)
         self._prim_f = float(np.max(1.0 / eq.E, initial=1.0))
@@ -377,20 +365,34 @@ class OSQPBackend:
         its solution, a terminal weight near instability) is left to OSQP's equilibration of
         every update, as without a kept one.  Returns False if OSQP refused the data.
         """
-        assert self._patterns is not None  # set whenever settings.scaling > 0, the only case that calls this
-        P = self._patterns[0].copy()
-        P.data = np.array(Px, dtype=np.float64)
-        A = self._patterns[1].copy()
-        A.data = np.array(Ax, dtype=np.float64)
-        wrapper = osqp.OSQP()
-        try:
-            wrapper.setup(P, q, A, l, u, **self.settings.to_osqp())
-        except Exception:  # OSQP raises on a KKT matrix that is not quasi-definite (P not PSD)
+        P, A = self._matrices(Px, Ax)
+        wrapper = self._set_up(P, q, A, l, u)
+        if wrapper is None:
             return False
         self._wrapper, self._solver, self._eq, self._patterns = wrapper, wrapper._solver, None, None
         if self._start is not None:
             self._solver.warm_start(self._start[0], self._start[1])
         return True
+
+    def _matrices(self, Px: FloatArray, Ax: FloatArray) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """New CSC matrices of the setup patterns with these values (copies)."""
+        assert self._patterns is not None  # set whenever a matrix update can set OSQP up again
+        P = self._patterns[0].copy()
+        P.data = np.array(Px, dtype=np.float64)
+        A = self._patterns[1].copy()
+        A.data = np.array(Ax, dtype=np.float64)
+        return P, A
+
+    def _set_up(
+        self, P: sp.csc_matrix, q: FloatArray, A: sp.csc_matrix, l: FloatArray, u: FloatArray, **changes: object
+    ) -> osqp.OSQP | None:
+        """A new OSQP object set up with these data and settings (``changes`` replacing some); None if OSQP refuses them."""
+        wrapper = osqp.OSQP()
+        try:
+            wrapper.setup(P, q, A, l, u, **{**self.settings.to_osqp(), **changes})
+        except Exception:  # OSQP raises on a KKT matrix that is not quasi-definite (P not PSD)
+            return None
+        return wrapper
 
     def _fits(self, Pxs: FloatArray | None, Axs: FloatArray | None) -> bool:
         """Whether the kept equilibration still suits these equilibrated matrix values (within :data:`EQUILIBRATION_DRIFT`).
@@ -400,15 +402,9 @@ class OSQPBackend:
         values when the equilibration was computed.  The linear cost ``q`` is not: its size
         moves the absolute part of the dual tolerance, not the conditioning of the KKT system.
         """
-        if Pxs is not None:
-            size = _MAX(_ABS(Pxs), axis=None, initial=0.0)
-            if not self._band_P[0] <= (1.0 if size < 1e-4 else size) <= self._band_P[1]:
-                return False
-        if Axs is not None:
-            size = _MAX(_ABS(Axs), axis=None, initial=0.0)
-            if not self._band_A[0] <= (1.0 if size < 1e-4 else size) <= self._band_A[1]:
-                return False
-        return True
+        if Pxs is not None and not self._band_P[0] <= _size(max_abs(Pxs)) <= self._band_P[1]:
+            return False
+        return Axs is None or self._band_A[0] <= _size(max_abs(Axs)) <= self._band_A[1]
 
     @property
     def invalid(self) -> str | None:
@@ -477,7 +473,7 @@ class OSQPBackend:
             Pxs = None if Px is None else Px * self._pf
             Axs = None if Ax is None else Ax * self._af
             if self._fits(Pxs, Axs):
-                solver, e = self._solver, self._e
+                solver, e = self._solver, self._eq.E
                 if q is not None or l is not None or u is not None:
                     solver.update_data_vec(
                         q=None if q is None else q * self._qf, l=None if l is None else l * e, u=None if u is None else u * e
@@ -550,11 +546,11 @@ class OSQPBackend:
         """Start the next solve from primal ``x`` and dual ``y``."""
         x = None if x is None else _vector(x)
         y = None if y is None else _vector(y)
-        if self._start is not None or (x is not None and y is not None):
-            self._start = (
-                self._start[0] if x is None else x.copy(),  # type: ignore[index]
-                self._start[1] if y is None else y.copy(),  # type: ignore[index]
-            )
+        start = self._start
+        if x is not None and y is not None:
+            self._start = (x.copy(), y.copy())
+        elif start is not None:  # one of the two replaced
+            self._start = (start[0] if x is None else x.copy(), start[1] if y is None else y.copy())
         if self._eq is not None:
             x = None if x is None else x * self._d_inv
             y = None if y is None else y * self._yf_inv
@@ -588,7 +584,7 @@ class OSQPBackend:
             x = np.array(sol.x)
             y = np.array(sol.y)
         else:  # back from the equilibrated QP; its residuals bound those of the QP given
-            x = sol.x * self._d
+            x = sol.x * self._eq.D
             y = sol.y * self._yf
             prim_res, dual_res, obj = prim_res * self._prim_f, dual_res * self._dual_f, obj / self._eq.c
         if self._patterns is not None:

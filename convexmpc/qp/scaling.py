@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from convexmpc.qp.result import QPResult
 
-__all__ = ["Backend", "Equilibration", "ScaledBackend", "entries", "equilibrate", "row_scale"]
+__all__ = ["Backend", "Equilibration", "ScaledBackend", "entries", "entry_factors", "equilibrate", "row_scale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -78,6 +78,15 @@ def _scale_bounds(e: FloatArray, v: FloatArray) -> FloatArray:
     """``e * v`` with bounds beyond 1e30 (a solver's infinity) kept infinite."""
     v = np.asarray(v, dtype=np.float64)
     return np.where(np.abs(v) >= 1e30, np.copysign(np.inf, v), e * v)
+
+
+def entry_factors(
+    P: sp.csc_matrix, A: sp.csc_matrix, d: FloatArray, e: FloatArray, c: float = 1.0
+) -> tuple[FloatArray, FloatArray]:
+    """Factors of the stored entries of ``P`` and ``A`` in the scaled QP: ``c d_i d_j`` and ``e_i d_j``, in data order."""
+    pr, pc = entries(P)
+    ar, ac = entries(A)
+    return c * d[pr] * d[pc], e[ar] * d[ac]
 
 
 def row_scale(A: sp.csc_matrix, d: FloatArray) -> FloatArray:
@@ -192,10 +201,7 @@ class ScaledBackend:
     ) -> None:
         self.d = np.asarray(d, dtype=np.float64)
         self.e = row_scale(A, self.d) if e is None else np.asarray(e, dtype=np.float64)
-        pr, pc = entries(P)
-        ar, ac = entries(A)
-        self._pf = self.d[pr] * self.d[pc]
-        self._af = self.e[ar] * self.d[ac]
+        self._pf, self._af = entry_factors(P, A, self.d, self.e)
         Ps = P.copy()
         Ps.data = P.data * self._pf
         As = A.copy()
