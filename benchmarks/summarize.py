@@ -39,6 +39,10 @@ SLOWDOWNS = [
     for n in ("lmpc", "ltvmpc", "nlmpc", "nnmpc")
 ] + [("test_lmpc_step_daqp_vs_bare plain", "test_lmpc_step_daqp_vs_bare", 1.6)]  # issue #17: ours / bare DAQP loop
 
+#: Loops whose absolute target is read beside a reference loop timed in between in the same run
+#: (``conftest.run_paired``: the bare DAQP loop, row "<name> plain"); no target on the ratio.
+REFERENCED = [f"test_nnmpc_own_loop[{plant}-{loop}]" for plant in ("rig", "paper") for loop in ("plain", "of")]
+
 
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
     """Read a pytest-benchmark JSON file.
@@ -116,6 +120,13 @@ def main(path: str) -> int:
             good = ratio <= limit
             ok &= good
             print(f"ratio {wrapped} / {plain}: {ratio:.2f}x (target <= {limit:.1f}x){'' if good else '  MISSED'}")
+    for name in REFERENCED:
+        ref = f"{name} plain"
+        if name in rows and ref in rows:
+            print(
+                f"{name}: {rows[name][0] * 1e6:.1f} us beside the bare DAQP loop's {rows[ref][0] * 1e6:.1f} us "
+                f"in the same run ({rows[name][0] / rows[ref][0]:.1f}x)"
+            )
     return 0 if ok else 1
 
 

@@ -7,7 +7,12 @@ network identified on that plant, the paper's schedule from the paper's initial 
 as ``convexmpc compare`` runs it), every sample after the warm-up once, in order.  Replayed
 from the start with the recorded measurements, the controller retraces its loop exactly
 (warm starts, filter and target move as they did), so the timed steps are those of the
-closed loop; the target is a median of at most 600 µs (``summarize.py`` checks it).
+closed loop; the target is a median of at most 600 µs (``summarize.py`` checks it).  The
+machine's speed changes by 2-3x within minutes, so each loop's steps are interleaved with a
+reference loop measured in the same run (``conftest.run_paired``): the bare DAQP loop on the
+tank's condensed LMPC QP (``peer_table._daqp_bare``, the reference of the design's policy),
+timed on the same sample just before each step; ``summarize.py`` prints the two medians and
+their ratio.
 
 Run: ``pytest -n 0 benchmarks/test_bench_nnmpc.py --benchmark-only --benchmark-json=nn.json``
 then ``python benchmarks/summarize.py nn.json``.
@@ -18,7 +23,8 @@ from __future__ import annotations
 import warnings
 
 import pytest
-from conftest import Recorded, run_cyclic
+from conftest import Recorded, run_cyclic, run_paired
+from peer_table import _daqp_bare
 
 from convexmpc import NNMPC, ConvergenceWarning, OffsetFreeMPC, simulate
 from convexmpc.study.benchmark import PAPER_X0, paper_schedule
@@ -43,11 +49,14 @@ def _make(plant_key: str, offset_free: bool) -> NNMPC | OffsetFreeMPC:
 @pytest.mark.parametrize("loop", ["plain", "of"])
 @pytest.mark.parametrize("plant_key", ["rig", "paper"])
 @pytest.mark.benchmark(group="nnmpc-own-loop")
-def test_nnmpc_own_loop(benchmark, plant_key: str, loop: str) -> None:  # type: ignore[no-untyped-def]
-    """NN-MPC (``loop="of"``: inside ``OffsetFreeMPC``) stepping through its own closed loop on ``plant_key``."""
+def test_nnmpc_own_loop(benchmark, plant: QuadrupleTank, plant_key: str, loop: str) -> None:  # type: ignore[no-untyped-def]
+    """NN-MPC (``loop="of"``: inside ``OffsetFreeMPC``) stepping through its own closed loop on ``plant_key``.
+
+    The bare DAQP loop steps on the same measured levels and references just before each step.
+    """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         traj = simulate(make_plant(plant_key), _make(plant_key, loop == "of"), paper_schedule(QuadrupleTank()), PAPER_X0)
         rec = Recorded(traj.y, traj.x_ref, traj.u_ref)
         ctrl = _make(plant_key, loop == "of")
-        run_cyclic(benchmark, ctrl.step, rec, rounds=len(rec.x_ref) - _WARMUP)
+        run_paired(benchmark, ctrl.step, _daqp_bare(plant), rec, rounds=len(rec.x_ref) - _WARMUP, warmup_rounds=_WARMUP)

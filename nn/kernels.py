@@ -7,12 +7,15 @@ plain MLP :class:`nn.model.NetworkModel` exports.  The weights travel as one fla
 of its weight matrix (row-major) and bias, so a call passes three arrays however deep the
 network is.
 
-For a batch of ``n`` points the kernels loop over the points and evaluate each one with
-scalar loops.  At the sizes of an MPC horizon (a few points, layers of tens of neurons) a
-call takes a third to a quarter of the batched numpy path's time, whose small array
-operations cost more in overhead than in arithmetic (the shipped 15x3 network, five points,
-the prediction with its Jacobians: 19-27 us against 55-106 us).  The arithmetic is that of the numpy path, in
-another order of summation: the results agree to rounding.
+For a batch of ``n`` points the kernels evaluate with scalar loops: the prediction and the
+Hessians point by point, the prediction with its Jacobians with the points side by side in
+each layer (the innermost loops run over the points, which the compiler vectorises), summed
+in the same order as point by point.  At the sizes of an MPC horizon (a few points, layers of
+tens of neurons) a call takes a small fraction of the batched numpy path's time, whose small
+array operations cost more in overhead than in arithmetic (the shipped 15x3 network, five
+points, the prediction with its Jacobians: 7.6 us, 12.5 us point by point, against 55-106 us
+for numpy).  The arithmetic is that of the numpy path, in another order of summation: the
+results agree to rounding.
 
 Every kernel takes the points ``v`` ``(n, nu + nx)`` (rows ``(u, x)``, finite: the caller
 checks) and the packed weights.
@@ -77,6 +80,21 @@ def _affine(P: FloatArray, layout: IntArray, l: int, h: FloatArray, out: FloatAr
 
 
 @njit(cache=True, nogil=True, inline="always")  # type: ignore[misc]
+def _affine_points(P: FloatArray, layout: IntArray, l: int, H: FloatArray, Z: FloatArray, n: int) -> None:
+    """``Z[:rows, :n] = W_l H[:columns, :n] + b_l`` (layer ``l``, the points in the columns), summed as :func:`_affine`."""
+    r, c, ow, ob = layout[l, 0], layout[l, 1], layout[l, 2], layout[l, 3]
+    for i in range(r):
+        bi = P[ob + i]
+        for p in range(n):
+            Z[i, p] = bi
+        base = ow + i * c
+        for j in range(c):
+            w = P[base + j]
+            for p in range(n):
+                Z[i, p] += w * H[j, p]
+
+
+@njit(cache=True, nogil=True, inline="always")  # type: ignore[misc]
 def _times_weights(P: FloatArray, layout: IntArray, l: int, a: FloatArray, out: FloatArray) -> None:
     """``out[:columns] = a^T W_l`` (the row vector ``a`` of length ``rows`` through layer ``l`` backwards)."""
     r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
@@ -114,14 +132,10 @@ def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> F
 
 
 @njit(cache=True, nogil=True)  # type: ignore[misc]
-def step_and_jacobians(
+def _step_and_jacobians_each(
     v: FloatArray, P: FloatArray, layout: IntArray, residual: bool
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """``(y, A, B)``: the predictions and the Jacobians ``dy/dx`` ``(n, nx, nx)`` and ``dy/du`` ``(n, nx, nu)``.
-
-    By the reverse chain rule ``dy/dv = W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0``,
-    multiplied from the left: ``nx`` rows through every layer.
-    """
+    """:func:`step_and_jacobians` one point after the other (the faster order for a single point)."""
     n, n_in = v.shape
     L = layout.shape[0]
     nx = layout[L - 1, 0]
@@ -161,6 +175,83 @@ def step_and_jacobians(
                 B[p, o, k] = R[o, k]
             for k in range(nx):
                 A[p, o, k] = R[o, nu + k]
+            if residual:
+                A[p, o, o] += 1.0
+    return Y, A, B
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def step_and_jacobians(
+    v: FloatArray, P: FloatArray, layout: IntArray, residual: bool
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(y, A, B)``: the predictions and the Jacobians ``dy/dx`` ``(n, nx, nx)`` and ``dy/du`` ``(n, nx, nu)``.
+
+    By the reverse chain rule ``dy/dv = W_L diag(s'(z_{L-1})) W_{L-1} ... diag(s'(z_0)) W_0``,
+    multiplied from the left: ``nx`` rows through every layer.  Several points go through each
+    layer together, their values in the innermost loop (``H[j, p]``, and ``R[j, p nx + o]`` for
+    the rows), which the compiler vectorises: 7 against 12 us for the horizon's five points of
+    the shipped network.  Every entry is summed in the same order as one point at a time
+    (:func:`_step_and_jacobians_each`, which a single point takes), so the results are the same bits.
+    """
+    n, n_in = v.shape
+    if n < 2:
+        return _step_and_jacobians_each(v, P, layout, residual)  # type: ignore[no-any-return]
+    L = layout.shape[0]
+    nx = layout[L - 1, 0]
+    nu = n_in - nx
+    Y = np.empty((n, nx))
+    A = np.empty((n, nx, nx))
+    B = np.empty((n, nx, nu))
+    wmax = _width(layout, n_in)
+    H = np.empty((wmax, n))  # layer outputs, the points last
+    Z = np.empty((wmax, n))  # pre-activations
+    slopes = np.empty((max(L - 1, 1), wmax, n))  # s'(z_l)
+    m = n * nx
+    R = np.empty((wmax, m))  # R[j, p nx + o] = d y_o / d h_j at point p, then d y_o / d v_j
+    Rn = np.empty((wmax, m))
+    for p in range(n):
+        for j in range(n_in):
+            H[j, p] = v[p, j]
+    for l in range(L):
+        _affine_points(P, layout, l, H, Z, n)
+        if l < L - 1:
+            for i in range(layout[l, 0]):
+                for p in range(n):
+                    zi = Z[i, p]
+                    s = 1.0 / (1.0 + np.exp(-zi))
+                    H[i, p] = zi * s
+                    slopes[l, i, p] = s + zi * (s - s * s)
+    c, ow = layout[L - 1, 1], layout[L - 1, 2]
+    for p in range(n):
+        for i in range(nx):
+            Y[p, i] = Z[i, p] + v[p, nu + i] if residual else Z[i, p]
+    for j in range(c):
+        for p in range(n):
+            for o in range(nx):
+                R[j, p * nx + o] = P[ow + o * c + j]
+    for l in range(L - 2, -1, -1):  # R <- W_l^T (diag(s'(z_l)) R), point by point
+        r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+        for i in range(r):
+            for p in range(n):
+                s = slopes[l, i, p]
+                for o in range(nx):
+                    R[i, p * nx + o] *= s
+        for j in range(c):
+            for q in range(m):
+                Rn[j, q] = 0.0
+        for i in range(r):
+            base = ow + i * c
+            for j in range(c):
+                w = P[base + j]
+                for q in range(m):
+                    Rn[j, q] += R[i, q] * w
+        R, Rn = Rn, R
+    for p in range(n):
+        for o in range(nx):
+            for k in range(nu):
+                B[p, o, k] = R[k, p * nx + o]
+            for k in range(nx):
+                A[p, o, k] = R[nu + k, p * nx + o]
             if residual:
                 A[p, o, o] += 1.0
     return Y, A, B

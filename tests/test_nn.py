@@ -384,6 +384,27 @@ def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
     assert len(kernels.step_and_jacobians.signatures) == signatures  # Fortran-ordered inputs: no new compilation
 
 
+@pytest.mark.parametrize("hidden", [(), (9,), (7, 5), (15, 15, 15), (6, 8, 5, 7)])
+def test_compiled_jacobians_of_a_batch_are_those_of_each_point_bitwise(hidden):
+    """The batched kernel (points side by side in every layer) sums in the per-point kernel's order."""
+    kernels = pytest.importorskip("nn.kernels")
+    rng = np.random.default_rng(len(hidden))
+    sizes = [6, *hidden, 4]
+    weights = [rng.normal(size=(sizes[i + 1], sizes[i])) for i in range(len(sizes) - 1)]
+    biases = [rng.normal(size=sizes[i + 1]) for i in range(len(sizes) - 1)]
+    params, layout = kernels.pack(weights, biases)
+    for n in (2, 3, 5, 8):
+        v = rng.normal(size=(n, 6))
+        for residual in (True, False):
+            batched = kernels.step_and_jacobians(v, params, layout, residual)
+            each = kernels._step_and_jacobians_each(v, params, layout, residual)
+            for got, ref in zip(batched, each, strict=True):
+                assert got.shape == ref.shape and np.array_equal(got, ref)
+            one = kernels.step_and_jacobians(v[1:2], params, layout, residual)  # a single point: the per-point kernel
+            for got, ref in zip(one, each, strict=True):
+                assert np.array_equal(got[0], ref[1])
+
+
 @pytest.mark.parametrize("path", ["compiled", "numpy"])
 def test_network_model_and_nnmpc_pickle_on_every_path(path):
     """A process pool receives controllers pickled: the compiled kernels (a module) are loaded again."""

@@ -134,6 +134,34 @@ def test_data_that_drift_far_go_back_to_osqps_own_equilibration(p_factor: float,
     np.testing.assert_allclose(b.solve().x, first_x, atol=1e-7 * np.abs(first_x).max())
 
 
+def test_a_small_equilibrated_cost_may_grow_to_unit_size_and_no_further() -> None:
+    """An equilibrated cost matrix far below unit size (a large linear cost sets OSQP's cost scaling)
+    keeps the equilibration while it grows toward 1, by more than the drift factor, and gives it up
+    beyond ``EQUILIBRATION_DRIFT`` times unit size; the answers are a fresh backend's and Clarabel's.
+    The cost is scaled as a whole, so the minimiser stays the same.
+    """
+    P, q, A, lo, hi = _qp(rng=np.random.default_rng(7))
+    q = q * 1e4  # the cost scaling follows |q|: the equilibrated P is small
+    b = OSQPBackend(P, q, A, lo, hi, _PATIENT)
+    b.update(Px=P.data.copy(), Ax=A.data.copy())
+    first = b._eq
+    assert first is not None
+    small = float(np.abs(P.data * b._pf).max())
+    assert small < 1.0 / (3 * EQUILIBRATION_DRIFT)
+    for factor, kept in ((3 * EQUILIBRATION_DRIFT, True), (3 * EQUILIBRATION_DRIFT**2 / small, False)):
+        P2 = P.copy()
+        P2.data = P.data * factor
+        b.update(q=q * factor, Px=P2.data)
+        assert (b._eq is first) is kept
+        res = b.solve()
+        fresh = OSQPBackend(P2, q * factor, A, lo, hi, _PATIENT).solve()
+        oracle = solve_clarabel(P2, q * factor, A, lo, hi)
+        scale = np.abs(oracle.x).max()
+        assert res.polished and fresh.polished
+        np.testing.assert_allclose(res.x, fresh.x, atol=1e-8 * scale)
+        np.testing.assert_allclose(res.x, oracle.x, atol=1e-7 * scale)
+
+
 def test_keep_equilibration_off_is_osqps_own_and_checked() -> None:
     P, q, A, lo, hi = _qp()
     b = OSQPBackend(P, q, A, lo, hi, OSQPSettings(keep_equilibration=False))

@@ -94,7 +94,9 @@ MAX_ITER = 4000
 #: exact polished solutions leave 1e-16..1e-12.
 POLISH_TOL = 1e-9
 #: An :class:`OSQPBackend` gives up its kept equilibration (for OSQP's own, recomputed at every update) when the
-#: equilibrated cost or constraint matrix has grown or shrunk by more than this factor (:meth:`OSQPBackend._fits`).
+#: largest entry of the equilibrated cost or constraint matrix leaves the band from this factor below to this
+#: factor above its size when the equilibration was computed, widened to include unit size
+#: (:meth:`OSQPBackend._fits`).
 EQUILIBRATION_DRIFT = 10.0
 #: The default ADMM iteration limit of a QP that the exact path solves densely (``refine`` on, at most
 #: :data:`DENSE_EXACT_VARIABLES` variables).
@@ -144,8 +146,9 @@ class OSQPSettings:
     on, :class:`OSQPBackend` computes OSQP's equilibration of the data of the first matrix
     update itself, gives OSQP the equilibrated data with its own scaling off, and keeps that
     equilibration for later updates while the equilibrated cost and constraint matrices stay
-    within a factor :data:`EQUILIBRATION_DRIFT` (10) of their size then; data that outgrow it
-    go back to OSQP's own equilibration of every update.  A QP whose matrices never change
+    within a factor :data:`EQUILIBRATION_DRIFT` (10) of their size then, or of unit size
+    where that allows more; data that outgrow it go back to OSQP's own equilibration of
+    every update.  A QP whose matrices never change
     (LMPC) is OSQP's alone either way.  OSQP's tolerances then apply to the equilibrated QP's
     residuals (as they do with its ``scaled_termination``); the polish check bounds the
     residuals of the QP given.  False: OSQP's own equilibration at every update.
@@ -325,8 +328,9 @@ class OSQPBackend:
         (:func:`convexmpc.qp.scaling.equilibrate`, ``settings.scaling`` iterations) is computed
         here, OSQP is set up again with the equilibrated data and its own scaling off, started
         from where it would have started, and later updates are equilibrated with the same
-        factors while the equilibrated matrices and cost stay within a factor
-        :data:`EQUILIBRATION_DRIFT` of their size now (:meth:`_fits`); data that outgrow it are
+        factors while the equilibrated matrices stay within a factor
+        :data:`EQUILIBRATION_DRIFT` of their size now, or of unit size where that allows more
+        (:meth:`_fits`); data that outgrow it are
         handed back to OSQP's own equilibration of every update, for good
         (:meth:`_own_scaling`).  A QP whose matrices never change (LMPC) keeps OSQP's own
         scaling throughout.  OSQP's tolerances
@@ -352,8 +356,8 @@ class OSQPBackend:
         # the sizes the equilibrated matrices may take before the equilibration is given up (_fits)
         size_P, size_A = _size(max_abs(P.data)), _size(max_abs(A.data))
         drift = EQUILIBRATION_DRIFT
-        self._band_P = (size_P / drift, size_P * drift)
-        self._band_A = (size_A / drift, size_A * drift)
+        self._band_P = (min(size_P, 1.0) / drift, max(size_P, 1.0) * drift)
+        self._band_A = (min(size_A, 1.0) / drift, max(size_A, 1.0) * drift)
         if self._start is not None:
             self._solver.warm_start(self._start[0] * self._d_inv, self._start[1] * self._yf_inv)
         return True
@@ -398,9 +402,15 @@ class OSQPBackend:
         """Whether the kept equilibration still suits these equilibrated matrix values (within :data:`EQUILIBRATION_DRIFT`).
 
         The largest entry of the equilibrated cost matrix and that of the constraint matrix
-        (sizes below 1e-4 counting as 1, as in the equilibration) are compared with their
-        values when the equilibration was computed.  The linear cost ``q`` is not: its size
-        moves the absolute part of the dual tolerance, not the conditioning of the KKT system.
+        (sizes below 1e-4 counting as 1, as in the equilibration) must stay between
+        ``min(s, 1) / drift`` and ``max(s, 1) * drift``, ``s`` their size when the
+        equilibration was computed: an equilibration aims at entries of order 1, so a matrix
+        that moves toward unit size is no worse scaled (NN-MPC's offset-free QP on the rig:
+        an equilibrated cost of 0.027 that grows to 0.87 as the exact Hessian's curvature
+        comes in), while one that moves away from it by more than the factor is (the CSTR's
+        constraint matrix, from 1 to 707 after its jump to 390 K).  The linear cost ``q`` is
+        not compared: its size moves the absolute part of the dual tolerance, not the
+        conditioning of the KKT system.
         """
         if Pxs is not None and not self._band_P[0] <= _size(max_abs(Pxs)) <= self._band_P[1]:
             return False
