@@ -7,14 +7,14 @@ plain MLP :class:`nn.model.NetworkModel` exports.  The weights travel as one fla
 of its weight matrix (row-major) and bias, so a call passes three arrays however deep the
 network is.
 
-For a batch of ``n`` points the kernels evaluate with scalar loops: the prediction and the
-Hessians point by point, the prediction with its Jacobians with the points side by side in
-each layer (the innermost loops run over the points, which the compiler vectorises), summed
-in the same order as point by point.  At the sizes of an MPC horizon (a few points, layers of
+For a batch of ``n`` points the kernels evaluate with scalar loops: the prediction point by
+point, the Jacobians and the Hessians with the points side by side in each layer (the
+innermost loops run over the points, which the compiler vectorises), every entry summed in
+the same order as point by point (a single point takes the point-by-point kernels).  At the sizes of an MPC horizon (a few points, layers of
 tens of neurons) a call takes a small fraction of the batched numpy path's time, whose small
 array operations cost more in overhead than in arithmetic (the shipped 15x3 network, five
 points, the prediction with its Jacobians: 7.6 us, 12.5 us point by point, against 55-106 us
-for numpy).  The arithmetic is that of the numpy path, in another order of summation: the
+for numpy; the weighted Hessians 17 us, 20 us point by point).  The arithmetic is that of the numpy path, in another order of summation: the
 results agree to rounding.
 
 Every kernel takes the points ``v`` ``(n, nu + nx)`` (rows ``(u, x)``, finite: the caller
@@ -263,8 +263,121 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
 
     ``sum_l J_l^T diag(a_l s''(z_l)) J_l`` with ``J_l = dz_l/d(x, u)``, ``a_l`` the adjoint of
     the ``l``-th hidden output and ``s''(z) = s (1 - s) (2 + z - 2 z s)``, ``s = sigma(z)``;
-    ``w`` is ``(n, nx)``.
+    ``w`` is ``(n, nx)``.  Several points go through each layer together, their values in the
+    innermost loops, summed in the order of one point at a time
+    (:func:`_weighted_hessians_each`, which a single point takes): the same bits.
     """
+    n, n_in = v.shape
+    if n < 2:
+        return _weighted_hessians_each(v, w, P, layout)  # type: ignore[no-any-return]
+    L = layout.shape[0]
+    nx = layout[L - 1, 0]
+    nu = n_in - nx
+    wmax = _width(layout, n_in)
+    Hb = np.zeros((n_in, n_in, n))  # the Hessians, the points last
+    Hh = np.empty((wmax, n))  # layer outputs
+    zs = np.empty((L - 1, wmax, n))
+    d1 = np.empty((L - 1, wmax, n))  # s'(z_l)
+    d2 = np.empty((L - 1, wmax, n))  # s''(z_l)
+    J = np.empty((L - 1, wmax, n_in, n))  # d z_l / d(x, u)
+    adj = np.empty((wmax, n))
+    nxt = np.empty((wmax, n))
+    scaled = np.empty((wmax, n))
+    curv = np.empty(n)
+    perm = np.empty(n_in, dtype=np.int64)  # column of v for each (x, u) index
+    for k in range(nx):
+        perm[k] = nu + k
+    for k in range(nu):
+        perm[nx + k] = k
+    for p in range(n):
+        for j in range(n_in):
+            Hh[j, p] = v[p, j]
+    m = n_in * n
+    slope = np.empty((wmax, m))  # s'(z_{l-1}) of column j at the point of entry q = k n + p of J
+    for l in range(L - 1):
+        _affine_points(P, layout, l, Hh, zs[l], n)
+        r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+        if l > 0:
+            for j in range(c):
+                for k in range(n_in):
+                    for p in range(n):
+                        slope[j, k * n + p] = d1[l - 1, j, p]
+        for i in range(r):
+            base = ow + i * c
+            if l == 0:
+                for k in range(n_in):
+                    wk = P[base + perm[k]]
+                    for p in range(n):
+                        J[0, i, k, p] = wk
+            else:
+                Jl, Jp = J[l, i].reshape(m), J[l - 1].reshape(wmax, m)
+                for q in range(m):
+                    Jl[q] = 0.0
+                for j in range(c):
+                    wj = P[base + j]
+                    for q in range(m):
+                        Jl[q] += (wj * slope[j, q]) * Jp[j, q]
+        for i in range(r):
+            for p in range(n):
+                zi = zs[l, i, p]
+                s = 1.0 / (1.0 + np.exp(-zi))
+                Hh[i, p] = zi * s
+                d1[l, i, p] = s + zi * (s - s * s)
+                d2[l, i, p] = (s - s * s) * (2.0 + zi - 2.0 * zi * s)
+    r, c, ow = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2]
+    for j in range(c):  # adjoint of the last hidden output: w^T W_L
+        for p in range(n):
+            adj[j, p] = 0.0
+    for i in range(r):
+        base = ow + i * c
+        for j in range(c):
+            wj = P[base + j]
+            for p in range(n):
+                adj[j, p] += w[p, i] * wj
+    for l in range(L - 2, -1, -1):
+        r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+        for i in range(r):
+            every = True  # no point without curvature here (then no branch in the innermost loop)
+            for p in range(n):
+                curv[p] = adj[i, p] * d2[l, i, p]
+                every = every and curv[p] != 0.0
+            if every:
+                for a in range(n_in):
+                    for b in range(a, n_in):
+                        for p in range(n):
+                            Hb[a, b, p] += (curv[p] * J[l, i, a, p]) * J[l, i, b, p]
+            else:  # a point whose term is skipped, as point by point
+                for a in range(n_in):
+                    for b in range(a, n_in):
+                        for p in range(n):
+                            if curv[p] != 0.0:
+                                Hb[a, b, p] += (curv[p] * J[l, i, a, p]) * J[l, i, b, p]
+        if l > 0:
+            for i in range(r):
+                for p in range(n):
+                    scaled[i, p] = adj[i, p] * d1[l, i, p]
+            for j in range(c):
+                for p in range(n):
+                    nxt[j, p] = 0.0
+            for i in range(r):
+                base = ow + i * c
+                for j in range(c):
+                    wj = P[base + j]
+                    for p in range(n):
+                        nxt[j, p] += scaled[i, p] * wj
+            adj, nxt = nxt, adj
+    H = np.empty((n, n_in, n_in))
+    for p in range(n):
+        for a in range(n_in):
+            for b in range(a, n_in):
+                H[p, a, b] = Hb[a, b, p]
+                H[p, b, a] = Hb[a, b, p]
+    return H
+
+
+@njit(cache=True, nogil=True)  # type: ignore[misc]
+def _weighted_hessians_each(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntArray) -> FloatArray:
+    """:func:`weighted_hessians` one point after the other (the faster order for a single point)."""
     n, n_in = v.shape
     L = layout.shape[0]
     nx = layout[L - 1, 0]

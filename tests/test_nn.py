@@ -385,8 +385,8 @@ def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
 
 
 @pytest.mark.parametrize("hidden", [(), (9,), (7, 5), (15, 15, 15), (6, 8, 5, 7)])
-def test_compiled_jacobians_of_a_batch_are_those_of_each_point_bitwise(hidden):
-    """The batched kernel (points side by side in every layer) sums in the per-point kernel's order."""
+def test_compiled_jacobians_and_hessians_of_a_batch_are_those_of_each_point_bitwise(hidden):
+    """The batched kernels (points side by side in every layer) sum in the per-point kernels' order."""
     kernels = pytest.importorskip("nn.kernels")
     rng = np.random.default_rng(len(hidden))
     sizes = [6, *hidden, 4]
@@ -403,6 +403,12 @@ def test_compiled_jacobians_of_a_batch_are_those_of_each_point_bitwise(hidden):
             one = kernels.step_and_jacobians(v[1:2], params, layout, residual)  # a single point: the per-point kernel
             for got, ref in zip(one, each, strict=True):
                 assert np.array_equal(got[0], ref[1])
+        w = rng.normal(size=(n, 4))
+        w[0] = 0.0  # a point without curvature: its terms are skipped
+        batched_h = kernels.weighted_hessians(v, w, params, layout)
+        each_h = kernels._weighted_hessians_each(v, w, params, layout)
+        assert batched_h.shape == each_h.shape == (n, 6, 6)
+        assert np.array_equal(batched_h, each_h) and np.array_equal(np.signbit(batched_h), np.signbit(each_h))
 
 
 @pytest.mark.parametrize("path", ["compiled", "numpy"])
