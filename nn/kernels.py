@@ -10,12 +10,13 @@ network is.
 For a batch of ``n`` points the kernels evaluate with scalar loops: the prediction point by
 point, the Jacobians and the Hessians with the points side by side in each layer (the
 innermost loops run over the points, which the compiler vectorises), every entry summed in
-the same order as point by point (a single point takes the point-by-point kernels).  At the sizes of an MPC horizon (a few points, layers of
-tens of neurons) a call takes a small fraction of the batched numpy path's time, whose small
-array operations cost more in overhead than in arithmetic (the shipped 15x3 network, five
-points, the prediction with its Jacobians: 7.6 us, 12.5 us point by point, against 55-106 us
-for numpy; the weighted Hessians 17 us, 20 us point by point).  The arithmetic is that of the numpy path, in another order of summation: the
-results agree to rounding.
+the same order as point by point (a single point takes the point-by-point kernels).  At the
+sizes of an MPC horizon (a few points, layers of tens of neurons) a call takes a small
+fraction of the batched numpy path's time, whose small array operations cost more in
+overhead than in arithmetic (the shipped 15x3 network, five points, the prediction with its
+Jacobians: 7.6 us, 12.5 us point by point, against 55-106 us for numpy; the weighted Hessians
+17 us, 20 us point by point).  The arithmetic is that of the numpy path, in another order of
+summation: the results agree to rounding.
 
 Every kernel takes the points ``v`` ``(n, nu + nx)`` (rows ``(u, x)``, finite: the caller
 checks) and the packed weights.
