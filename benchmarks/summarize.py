@@ -40,8 +40,12 @@ SLOWDOWNS = [
 ] + [("test_lmpc_step_daqp_vs_bare plain", "test_lmpc_step_daqp_vs_bare", 1.6)]  # issue #17: ours / bare DAQP loop
 
 #: Loops whose absolute target is read beside a reference loop timed in between in the same run
-#: (``conftest.run_paired``: the bare DAQP loop, row "<name> plain"); no target on the ratio.
+#: (``conftest.run_paired``: the bare DAQP loop, row "<name> plain").  The exit status follows the
+#: absolute targets; the summary also scales each median to the reference's usual speed.
 REFERENCED = [f"test_nnmpc_own_loop[{plant}-{loop}]" for plant in ("rig", "paper") for loop in ("plain", "of")]
+#: The bare DAQP loop's usual median on this machine (2-core AMD EPYC), microseconds: most of 24 runs
+#: on 2026-12-25 gave 17-19 us; runs in the machine's slower phases gave up to 41.5 us.
+REFERENCE_USUAL_US = 18.5
 
 
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
@@ -123,9 +127,10 @@ def main(path: str) -> int:
     for name in REFERENCED:
         ref = f"{name} plain"
         if name in rows and ref in rows:
+            ratio = rows[name][0] / rows[ref][0]
             print(
                 f"{name}: {rows[name][0] * 1e6:.1f} us beside the bare DAQP loop's {rows[ref][0] * 1e6:.1f} us "
-                f"in the same run ({rows[name][0] / rows[ref][0]:.1f}x)"
+                f"in the same run ({ratio:.1f}x; {ratio * REFERENCE_USUAL_US:.0f} us at its usual {REFERENCE_USUAL_US} us)"
             )
     return 0 if ok else 1
 

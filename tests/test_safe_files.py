@@ -322,6 +322,19 @@ def test_summarize_exits_2_naming_the_bad_file(tmp_path: Path, capsys: pytest.Ca
     assert str(path) in captured.err and "not valid JSON" in captured.err and captured.out == ""
 
 
+def test_summarize_reads_the_nn_loop_beside_its_same_run_reference(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A loop over its absolute target fails the exit status; the summary still reads it beside the reference."""
+    stats = {"median": 7.4e-4, "mean": 8e-4, "rounds": 3, "data": [7.4e-4, 7.4e-4, 9e-4]}
+    peer = {"peer_median_s": 3.7e-5, "peer_p95_s": 4e-5, "peer_mean_s": 3.8e-5, "peer_rounds": 3}
+    bench = {"name": "test_nnmpc_own_loop[rig-of]", "stats": stats, "extra_info": peer}
+    path = cio.write_json(tmp_path / "nn.json", {"benchmarks": [bench]})
+    assert SUMMARIZE.main(str(path)) == 1  # 740 us > 600 us
+    out = capsys.readouterr().out
+    assert "MISSED" in out
+    usual = 20.0 * SUMMARIZE.REFERENCE_USUAL_US
+    assert f"740.0 us beside the bare DAQP loop's 37.0 us in the same run (20.0x; {usual:.0f} us at its usual" in out
+
+
 def test_worker_reopening_a_truncated_array_says_so(tmp_path: Path) -> None:
     from nn.architecture_sweep import _ArrayRef
 
