@@ -61,22 +61,28 @@ def run_cyclic(benchmark, step, recorded: Recorded, rounds: int = 2400) -> None:
     benchmark.pedantic(one, rounds=rounds, iterations=1, warmup_rounds=20)
 
 
-def run_paired(benchmark, step, peer, recorded: Recorded, rounds: int, warmup_rounds: int = 20) -> None:  # type: ignore[no-untyped-def]
+def run_paired(  # type: ignore[no-untyped-def]
+    benchmark, step, peer, recorded: Recorded, rounds: int, warmup_rounds: int = 20, peer_recorded: Recorded | None = None
+) -> None:
     """Benchmark ``step`` on each recorded sample and time ``peer`` on the same sample just before it.
 
     ``peer`` runs in pytest-benchmark's untimed ``setup`` of every round, timed by
     ``time.perf_counter`` (pytest-benchmark's own timer), so the two alternate step by step
-    and a change of machine speed during the run affects both alike.  The peer's median,
-    95th percentile and mean go to ``extra_info`` (``peer_median_s``, ``peer_p95_s``,
-    ``peer_mean_s``), where ``summarize.py`` reads them.
+    and a change of machine speed during the run affects both alike.  With ``peer_recorded``
+    the peer steps through those samples instead, one per round (a reference loop whose work
+    is the same beside every benchmark).  The peer's median, 95th percentile and mean go to
+    ``extra_info`` (``peer_median_s``, ``peer_p95_s``, ``peer_mean_s``), where
+    ``summarize.py`` reads them.
     """
     it = recorded.cycle()
+    peer_it = it if peer_recorded is None else peer_recorded.cycle()
     times: list[float] = []
 
     def setup() -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], dict[str, object]]:
         sample = next(it)
+        peer_sample = sample if peer_recorded is None else next(peer_it)
         t0 = time.perf_counter()
-        peer(*sample)
+        peer(*peer_sample)
         times.append(time.perf_counter() - t0)
         return sample, {}
 

@@ -43,8 +43,8 @@ SLOWDOWNS = [
 #: (``conftest.run_paired``: the bare DAQP loop, row "<name> plain").  The exit status follows the
 #: absolute targets; the summary also scales each median to the reference's usual speed.
 REFERENCED = [f"test_nnmpc_own_loop[{plant}-{loop}]" for plant in ("rig", "paper") for loop in ("plain", "of")]
-#: The bare DAQP loop's usual median on this machine (2-core AMD EPYC), microseconds: most of 24 runs
-#: on 2026-12-25 gave 17-19 us; runs in the machine's slower phases gave up to 41.5 us.
+#: The bare DAQP loop's usual median on this machine (2-core AMD EPYC), microseconds, on the LMPC loop's
+#: recorded states (the ``recorded`` fixture): REFERENCE_NOTE.
 REFERENCE_USUAL_US = 18.5
 
 
@@ -104,14 +104,16 @@ def main(path: str) -> int:
         print(f"summarize: error: {exc}", file=sys.stderr)
         return 2
     print(f"machine: {data.get('machine_info', {}).get('cpu', {}).get('brand_raw', '?')}, {data.get('datetime', '')}")
-    width = max([36, *map(len, rows)])
+    references = {f"{name} plain": f"{name} reference" for name in REFERENCED}
+    width = max([36, *map(len, rows), *map(len, references.values())])
     print(f"{'benchmark':<{width}} {'median us':>10} {'p95 us':>10} {'mean us':>10} {'rounds':>7} {'target us':>10}")
     ok = True
     for name, (med, p95, mean, n) in rows.items():
         tgt = TARGETS.get(name)
         flag = "" if tgt is None else ("  ok" if med * 1e6 <= tgt else "  MISSED")
         ok &= tgt is None or med * 1e6 <= tgt
-        print(f"{name:<{width}} {med * 1e6:10.1f} {p95 * 1e6:10.1f} {mean * 1e6:10.1f} {n:7d} {tgt if tgt else '-':>10}{flag}")
+        label = references.get(name, name)  # the reference loop of a REFERENCED loop, not its plain variant
+        print(f"{label:<{width}} {med * 1e6:10.1f} {p95 * 1e6:10.1f} {mean * 1e6:10.1f} {n:7d} {tgt if tgt else '-':>10}{flag}")
     for ours, peer, need in RATIOS:
         if ours in rows and peer in rows:
             ratio = rows[peer][0] / rows[ours][0]
@@ -130,7 +132,7 @@ def main(path: str) -> int:
             ratio = rows[name][0] / rows[ref][0]
             print(
                 f"{name}: {rows[name][0] * 1e6:.1f} us beside the bare DAQP loop's {rows[ref][0] * 1e6:.1f} us "
-                f"in the same run ({ratio:.1f}x; {ratio * REFERENCE_USUAL_US:.0f} us at its usual {REFERENCE_USUAL_US} us)"
+                f"in the same run ({ratio:.1f}x; {ratio * REFERENCE_USUAL_US:.0f} us at its usual {REFERENCE_USUAL_US} us on this machine)"
             )
     return 0 if ok else 1
 

@@ -10,9 +10,10 @@ from the start with the recorded measurements, the controller retraces its loop 
 closed loop; the target is a median of at most 600 µs (``summarize.py`` checks it).  The
 machine's speed changes by 2-3x within minutes, so each loop's steps are interleaved with a
 reference loop measured in the same run (``conftest.run_paired``): the bare DAQP loop on the
-tank's condensed LMPC QP (``peer_table._daqp_bare``, the reference of the design's policy),
-timed on the same sample just before each step; ``summarize.py`` prints the two medians and
-their ratio.
+tank's condensed LMPC QP (``peer_table._daqp_bare``, the reference of the design's policy and
+of issue #17's ``test_lmpc_step_daqp_vs_bare``), one step of it on the LMPC loop's recorded
+states (the ``recorded`` fixture, the same beside every loop) just before each NN-MPC step;
+``summarize.py`` prints the two medians and their ratio.
 
 Run: ``pytest -n 0 benchmarks/test_bench_nnmpc.py --benchmark-only --benchmark-json=nn.json``
 then ``python benchmarks/summarize.py nn.json``.
@@ -49,14 +50,15 @@ def _make(plant_key: str, offset_free: bool) -> NNMPC | OffsetFreeMPC:
 @pytest.mark.parametrize("loop", ["plain", "of"])
 @pytest.mark.parametrize("plant_key", ["rig", "paper"])
 @pytest.mark.benchmark(group="nnmpc-own-loop")
-def test_nnmpc_own_loop(benchmark, plant: QuadrupleTank, plant_key: str, loop: str) -> None:  # type: ignore[no-untyped-def]
+def test_nnmpc_own_loop(benchmark, plant: QuadrupleTank, recorded: Recorded, plant_key: str, loop: str) -> None:  # type: ignore[no-untyped-def]
     """NN-MPC (``loop="of"``: inside ``OffsetFreeMPC``) stepping through its own closed loop on ``plant_key``.
 
-    The bare DAQP loop steps on the same measured levels and references just before each step.
+    The bare DAQP loop takes one step on the LMPC loop's recorded states just before each step.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         traj = simulate(make_plant(plant_key), _make(plant_key, loop == "of"), paper_schedule(QuadrupleTank()), PAPER_X0)
         rec = Recorded(traj.y, traj.x_ref, traj.u_ref)
         ctrl = _make(plant_key, loop == "of")
-        run_paired(benchmark, ctrl.step, _daqp_bare(plant), rec, rounds=len(rec.x_ref) - _WARMUP, warmup_rounds=_WARMUP)
+        rounds = len(rec.x_ref) - _WARMUP
+        run_paired(benchmark, ctrl.step, _daqp_bare(plant), rec, rounds, warmup_rounds=_WARMUP, peer_recorded=recorded)

@@ -333,6 +333,7 @@ def test_summarize_reads_the_nn_loop_beside_its_same_run_reference(tmp_path: Pat
     assert "MISSED" in out
     usual = 20.0 * SUMMARIZE.REFERENCE_USUAL_US
     assert f"740.0 us beside the bare DAQP loop's 37.0 us in the same run (20.0x; {usual:.0f} us at its usual" in out
+    assert "test_nnmpc_own_loop[rig-of] reference " in out and "[rig-of] plain" not in out
 
 
 def test_worker_reopening_a_truncated_array_says_so(tmp_path: Path) -> None:
