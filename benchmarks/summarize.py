@@ -44,8 +44,9 @@ SLOWDOWNS = [
 #: absolute targets; the summary also scales each median to the reference's usual speed.
 REFERENCED = [f"test_nnmpc_own_loop[{plant}-{loop}]" for plant in ("rig", "paper") for loop in ("plain", "of")]
 #: The bare DAQP loop's usual median on this machine (2-core AMD EPYC), microseconds, on the LMPC loop's
-#: recorded states (the ``recorded`` fixture): REFERENCE_NOTE.
-REFERENCE_USUAL_US = 18.5
+#: recorded states (the ``recorded`` fixture): 16.8-20.5 us (median 19.4) in the calm runs of twelve
+#: beside the NN-MPC loops on 2026-12-25, 18.4-19.5 us in issue #17's runs; 33-48 us in the slower phases.
+REFERENCE_USUAL_US = 19.0
 
 
 def load_results(path: str | Path) -> tuple[dict[str, Any], dict[str, tuple[float, float, float, int]]]:
@@ -130,9 +131,10 @@ def main(path: str) -> int:
         ref = f"{name} plain"
         if name in rows and ref in rows:
             ratio = rows[name][0] / rows[ref][0]
+            usual = ratio * REFERENCE_USUAL_US
             print(
                 f"{name}: {rows[name][0] * 1e6:.1f} us beside the bare DAQP loop's {rows[ref][0] * 1e6:.1f} us "
-                f"in the same run ({ratio:.1f}x; {ratio * REFERENCE_USUAL_US:.0f} us at its usual {REFERENCE_USUAL_US} us on this machine)"
+                f"in the same run ({ratio:.1f}x; {usual:.0f} us at its usual {REFERENCE_USUAL_US} us on this machine)"
             )
     return 0 if ok else 1
 

@@ -10,7 +10,9 @@ network is.
 For a batch of ``n`` points the kernels evaluate with scalar loops: the prediction point by
 point, the Jacobians and the Hessians with the points side by side in each layer (the
 innermost loops run over the points, which the compiler vectorises), every entry summed in
-the same order as point by point (a single point takes the point-by-point kernels).  At the
+the same order as point by point (a single point takes the point-by-point kernels), so the
+results are the same bits.  That holds with LLVM's scalar ``exp``; where numba finds Intel's
+SVML (``numba.config.USING_SVML``) a vectorised ``exp`` may round otherwise.  At the
 sizes of an MPC horizon (a few points, layers of tens of neurons) a call takes a small
 fraction of the batched numpy path's time, whose small array operations cost more in
 overhead than in arithmetic (the shipped 15x3 network, five points, the prediction with its

@@ -384,17 +384,20 @@ def test_compiled_path_equals_numpy_on_every_evaluation(hidden, residual):
     assert len(kernels.step_and_jacobians.signatures) == signatures  # Fortran-ordered inputs: no new compilation
 
 
-@pytest.mark.parametrize("hidden", [(), (9,), (7, 5), (15, 15, 15), (6, 8, 5, 7)])
+@pytest.mark.parametrize("hidden", [(), (1,), (9,), (7, 5), (3, 20, 2), (15, 15, 15), (6, 8, 5, 7)])
 def test_compiled_jacobians_and_hessians_of_a_batch_are_those_of_each_point_bitwise(hidden):
     """The batched kernels (points side by side in every layer) sum in the per-point kernels' order."""
     kernels = pytest.importorskip("nn.kernels")
-    rng = np.random.default_rng(len(hidden))
+    numba = pytest.importorskip("numba")
+    if numba.config.USING_SVML:  # pragma: no cover - a vectorised exp may round otherwise
+        pytest.skip("numba uses SVML: the batched kernels' exp may round otherwise")
+    rng = np.random.default_rng(len(hidden) + sum(hidden))
     sizes = [6, *hidden, 4]
     weights = [rng.normal(size=(sizes[i + 1], sizes[i])) for i in range(len(sizes) - 1)]
     biases = [rng.normal(size=sizes[i + 1]) for i in range(len(sizes) - 1)]
     params, layout = kernels.pack(weights, biases)
-    for n in (2, 3, 5, 8):
-        v = rng.normal(size=(n, 6))
+    for n in (2, 3, 5, 7, 9):
+        v = rng.normal(size=(n, 6)) * (30.0 if n == 7 else 1.0)  # n = 7: saturated activations
         for residual in (True, False):
             batched = kernels.step_and_jacobians(v, params, layout, residual)
             each = kernels._step_and_jacobians_each(v, params, layout, residual)

@@ -106,21 +106,24 @@ def test_vector_updates_keep_osqps_scaling_and_a_matrix_update_switches_once() -
     b.solve()
 
 
-@pytest.mark.parametrize(
-    ("p_factor", "a_factor"), [(EQUILIBRATION_DRIFT * 3, 1.0), (1.0, 1.0 / (3 * EQUILIBRATION_DRIFT)), (1e-3, 1.0)]
-)
-def test_data_that_drift_far_go_back_to_osqps_own_equilibration(p_factor: float, a_factor: float) -> None:
+@pytest.mark.parametrize(("p_factor", "a_factor"), [(None, 1.0), (1.0, 1.0 / (3 * EQUILIBRATION_DRIFT)), (1e-3, 1.0)])
+def test_data_that_drift_far_go_back_to_osqps_own_equilibration(p_factor: float | None, a_factor: float) -> None:
     """Beyond the drift OSQP's equilibration of every update takes over, for good; the answer is a fresh backend's.
 
     The cost is scaled as a whole and the rows with their bounds, so the solution stays the same.
+    ``p_factor`` None: the cost grows to three times the band's upper end, ``3 drift max(s, 1)``.
     """
     P, q, A, lo, hi = _qp()
     b = OSQPBackend(P, q, A, lo, hi)
     b.update(Ax=A.data.copy())
     assert b._eq is not None
     first_x = b.solve().x
+    if p_factor is None:
+        size = float(np.abs(P.data * b._pf).max())
+        p_factor = 3 * EQUILIBRATION_DRIFT * max(size, 1.0) / size
     P2, A2 = P.copy(), A.copy()
     P2.data, A2.data = P.data * p_factor, A.data * a_factor
+    assert not b._fits(P2.data * b._pf, A2.data * b._af)  # the premise: outside the band
     lo2, hi2, q2 = lo * a_factor, hi * a_factor, q * p_factor  # the same feasible set and minimiser
     b.update(q=q2, l=lo2, u=hi2, Px=P2.data, Ax=A2.data)
     assert b._eq is None and b._patterns is None
@@ -136,9 +139,8 @@ def test_data_that_drift_far_go_back_to_osqps_own_equilibration(p_factor: float,
 
 def test_a_small_equilibrated_cost_may_grow_to_unit_size_and_no_further() -> None:
     """An equilibrated cost matrix far below unit size (a large linear cost sets OSQP's cost scaling)
-    keeps the equilibration while it grows toward 1, by more than the drift factor, and gives it up
-    beyond ``EQUILIBRATION_DRIFT`` times unit size; the answers are a fresh backend's and Clarabel's.
-    The cost is scaled as a whole, so the minimiser stays the same.
+    keeps the equilibration while it grows toward 1, by far more than the drift factor, and gives it
+    up beyond ``EQUILIBRATION_DRIFT`` times unit size; the answers are a fresh backend's and Clarabel's.
     """
     P, q, A, lo, hi = _qp(rng=np.random.default_rng(7))
     q = q * 1e4  # the cost scaling follows |q|: the equilibrated P is small
@@ -148,14 +150,15 @@ def test_a_small_equilibrated_cost_may_grow_to_unit_size_and_no_further() -> Non
     assert first is not None
     small = float(np.abs(P.data * b._pf).max())
     assert small < 1.0 / (3 * EQUILIBRATION_DRIFT)
-    for factor, kept in ((3 * EQUILIBRATION_DRIFT, True), (3 * EQUILIBRATION_DRIFT**2 / small, False)):
+    # the equilibrated cost at half and at twice the band's upper end (drift x unit size): kept, then given up
+    for factor, kept in ((0.5 * EQUILIBRATION_DRIFT / small, True), (2 * EQUILIBRATION_DRIFT / small, False)):
         P2 = P.copy()
         P2.data = P.data * factor
-        b.update(q=q * factor, Px=P2.data)
+        b.update(Px=P2.data)
         assert (b._eq is first) is kept
         res = b.solve()
-        fresh = OSQPBackend(P2, q * factor, A, lo, hi, _PATIENT).solve()
-        oracle = solve_clarabel(P2, q * factor, A, lo, hi)
+        fresh = OSQPBackend(P2, q, A, lo, hi, _PATIENT).solve()
+        oracle = solve_clarabel(P2, q, A, lo, hi)
         scale = np.abs(oracle.x).max()
         assert res.polished and fresh.polished
         np.testing.assert_allclose(res.x, fresh.x, atol=1e-8 * scale)

@@ -104,8 +104,9 @@ class SparseMPCQP:
     -----
     The OSQP backend equilibrates the data (OSQP's Ruiz scaling): a QP whose matrices never
     change keeps the equilibration of these setup data; one whose dynamics are written every
-    step keeps the equilibration of its first update while the equilibrated matrices stay
-    within a factor 10 of their size then, or of unit size (``OSQPSettings.keep_equilibration``).
+    step keeps the equilibration of its first update while the largest entry of each
+    equilibrated matrix stays between a tenth of the smaller and ten times the larger of 1 and
+    its size then (``OSQPSettings.keep_equilibration``).
     """
 
     def __init__(

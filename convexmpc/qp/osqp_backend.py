@@ -145,10 +145,10 @@ class OSQPSettings:
     that relinearises every step was 17 of the 21 µs of an update of the tank's QP.  With it
     on, :class:`OSQPBackend` computes OSQP's equilibration of the data of the first matrix
     update itself, gives OSQP the equilibrated data with its own scaling off, and keeps that
-    equilibration for later updates while the equilibrated cost and constraint matrices stay
-    within a factor :data:`EQUILIBRATION_DRIFT` (10) of their size then, or of unit size
-    where that allows more; data that outgrow it go back to OSQP's own equilibration of
-    every update.  A QP whose matrices never change
+    equilibration for later updates while the largest entry of the equilibrated cost and of the
+    constraint matrix stays between a tenth of the smaller and ten times the larger of 1 and
+    its size then (:data:`EQUILIBRATION_DRIFT`); data that leave that band go back to OSQP's
+    own equilibration of every update.  A QP whose matrices never change
     (LMPC) is OSQP's alone either way.  OSQP's tolerances then apply to the equilibrated QP's
     residuals (as they do with its ``scaled_termination``); the polish check bounds the
     residuals of the QP given.  False: OSQP's own equilibration at every update.
@@ -328,9 +328,9 @@ class OSQPBackend:
         (:func:`convexmpc.qp.scaling.equilibrate`, ``settings.scaling`` iterations) is computed
         here, OSQP is set up again with the equilibrated data and its own scaling off, started
         from where it would have started, and later updates are equilibrated with the same
-        factors while the equilibrated matrices stay within a factor
-        :data:`EQUILIBRATION_DRIFT` of their size now, or of unit size where that allows more
-        (:meth:`_fits`); data that outgrow it are
+        factors while the largest entry of each equilibrated matrix stays between
+        ``min(s, 1) / drift`` and ``max(s, 1) * drift``, ``s`` its size now
+        (:data:`EQUILIBRATION_DRIFT`, :meth:`_fits`); data that leave that band are
         handed back to OSQP's own equilibration of every update, for good
         (:meth:`_own_scaling`).  A QP whose matrices never change (LMPC) keeps OSQP's own
         scaling throughout.  OSQP's tolerances
@@ -408,9 +408,10 @@ class OSQPBackend:
         that moves toward unit size is no worse scaled (NN-MPC's offset-free QP on the rig:
         an equilibrated cost of 0.027 that grows to 0.87 as the exact Hessian's curvature
         comes in), while one that moves away from it by more than the factor is (the CSTR's
-        constraint matrix, from 1 to 707 after its jump to 390 K).  The linear cost ``q`` is
-        not compared: its size moves the absolute part of the dual tolerance, not the
-        conditioning of the KKT system.
+        constraint matrix, from 1 to 707 after its jump to 390 K).  A matrix whose entries all
+        fall below 1e-4 counts as size 1, as the equilibration treats such norms, and so always
+        fits.  The linear cost ``q`` is not compared: its size moves the absolute part of the
+        dual tolerance, not the conditioning of the KKT system.
         """
         if Pxs is not None and not self._band_P[0] <= _size(max_abs(Pxs)) <= self._band_P[1]:
             return False
