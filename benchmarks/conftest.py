@@ -75,12 +75,12 @@ def run_paired(  # type: ignore[no-untyped-def]
     ``summarize.py`` reads them.
     """
     it = recorded.cycle()
-    peer_it = it if peer_recorded is None else peer_recorded.cycle()
+    peer_it = None if peer_recorded is None else peer_recorded.cycle()
     times: list[float] = []
 
     def setup() -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], dict[str, object]]:
         sample = next(it)
-        peer_sample = sample if peer_recorded is None else next(peer_it)
+        peer_sample = sample if peer_it is None else next(peer_it)
         t0 = time.perf_counter()
         peer(*peer_sample)
         times.append(time.perf_counter() - t0)

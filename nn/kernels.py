@@ -110,6 +110,21 @@ def _times_weights(P: FloatArray, layout: IntArray, l: int, a: FloatArray, out: 
             out[j] += ai * P[base + j]
 
 
+@njit(cache=True, nogil=True, inline="always")  # type: ignore[misc]
+def _times_weights_points(P: FloatArray, layout: IntArray, l: int, a: FloatArray, out: FloatArray, m: int) -> None:
+    """``out[:columns, :m] = W_l^T a[:rows, :m]``: :func:`_times_weights` for ``m`` rows side by side, summed in its order."""
+    r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+    for j in range(c):
+        for q in range(m):
+            out[j, q] = 0.0
+    for i in range(r):
+        base = ow + i * c
+        for j in range(c):
+            w = P[base + j]
+            for q in range(m):
+                out[j, q] += a[i, q] * w
+
+
 @njit(cache=True, nogil=True)  # type: ignore[misc]
 def forward(v: FloatArray, P: FloatArray, layout: IntArray, residual: bool) -> FloatArray:
     """The predictions ``(n, nx)`` at the points ``v`` (``residual``: the network adds ``x``)."""
@@ -233,21 +248,12 @@ def step_and_jacobians(
             for o in range(nx):
                 R[j, p * nx + o] = P[ow + o * c + j]
     for l in range(L - 2, -1, -1):  # R <- W_l^T (diag(s'(z_l)) R), point by point
-        r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
-        for i in range(r):
+        for i in range(layout[l, 0]):
             for p in range(n):
                 s = slopes[l, i, p]
                 for o in range(nx):
                     R[i, p * nx + o] *= s
-        for j in range(c):
-            for q in range(m):
-                Rn[j, q] = 0.0
-        for i in range(r):
-            base = ow + i * c
-            for j in range(c):
-                w = P[base + j]
-                for q in range(m):
-                    Rn[j, q] += R[i, q] * w
+        _times_weights_points(P, layout, l, R, Rn, m)
         R, Rn = Rn, R
     for p in range(n):
         for o in range(nx):
@@ -327,47 +333,25 @@ def weighted_hessians(v: FloatArray, w: FloatArray, P: FloatArray, layout: IntAr
                 Hh[i, p] = zi * s
                 d1[l, i, p] = s + zi * (s - s * s)
                 d2[l, i, p] = (s - s * s) * (2.0 + zi - 2.0 * zi * s)
-    r, c, ow = layout[L - 1, 0], layout[L - 1, 1], layout[L - 1, 2]
-    for j in range(c):  # adjoint of the last hidden output: w^T W_L
+    for i in range(nx):
         for p in range(n):
-            adj[j, p] = 0.0
-    for i in range(r):
-        base = ow + i * c
-        for j in range(c):
-            wj = P[base + j]
-            for p in range(n):
-                adj[j, p] += w[p, i] * wj
+            scaled[i, p] = w[p, i]
+    _times_weights_points(P, layout, L - 1, scaled, adj, n)  # adjoint of the last hidden output: w^T W_L
     for l in range(L - 2, -1, -1):
-        r, c, ow = layout[l, 0], layout[l, 1], layout[l, 2]
+        r = layout[l, 0]
         for i in range(r):
-            every = True  # no point without curvature here (then no branch in the innermost loop)
             for p in range(n):
                 curv[p] = adj[i, p] * d2[l, i, p]
-                every = every and curv[p] != 0.0
-            if every:
-                for a in range(n_in):
-                    for b in range(a, n_in):
-                        for p in range(n):
+            for a in range(n_in):
+                for b in range(a, n_in):
+                    for p in range(n):
+                        if curv[p] != 0.0:  # a point without curvature here adds nothing, as point by point
                             Hb[a, b, p] += (curv[p] * J[l, i, a, p]) * J[l, i, b, p]
-            else:  # a point whose term is skipped, as point by point
-                for a in range(n_in):
-                    for b in range(a, n_in):
-                        for p in range(n):
-                            if curv[p] != 0.0:
-                                Hb[a, b, p] += (curv[p] * J[l, i, a, p]) * J[l, i, b, p]
         if l > 0:
             for i in range(r):
                 for p in range(n):
                     scaled[i, p] = adj[i, p] * d1[l, i, p]
-            for j in range(c):
-                for p in range(n):
-                    nxt[j, p] = 0.0
-            for i in range(r):
-                base = ow + i * c
-                for j in range(c):
-                    wj = P[base + j]
-                    for p in range(n):
-                        nxt[j, p] += scaled[i, p] * wj
+            _times_weights_points(P, layout, l, scaled, nxt, n)
             adj, nxt = nxt, adj
     H = np.empty((n, n_in, n_in))
     for p in range(n):

@@ -33,7 +33,7 @@ from convexmpc.errors import BoundsError, ConfigurationError, NotFiniteError, So
 from convexmpc.linalg import max_abs
 from convexmpc.qp.checks import INVALID_DATA, bounds_problem, values_problem
 from convexmpc.qp.result import QPResult
-from convexmpc.qp.scaling import Equilibration, entries, entry_factors, equilibrate
+from convexmpc.qp.scaling import Equilibration, entries, entry_factors, equilibrate, floored
 from convexmpc.validation import check_positive_int, is_finite
 
 __all__ = [
@@ -65,11 +65,6 @@ def _vector(v: object) -> FloatArray:
     if type(v) is np.ndarray and v.ndim == 1 and v.dtype == np.float64:
         return v
     return np.ravel(np.asarray(v, dtype=np.float64))
-
-
-def _size(v: float) -> float:
-    """A size as the equilibration limits it: below 1e-4 it counts as 1."""
-    return 1.0 if v < 1e-4 else v
 
 
 #: The default ``eps_abs`` and ``eps_rel`` with polishing (which recovers the exact solution) and the exact path behind it.
@@ -354,7 +349,7 @@ class OSQPBackend:
         self._prim_f = float(np.max(1.0 / eq.E, initial=1.0))
         self._dual_f = float(np.max(self._d_inv, initial=1.0)) / eq.c
         # the sizes the equilibrated matrices may take before the equilibration is given up (_fits)
-        size_P, size_A = _size(max_abs(P.data)), _size(max_abs(A.data))
+        size_P, size_A = floored(max_abs(P.data)), floored(max_abs(A.data))
         drift = EQUILIBRATION_DRIFT
         self._band_P = (min(size_P, 1.0) / drift, max(size_P, 1.0) * drift)
         self._band_A = (min(size_A, 1.0) / drift, max(size_A, 1.0) * drift)
@@ -413,9 +408,9 @@ class OSQPBackend:
         fits.  The linear cost ``q`` is not compared: its size moves the absolute part of the
         dual tolerance, not the conditioning of the KKT system.
         """
-        if Pxs is not None and not self._band_P[0] <= _size(max_abs(Pxs)) <= self._band_P[1]:
+        if Pxs is not None and not self._band_P[0] <= floored(max_abs(Pxs)) <= self._band_P[1]:
             return False
-        return Axs is None or self._band_A[0] <= _size(max_abs(Axs)) <= self._band_A[1]
+        return Axs is None or self._band_A[0] <= floored(max_abs(Axs)) <= self._band_A[1]
 
     @property
     def invalid(self) -> str | None:

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from convexmpc.qp.result import QPResult
 
-__all__ = ["Backend", "Equilibration", "ScaledBackend", "entries", "entry_factors", "equilibrate", "row_scale"]
+__all__ = ["Backend", "Equilibration", "ScaledBackend", "entries", "entry_factors", "equilibrate", "floored", "row_scale"]
 
 FloatArray = NDArray[np.float64]
 
@@ -107,8 +107,13 @@ def _limited(v: FloatArray) -> FloatArray:
     return np.minimum(np.where(v < _MIN_NORM, 1.0, v), _MAX_NORM)
 
 
+def floored(v: float) -> float:
+    """A norm or size as the equilibration reads it before capping: below 1e-4 (:data:`_MIN_NORM`) it counts as 1."""
+    return 1.0 if v < _MIN_NORM else v
+
+
 def _limited_scalar(v: float) -> float:
-    return _MAX_NORM if v > _MAX_NORM else (1.0 if v < _MIN_NORM else v)
+    return min(floored(v), _MAX_NORM)
 
 
 @dataclass(frozen=True)
