@@ -108,7 +108,7 @@ def _limited(v: FloatArray) -> FloatArray:
 
 
 def floored(v: float) -> float:
-    """A norm or size as the equilibration reads it before capping: below 1e-4 (:data:`_MIN_NORM`) it counts as 1."""
+    """A norm or size as the equilibration reads it before capping: below 1e-4 (OSQP's ``OSQP_MIN_SCALING``) it counts as 1."""
     return 1.0 if v < _MIN_NORM else v
 
 
